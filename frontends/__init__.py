@@ -1,0 +1,1 @@
+"""Source-language frontends: each parses text into the program IR (spidp.ir)."""

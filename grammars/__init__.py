@@ -1,0 +1,1 @@
+"""Lark grammars of the source languages, loaded as package data."""

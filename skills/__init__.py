@@ -1,0 +1,1 @@
+"""Built-in shadow skills, registered as default plugins."""

@@ -1,0 +1,1 @@
+"""Shipped data: robot models and their collision spheres."""

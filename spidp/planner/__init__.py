@@ -1,0 +1,1 @@
+"""DGPMP2-ND: a batched, differentiable Gaussian-process motion planner for N-DoF arms."""
