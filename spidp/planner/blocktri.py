@@ -1,0 +1,176 @@
+"""Batched block-tridiagonal Cholesky for the planner's normal equations.
+
+The GP prior couples only neighbouring waypoints and every other factor is per waypoint, so the
+Gauss-Newton system is block-tridiagonal: diagonal blocks ``D`` (B, T, n, n) and sub-diagonal
+blocks ``L`` (B, T-1, n, n) with ``L[:, t] = A[t+1, t]``. Factoring costs O(T n^3) instead of the
+dense O((T n)^3), and one factorization serves many right-hand sides, including the adjoint solve
+of the backward pass (the matrix is symmetric, so the adjoint of a solve is the same solve).
+
+Python loops run over T only; everything inside is batched. The factor precomputes ``C_t^-1`` and
+the coupling products so each solve step is a single ``baddbmm`` call.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..diagnostics import InfeasibleError
+
+__all__ = ["BlockTriFactor", "factor", "solve", "blocktri_solve", "dense_from_blocks", "damp"]
+
+
+@dataclass
+class BlockTriFactor:
+    """A factorization ``A = C C^T`` with block-bidiagonal ``C``, reusable for many solves.
+
+    ``m_fwd[:, t] = C_{t}^-1 G_{t-1}`` (t >= 1) and ``m_bwd[:, t] = C_t^-T G_t^T`` (t < T-1), where
+    ``G_t = L_t C_t^-T`` is the sub-diagonal block of ``C``; ``damping`` is the per-problem LM
+    damping that was finally needed for a positive definite factorization.
+    """
+
+    cinv: Tensor    # (B, T, n, n)  lower-triangular inverses of the diagonal Cholesky blocks
+    m_fwd: Tensor   # (B, T-1, n, n)
+    m_bwd: Tensor   # (B, T-1, n, n)
+    damping: Tensor  # (B,)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        b, t, n, _ = self.cinv.shape
+        return b, t, n
+
+
+def damp(d: Tensor, lam: Tensor, mode: str = "identity") -> Tensor:
+    """Levenberg-Marquardt damping of the diagonal blocks: ``+ lam I`` or ``+ lam diag(D)``."""
+    lam = lam.reshape(-1, 1, 1)
+    if mode == "identity":
+        return d + lam[..., None] * torch.eye(d.shape[-1], dtype=d.dtype, device=d.device)
+    if mode == "diag":
+        return d + lam[..., None] * torch.diag_embed(torch.diagonal(d, dim1=-2, dim2=-1))
+    raise ValueError(f"unknown damping mode {mode!r} (expected 'identity' or 'diag')")
+
+
+def _factor_once(d: Tensor, l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """One pass of the block recursion; returns (C blocks, G^T blocks, info per problem)."""
+    d_blocks = d.unbind(1)
+    l_blocks = l.unbind(1)
+    chol: list[Tensor] = []
+    gts: list[Tensor] = []
+    info_total = torch.zeros(d.shape[0], dtype=torch.int32, device=d.device)
+    s = d_blocks[0]
+    for t in range(len(d_blocks)):
+        c, info = torch.linalg.cholesky_ex(s)
+        info_total = info_total + info
+        chol.append(c)
+        if t + 1 < len(d_blocks):
+            gt = torch.linalg.solve_triangular(c, l_blocks[t].mT, upper=False)  # C_t^-1 L_t^T = G_t^T
+            gts.append(gt)
+            s = torch.baddbmm(d_blocks[t + 1], gt.mT, gt, alpha=-1.0)
+    c_all = torch.stack(chol, 1)
+    g_all = torch.stack(gts, 1) if gts else d.new_zeros(d.shape[0], 0, d.shape[2], d.shape[3])
+    return c_all, g_all, info_total
+
+
+def factor(d: Tensor, l: Tensor, damping: Tensor | float = 0.0, mode: str = "identity",
+           max_retries: int = 10, growth: float = 10.0, min_damping: float = 1e-8) -> BlockTriFactor:
+    """Factor the block-tridiagonal SPD matrix; raise the damping per problem until it is PD.
+
+    A problem whose blocks are not positive definite (``cholesky_ex`` info > 0) is refactored with
+    ``damping * growth`` (at least ``min_damping`` times its largest diagonal entry); others keep their damping. If a problem is still
+    not PD after ``max_retries`` tries, an ``InfeasibleError`` is raised instead of returning NaNs.
+    """
+    if d.ndim != 4 or l.ndim != 4 or d.shape[-1] != d.shape[-2]:
+        raise ValueError(f"expected D (B,T,n,n) and L (B,T-1,n,n), got {tuple(d.shape)}, {tuple(l.shape)}")
+    b = d.shape[0]
+    lam = torch.as_tensor(damping, dtype=d.dtype, device=d.device).expand(b).clone()
+    # The first retry damping is relative to the problem's largest diagonal entry.
+    floor = min_damping * torch.diagonal(d, dim1=-2, dim2=-1).abs().flatten(1).amax(1).nan_to_num(1.0)
+    for _ in range(max_retries + 1):
+        dd = damp(d, lam, mode)
+        c_all, gt_all, info = _factor_once(dd, l)
+        bad = (info != 0) | ~torch.isfinite(c_all).flatten(1).all(1)
+        if not bool(bad.any()):
+            break
+        lam = torch.where(bad, torch.maximum(lam * growth, floor), lam)
+    else:
+        idx = bad.nonzero().flatten().tolist()
+        raise InfeasibleError(
+            f"planner normal equations are not positive definite for problem(s) {idx} "
+            f"even with damping {lam.max().item():.3g}",
+            notes=["check the factor weights (sigmas) for zeros or non-finite values"])
+    eye = torch.eye(d.shape[-1], dtype=d.dtype, device=d.device)
+    cinv = torch.linalg.solve_triangular(c_all, eye.expand_as(c_all), upper=False)
+    # G_t = L_t C_t^-T, so C_{t+1}^-1 G_t and C_t^-T G_t^T are batched products over all t.
+    m_fwd = cinv[:, 1:] @ gt_all.mT
+    m_bwd = cinv[:, :-1].mT @ gt_all
+    return BlockTriFactor(cinv=cinv, m_fwd=m_fwd, m_bwd=m_bwd, damping=lam)
+
+
+def solve(f: BlockTriFactor, rhs: Tensor) -> Tensor:
+    """Solve ``A x = rhs`` with a factorization; rhs (B, T, n) or (B, T, n, k) for k RHS at once."""
+    vec = rhs.ndim == 3
+    r = rhs[..., None] if vec else rhs
+    b, t, n = f.shape
+    p = f.cinv @ r                      # C_t^-1 b_t for all t at once
+    p_blocks = p.unbind(1)
+    mf = f.m_fwd.unbind(1)
+    ys = [p_blocks[0]]
+    for i in range(1, t):
+        ys.append(torch.baddbmm(p_blocks[i], mf[i - 1], ys[-1], alpha=-1.0))
+    y = torch.stack(ys, 1)
+    qv = (f.cinv.mT @ y).unbind(1)       # C_t^-T y_t for all t at once
+    mb = f.m_bwd.unbind(1)
+    xs = [qv[t - 1]]
+    for i in range(t - 2, -1, -1):
+        xs.append(torch.baddbmm(qv[i], mb[i], xs[-1], alpha=-1.0))
+    x = torch.stack(xs[::-1], 1)
+    return x[..., 0] if vec else x
+
+
+class _BlockTriSolve(torch.autograd.Function):
+    """x = A^-1 b with A given by its blocks; backward reuses the factorization (A is symmetric)."""
+
+    @staticmethod
+    def forward(ctx, d: Tensor, l: Tensor, rhs: Tensor, fac: BlockTriFactor) -> Tensor:  # type: ignore[override]
+        x = solve(fac, rhs)
+        ctx.fac = fac
+        ctx.save_for_backward(x)
+        return x
+
+    @staticmethod
+    def backward(ctx, gx: Tensor):  # type: ignore[override]
+        (x,) = ctx.saved_tensors
+        w = solve(ctx.fac, gx)
+        gd = gl = None
+        if ctx.needs_input_grad[0]:
+            wx = w[..., :, None] * x[..., None, :]
+            gd = -0.5 * (wx + wx.mT)
+        if ctx.needs_input_grad[1]:
+            gl = -(w[:, 1:, :, None] * x[:, :-1, None, :] + x[:, 1:, :, None] * w[:, :-1, None, :])
+        return gd, gl, w, None
+
+
+def blocktri_solve(d: Tensor, l: Tensor, rhs: Tensor, damping: Tensor | float = 0.0,
+                   mode: str = "identity") -> tuple[Tensor, BlockTriFactor]:
+    """Differentiable solve of the damped system for one RHS (B, T, n); returns (x, factor).
+
+    Gradients flow to ``d``, ``l`` and ``rhs`` through one adjoint solve with the same factor. The
+    damping is treated as a constant (it is part of the matrix that was actually solved).
+    """
+    with torch.no_grad():
+        fac = factor(d.detach(), l.detach(), damping, mode)
+    dd = damp(d, fac.damping, mode)
+    return _BlockTriSolve.apply(dd, l, rhs, fac), fac
+
+
+def dense_from_blocks(d: Tensor, l: Tensor) -> Tensor:
+    """The dense (B, T n, T n) matrix of the blocks; a reference for tests only."""
+    b, t, n, _ = d.shape
+    a = d.new_zeros(b, t * n, t * n)
+    for i in range(t):
+        a[:, i * n:(i + 1) * n, i * n:(i + 1) * n] = d[:, i]
+        if i + 1 < t:
+            a[:, (i + 1) * n:(i + 2) * n, i * n:(i + 1) * n] = l[:, i]
+            a[:, i * n:(i + 1) * n, (i + 1) * n:(i + 2) * n] = l[:, i].mT
+    return a

@@ -1,0 +1,93 @@
+"""The block-tridiagonal solver against the dense reference (values, gradients, guard)."""
+import pytest
+import torch
+
+from spidp.diagnostics import InfeasibleError
+from spidp.planner.blocktri import blocktri_solve, dense_from_blocks, factor, solve
+
+B, T, N = 3, 7, 4
+
+
+def random_system(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    jd = torch.randn(B, T, N, N, generator=g, dtype=torch.float64)
+    jl = torch.randn(B, T - 1, N, N, generator=g, dtype=torch.float64)
+    # A = J^T J + I with J block lower-bidiagonal is SPD and block-tridiagonal.
+    dense_j = torch.zeros(B, T * N, T * N, dtype=torch.float64)
+    for t in range(T):
+        dense_j[:, t * N:(t + 1) * N, t * N:(t + 1) * N] = jd[:, t]
+        if t + 1 < T:
+            dense_j[:, (t + 1) * N:(t + 2) * N, t * N:(t + 1) * N] = jl[:, t]
+    a = dense_j.mT @ dense_j + torch.eye(T * N, dtype=torch.float64)
+    d = torch.stack([a[:, t * N:(t + 1) * N, t * N:(t + 1) * N] for t in range(T)], 1)
+    l = torch.stack([a[:, (t + 1) * N:(t + 2) * N, t * N:(t + 1) * N] for t in range(T - 1)], 1)
+    rhs = torch.randn(B, T, N, generator=g, dtype=torch.float64)
+    return d, l, rhs
+
+
+def test_blocks_roundtrip_dense():
+    d, l, _ = random_system()
+    a = dense_from_blocks(d, l)
+    assert torch.allclose(a, a.mT)
+    assert torch.linalg.eigvalsh(a).min() > 0.5
+
+
+def test_solve_matches_dense():
+    d, l, rhs = random_system()
+    fac = factor(d, l)
+    x = solve(fac, rhs)
+    ref = torch.linalg.solve(dense_from_blocks(d, l), rhs.reshape(B, T * N)).reshape(B, T, N)
+    assert torch.allclose(x, ref, atol=1e-10, rtol=1e-10)
+
+
+def test_many_rhs_reuse_factor():
+    d, l, _ = random_system(1)
+    fac = factor(d, l)
+    rhs = torch.randn(B, T, N, 5, dtype=torch.float64)
+    x = solve(fac, rhs)
+    a = dense_from_blocks(d, l)
+    ref = torch.linalg.solve(a, rhs.reshape(B, T * N, 5)).reshape(B, T, N, 5)
+    assert torch.allclose(x, ref, atol=1e-10)
+
+
+def test_damping_identity_and_diag():
+    d, l, rhs = random_system(2)
+    a = dense_from_blocks(d, l)
+    for mode, extra in (("identity", 0.5 * torch.eye(T * N, dtype=torch.float64)),
+                        ("diag", 0.5 * torch.diag_embed(torch.diagonal(a, dim1=-2, dim2=-1)))):
+        x = solve(factor(d, l, 0.5, mode), rhs)
+        ref = torch.linalg.solve(a + extra, rhs.reshape(B, T * N)).reshape(B, T, N)
+        assert torch.allclose(x, ref, atol=1e-10), mode
+
+
+def test_gradient_matches_dense():
+    d, l, rhs = random_system(3)
+    w = torch.randn(B, T, N, dtype=torch.float64)
+    leaves = [t.clone().requires_grad_(True) for t in (d, l, rhs)]
+    x, _ = blocktri_solve(*leaves)
+    grads = torch.autograd.grad((w * x).sum(), leaves)
+    ref_leaves = [t.clone().requires_grad_(True) for t in (d, l, rhs)]
+    a = dense_from_blocks(ref_leaves[0], ref_leaves[1])
+    a = 0.5 * (a + a.mT)  # symmetric use of the diagonal blocks, as the block solver reads them
+    xr = torch.linalg.solve(a, ref_leaves[2].reshape(B, T * N, 1)).reshape(B, T, N)
+    ref = torch.autograd.grad((w * xr).sum(), ref_leaves)
+    for g, r in zip(grads, ref):
+        assert torch.allclose(g, r, atol=1e-9), (g - r).abs().max()
+
+
+def test_guard_raises_damping_per_problem():
+    d, l, rhs = random_system(4)
+    d = d.clone()
+    d[1, 3] = -torch.eye(N, dtype=torch.float64) * 50.0  # problem 1 is indefinite
+    fac = factor(d, l, 0.0)
+    assert fac.damping[0] == 0 and fac.damping[2] == 0 and fac.damping[1] > 0
+    x = solve(fac, rhs)
+    assert torch.isfinite(x).all()
+
+
+def test_guard_gives_up_with_clear_error():
+    d, l, rhs = random_system(5)
+    d = d.clone()
+    d[0, 0, 0, 0] = float("nan")
+    with pytest.raises(InfeasibleError, match="not positive definite"):
+        factor(d, l, 0.0, max_retries=2)
