@@ -1,0 +1,174 @@
+"""DGPMP2-ND factors: errors, Jacobians and weights, and their sum into the normal equations.
+
+The trajectory is ``theta`` (B, T, n) with states ``x_t = [q_t, qd_t]`` (n = 2 dof). Every factor
+is a least-squares term ``0.5 h^T W h`` whose Jacobian is block-structured: the GP prior couples
+neighbouring states, every other factor touches one waypoint (and only its ``q`` half, except the
+start/goal velocity terms). ``NormalEquations`` sums ``H^T W H`` into the diagonal and sub-diagonal
+blocks and ``H^T W h`` into the gradient, so the dense system never exists.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .lie import hat, so3_log
+
+__all__ = [
+    "gp_matrices", "gp_prior_error", "so3_right_jacobian_inv", "pose_error", "collision_error",
+    "limit_error", "NormalEquations",
+]
+
+
+def gp_matrices(dt: float, qc: Tensor) -> tuple[Tensor, Tensor]:
+    """Transition ``Phi`` and inverse process covariance ``Q^-1`` of the constant-velocity GP.
+
+    ``Phi = [[I, dt I], [0, I]]``, ``Q = [[dt^3/3 Qc, dt^2/2 Qc], [dt^2/2 Qc, dt Qc]]`` for a diagonal
+    ``Qc`` (vector of dof entries). ``Q^-1`` has the closed form used below (per joint 2x2 blocks).
+    """
+    d = qc.shape[-1]
+    eye = torch.diag_embed(torch.ones_like(qc))
+    zero = torch.zeros_like(eye)
+    phi = torch.cat((torch.cat((eye, dt * eye), -1), torch.cat((zero, eye), -1)), -2)
+    inv_qc = torch.diag_embed(1.0 / qc)
+    qinv = torch.cat((torch.cat((12.0 / dt**3 * inv_qc, -6.0 / dt**2 * inv_qc), -1),
+                      torch.cat((-6.0 / dt**2 * inv_qc, 4.0 / dt * inv_qc), -1)), -2)
+    assert phi.shape[-1] == 2 * d
+    return phi, qinv
+
+
+def gp_prior_error(theta: Tensor, phi: Tensor) -> Tensor:
+    """``h_t = Phi x_t - x_{t+1}``, (B, T, n) -> (B, T-1, n); Jacobians are ``Phi`` and ``-I``."""
+    return theta[:, :-1] @ phi.mT - theta[:, 1:]
+
+
+def so3_right_jacobian_inv(phi: Tensor) -> Tensor:
+    """Inverse right Jacobian of SO(3): ``log(exp(phi) exp(d)) ~ phi + Jr^-1(phi) d``; (..., 3, 3)."""
+    t2 = (phi * phi).sum(-1)
+    small = t2 < 1e-6
+    t2s = torch.where(small, torch.ones_like(t2), t2)
+    t = t2s.sqrt()
+    # 1/t^2 - (1 + cos t) / (2 t sin t); its series is 1/12 + t^2/720 near zero. Clamped near pi,
+    # where the log map itself is singular.
+    sin_t = torch.sin(t).clamp_min(1e-9)
+    far = 1.0 / t2s - (1.0 + torch.cos(t)) / (2.0 * t * sin_t)
+    c = torch.where(small, 1.0 / 12.0 + t2 / 720.0, far)
+    k = hat(phi)
+    eye = torch.eye(3, dtype=phi.dtype, device=phi.device)
+    return eye + 0.5 * k + c[..., None, None] * (k @ k)
+
+
+def pose_error(pose: Tensor, jac: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
+    """Pose error ``[p - p_t; log(R_t^T R)]`` (..., 6) and its Jacobian (..., 6, dof).
+
+    ``jac`` is the geometric base-frame Jacobian (rows [v; w]). A base-frame rotation ``w dq`` acts
+    on the error as a right perturbation by ``R^T w dq``, hence ``Jr^-1(e_rot) R^T J_w``.
+    """
+    r = pose[..., :3, :3]
+    e_pos = pose[..., :3, 3] - target[..., :3, 3]
+    e_rot = so3_log(target[..., :3, :3].mT @ r)
+    j_rot = so3_right_jacobian_inv(e_rot) @ r.mT @ jac[..., 3:, :]
+    return torch.cat((e_pos, e_rot), -1), torch.cat((jac[..., :3, :], j_rot), -2)
+
+
+def collision_error(dist: Tensor, grad: Tensor, radii: Tensor, center_jac: Tensor,
+                    epsilon: float) -> tuple[Tensor, Tensor]:
+    """Hinge ``max(0, eps + r - d(c))`` per sphere (..., S) and its Jacobian (..., S, dof).
+
+    Acting on distance minus (radius + epsilon) keeps the error continuous in the configuration;
+    the Jacobian ``-grad_sdf(c)^T dc/dq`` is taken at the sphere centre and is zero where inactive.
+    """
+    h = (epsilon + radii - dist).clamp_min(0.0)
+    active = (h > 0).to(dist.dtype)
+    jac = -(grad[..., None, :] @ center_jac).squeeze(-2) * active[..., None]
+    return h, jac
+
+
+def limit_error(x: Tensor, lower: Tensor, upper: Tensor) -> tuple[Tensor, Tensor]:
+    """Signed limit violation ``x - clamp(x, lower, upper)`` and the 0/1 diagonal of its Jacobian."""
+    h = x - torch.maximum(torch.minimum(x, upper), lower)
+    return h, (h != 0).to(x.dtype)
+
+
+def _pad_time(x: Tensor, t: int, at: int | None) -> Tensor:
+    """Place a single-waypoint term (B, 1, ...) at waypoint ``at`` (0 or -1) of T; None: as is."""
+    if at is None:
+        return x
+    before = 0 if at == 0 else t - 1
+    pad = [0, 0] * (x.ndim - 2) + [before, t - 1 - before]
+    return F.pad(x, pad)
+
+
+@dataclass
+class NormalEquations:
+    """Accumulates ``sum H^T W H``, ``sum H^T W h`` and the cost of every factor for one iterate.
+
+    Per-waypoint terms are kept as ``q``-block (d x d) and full-state diagonal parts and assembled
+    into the block-tridiagonal ``(D, L)`` and gradient ``g`` once, in ``assemble``.
+    """
+
+    b: int
+    t: int
+    dof: int
+    like: Tensor
+    dq: Tensor | float = 0.0       # (B, T, d, d)
+    gq: Tensor | float = 0.0       # (B, T, d)
+    diag: Tensor | float = 0.0     # (B, T, n)
+    gdiag: Tensor | float = 0.0    # (B, T, n)
+    gp: tuple[Tensor, Tensor, Tensor] | None = None
+    costs: dict[str, Tensor] = field(default_factory=dict)
+
+    def _cost(self, name: str, h: Tensor, w: Tensor) -> None:
+        c = 0.5 * (w * h * h).flatten(1).sum(1)
+        self.costs[name] = self.costs[name] + c if name in self.costs else c
+
+    def add_gp(self, h: Tensor, phi: Tensor, qinv: Tensor) -> None:
+        """GP prior between neighbours: d(h_t)/dx_t = Phi, d(h_t)/dx_{t+1} = -I, weight Q^-1."""
+        qh = h @ qinv  # (B, T-1, n); Q^-1 is symmetric
+        self.gp = (h, phi, qinv)
+        self.costs["gp"] = 0.5 * (qh * h).flatten(1).sum(1)
+
+    def add_q_factor(self, name: str, h: Tensor, jac: Tensor, w: Tensor, at: int | None = None) -> None:
+        """A factor on ``q`` of each waypoint (at=None) or of waypoint 0 / -1 only.
+
+        h (B, T', m), jac (B, T', m, dof), w broadcastable to h (inverse variances, 0 masks out).
+        """
+        wj = w[..., None] * jac
+        self.dq = self.dq + _pad_time(jac.mT @ wj, self.t, at)
+        self.gq = self.gq + _pad_time((wj.mT @ h[..., None]).squeeze(-1), self.t, at)
+        self._cost(name, h, w)
+
+    def add_diag_factor(self, name: str, h: Tensor, jdiag: Tensor, w: Tensor, at: int | None = None) -> None:
+        """A factor with a diagonal Jacobian on the full state: h, jdiag, w (B, T', n)."""
+        wj = w * jdiag
+        self.diag = self.diag + _pad_time(wj * jdiag, self.t, at)
+        self.gdiag = self.gdiag + _pad_time(wj * h, self.t, at)
+        self._cost(name, h, w)
+
+    def assemble(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The block-tridiagonal system: D (B, T, n, n), L (B, T-1, n, n) and gradient g (B, T, n)."""
+        b, t, d = self.b, self.t, self.dof
+        n = 2 * d
+        dd = self.like.new_zeros(b, t, n, n)
+        g = self.like.new_zeros(b, t, n)
+        l = self.like.new_zeros(b, t - 1, n, n)
+        if self.gp is not None:
+            h, phi, qinv = self.gp
+            pqp = phi.mT @ qinv @ phi
+            dd = dd + F.pad(pqp.expand(b, t - 1, n, n), (0, 0, 0, 0, 0, 1)) \
+                + F.pad(qinv.expand(b, t - 1, n, n), (0, 0, 0, 0, 1, 0))
+            l = l - (qinv @ phi).expand(b, t - 1, n, n)
+            qh = h @ qinv
+            g = g + F.pad(qh @ phi, (0, 0, 0, 1)) - F.pad(qh, (0, 0, 1, 0))
+        if isinstance(self.dq, Tensor):
+            dd = dd + F.pad(self.dq, (0, d, 0, d))
+            g = g + F.pad(self.gq, (0, d))
+        if isinstance(self.diag, Tensor):
+            dd = dd + torch.diag_embed(self.diag)
+            g = g + self.gdiag
+        return dd, l, g
+
+    def total_cost(self) -> Tensor:
+        return sum(self.costs.values())  # type: ignore[return-value]

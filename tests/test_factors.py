@@ -1,0 +1,143 @@
+"""Each factor's Jacobian against central finite differences or autograd (float64)."""
+import torch
+
+from spidp.planner.factors import (NormalEquations, collision_error, gp_matrices, gp_prior_error,
+                                   limit_error, pose_error, so3_right_jacobian_inv)
+from spidp.planner.blocktri import dense_from_blocks
+from spidp.planner.lie import so3_exp, so3_log
+
+torch.set_default_dtype(torch.float64)
+DOF = 3
+
+
+def toy_pose(q: torch.Tensor) -> torch.Tensor:
+    """A smooth 3-joint 'arm' (q (..., 3) -> pose (..., 4, 4)) standing in for robot FK."""
+    axes = torch.eye(3)
+    r = torch.eye(3).expand(*q.shape[:-1], 3, 3)
+    p = torch.zeros(*q.shape[:-1], 3)
+    for j in range(3):
+        r = r @ so3_exp(q[..., j:j + 1] * (axes[j] + 0.3 * axes[(j + 1) % 3]))
+        p = p + r @ torch.tensor([0.3, 0.1 * j, 0.05])
+    top = torch.cat((r, p[..., None]), -1)
+    bottom = torch.tensor([0.0, 0, 0, 1]).expand(*q.shape[:-1], 1, 4)
+    return torch.cat((top, bottom), -2)
+
+
+def geometric_jacobian(q: torch.Tensor) -> torch.Tensor:
+    """Base-frame geometric Jacobian [v; w] of toy_pose by autograd (single q)."""
+    dT = torch.autograd.functional.jacobian(toy_pose, q)  # (4, 4, dof)
+    r = toy_pose(q)[:3, :3]
+    jv = dT[:3, 3, :]
+    jw = torch.stack([_vee(dT[:3, :3, k] @ r.T) for k in range(q.shape[0])], -1)
+    return torch.cat((jv, jw), 0)
+
+
+def _vee(m):
+    return torch.stack((m[2, 1], m[0, 2], m[1, 0]))
+
+
+def central_fd(f, x, eps=1e-6):
+    cols = []
+    for k in range(x.numel()):
+        dx = torch.zeros_like(x).flatten()
+        dx[k] = eps
+        dx = dx.reshape(x.shape)
+        cols.append((f(x + dx) - f(x - dx)) / (2 * eps))
+    return torch.stack(cols, -1)
+
+
+def test_gp_qinv_is_inverse_of_q():
+    dt, qc = 0.1, torch.tensor([1.0, 2.0, 0.5])
+    phi, qinv = gp_matrices(dt, qc)
+    qcm = torch.diag(qc)
+    q = torch.cat((torch.cat((dt**3 / 3 * qcm, dt**2 / 2 * qcm), 1), torch.cat((dt**2 / 2 * qcm, dt * qcm), 1)), 0)
+    assert torch.allclose(qinv @ q, torch.eye(6), atol=1e-9)
+    x = torch.randn(6)
+    assert torch.allclose(phi @ x, torch.cat((x[:3] + dt * x[3:], x[3:])))
+
+
+def test_right_jacobian_inverse_matches_fd():
+    for phi in (torch.tensor([0.3, -0.2, 0.5]), torch.tensor([1e-5, 2e-5, -1e-5]), torch.tensor([1.2, 1.0, -1.4])):
+        f = lambda d: so3_log(so3_exp(phi) @ so3_exp(d))
+        fd = central_fd(f, torch.zeros(3))
+        assert torch.allclose(so3_right_jacobian_inv(phi), fd, atol=1e-7), phi
+
+
+def test_pose_error_jacobian_matches_fd():
+    torch.manual_seed(0)
+    q = torch.tensor([0.4, -0.7, 1.1])
+    target = toy_pose(torch.tensor([0.1, -0.2, 0.6]))
+    e, j = pose_error(toy_pose(q), geometric_jacobian(q), target)
+    fd = central_fd(lambda x: pose_error(toy_pose(x), geometric_jacobian(x), target)[0], q)
+    assert torch.allclose(j, fd, atol=1e-6), (j - fd).abs().max()
+    assert torch.allclose(e[:3], toy_pose(q)[:3, 3] - target[:3, 3])
+
+
+def test_collision_error_jacobian_matches_fd():
+    obstacle, r_obs = torch.tensor([0.85, 0.55, 0.3]), 0.2
+    radii = torch.tensor([0.05, 0.08])
+
+    def centers(q):
+        p = toy_pose(q)
+        return torch.stack((p[:3, 3], p[:3, :3] @ torch.tensor([0.1, 0.0, 0.0]) + p[:3, 3]))
+
+    def sdf(c):
+        v = c - obstacle
+        n = v.norm(dim=-1, keepdim=True)
+        return n.squeeze(-1) - r_obs, v / n
+
+    def h_of(q):
+        dist, grad = sdf(centers(q))
+        return collision_error(dist, grad, radii, torch.zeros(2, 3, DOF), 0.05)[0]
+
+    q = torch.tensor([0.2, -0.1, 0.3])
+    cj = torch.autograd.functional.jacobian(centers, q)  # (S, 3, dof)
+    dist, grad = sdf(centers(q))
+    h, j = collision_error(dist, grad, radii, cj, 0.05)
+    assert (h > 0).any(), "test configuration should have an active sphere"
+    fd = central_fd(h_of, q)
+    assert torch.allclose(j, fd, atol=1e-6)
+
+
+def test_limit_error_jacobian_only_for_violations():
+    lower, upper = torch.tensor([-1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0])
+    x = torch.tensor([1.3, 0.2, -1.5])
+    h, jd = limit_error(x, lower, upper)
+    assert torch.allclose(h, torch.tensor([0.3, 0.0, -0.5]))
+    fd = central_fd(lambda y: limit_error(y, lower, upper)[0], x)
+    assert torch.allclose(torch.diag(jd), fd, atol=1e-8)
+
+
+def test_normal_equations_equal_autograd_hessian_for_linear_factors():
+    """GP + start + goal + limits are linear (piecewise): GN system == exact Hessian/gradient."""
+    torch.manual_seed(1)
+    b, t = 2, 5
+    theta = torch.randn(b, t, 2 * DOF)
+    phi, qinv = gp_matrices(0.25, torch.tensor([1.0, 0.5, 2.0]))
+    start, goal = torch.randn(b, 2 * DOF), torch.randn(b, 2 * DOF)
+    lower, upper = -torch.ones(2 * DOF) * 0.8, torch.ones(2 * DOF) * 0.8
+    wdiag = torch.full((b, 1, 2 * DOF), 30.0)
+
+    def build(th):
+        ne = NormalEquations(b, t, DOF, th)
+        ne.add_gp(gp_prior_error(th, phi), phi, qinv)
+        ne.add_diag_factor("start", th[:, :1] - start[:, None], torch.ones_like(wdiag), wdiag, at=0)
+        ne.add_diag_factor("goal", th[:, -1:] - goal[:, None], torch.ones_like(wdiag), wdiag, at=-1)
+        h, jd = limit_error(th, lower, upper)
+        ne.add_diag_factor("limits", h, jd, torch.full_like(h, 7.0))
+        # a q-only factor with a fixed linear Jacobian
+        a = torch.arange(2 * DOF * DOF, dtype=th.dtype).reshape(2 * DOF, DOF) / 10
+        ne.add_q_factor("lin", th[:, :, :DOF] @ a.T, a.expand(b, t, -1, -1), torch.full((b, t, 2 * DOF), 3.0))
+        return ne
+
+    ne = build(theta)
+    d, l, g = ne.assemble()
+    th = theta.clone().requires_grad_(True)
+    cost = build(th).total_cost().sum()
+    (grad,) = torch.autograd.grad(cost, th)
+    assert torch.allclose(g, grad, atol=1e-8)
+    for k in range(b):
+        hess = torch.autograd.functional.hessian(lambda x: build(
+            torch.cat((theta[:k], x[None], theta[k + 1:]))).total_cost()[k], theta[k])
+        n = t * 2 * DOF
+        assert torch.allclose(dense_from_blocks(d, l)[k], hess.reshape(n, n), atol=1e-7)
