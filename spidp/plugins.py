@@ -1,0 +1,116 @@
+"""The plugin manager and the registries filled through its hooks.
+
+Built-in plugins are registered first, then third-party plugins from the entry-point group
+``spidp`` (unless ``SPIDP_DISABLE_PLUGIN_AUTOLOAD`` is set to a non-empty value, which keeps
+test runs and bug reports independent of what else is installed).
+"""
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import pluggy
+
+from . import builtin_frontends, hookspecs
+from .diagnostics import ConfigError, SpidpError
+from .hookspecs import ParseFunction
+
+AUTOLOAD_ENV = "SPIDP_DISABLE_PLUGIN_AUTOLOAD"
+DEFAULT_PLUGINS = (builtin_frontends,)
+
+
+class PluginError(SpidpError):
+    """A plugin could not be loaded or registered something invalid."""
+
+
+@dataclass(frozen=True)
+class Frontend:
+    """A source language: how to parse it and which file extensions it claims."""
+
+    name: str
+    parse: ParseFunction
+    extensions: tuple[str, ...]
+    description: str
+    plugin: str
+
+
+@functools.cache
+def get_plugin_manager() -> pluggy.PluginManager:
+    """The process-wide plugin manager (built once; ``get_plugin_manager.cache_clear()``
+    rebuilds it, e.g. after changing the environment in a test)."""
+    pm = pluggy.PluginManager(hookspecs.PROJECT)
+    pm.add_hookspecs(hookspecs)
+    for plugin in DEFAULT_PLUGINS:
+        pm.register(plugin, name=f"spidp.{plugin.__name__.rsplit('.', 1)[-1]}")
+    if not os.environ.get(AUTOLOAD_ENV):
+        try:
+            pm.load_setuptools_entrypoints(hookspecs.PROJECT)
+        except Exception as exc:  # a broken third-party plugin must not crash with a traceback
+            raise PluginError(f"cannot load a plugin from entry-point group "
+                              f"{hookspecs.PROJECT!r}: {type(exc).__name__}: {exc}",
+                              notes=[f"set {AUTOLOAD_ENV}=1 to start without third-party plugins"]
+                              ) from exc
+    return pm
+
+
+def frontends(pm: pluggy.PluginManager | None = None) -> dict[str, Frontend]:
+    """Every registered frontend by name, in registration order (built-ins first)."""
+    pm = pm or get_plugin_manager()
+    found: dict[str, Frontend] = {}
+    # Each implementation is called on its own so that errors can name the plugin.
+    for impl in pm.hook.spidp_register_frontends.get_hookimpls():
+        if impl.hookwrapper or impl.wrapper:
+            continue
+        plugin_name = impl.plugin_name
+
+        def register(name: str, parse: ParseFunction, extensions: Sequence[str],
+                     description: str, _plugin: str = plugin_name) -> None:
+            frontend = _checked_frontend(name, parse, extensions, description, _plugin)
+            if name in found:
+                raise PluginError(f"frontend {name!r} registered twice "
+                                  f"(by {found[name].plugin} and by {_plugin})")
+            found[name] = frontend
+
+        impl.function(register=register)
+    return found
+
+
+def _checked_frontend(name: str, parse: ParseFunction, extensions: Sequence[str],
+                      description: str, plugin: str) -> Frontend:
+    if not isinstance(name, str) or not name or not name.replace("-", "_").isidentifier():
+        raise PluginError(f"plugin {plugin} registered a frontend with a bad name {name!r}")
+    if not callable(parse):
+        raise PluginError(f"plugin {plugin}: frontend {name!r} has no callable parse function")
+    if isinstance(extensions, str):
+        extensions = (extensions,)
+    exts = tuple(extensions)
+    bad = [e for e in exts if not (isinstance(e, str) and e.startswith(".") and len(e) > 1)]
+    if bad:
+        raise PluginError(f"plugin {plugin}: frontend {name!r} has bad extensions {bad!r} "
+                          f"(write them with the dot, e.g. '.script')")
+    return Frontend(name, parse, tuple(e.lower() for e in exts), str(description), plugin)
+
+
+def frontend_for(path: str | os.PathLike[str], name: str | None = None) -> Frontend:
+    """The frontend named ``name`` (``--frontend``), or the one claiming the file's extension."""
+    available = frontends()
+    listing = ", ".join(sorted(available)) or "none"
+    if name is not None:
+        if name not in available:
+            raise ConfigError(f"unknown frontend {name!r}", notes=[f"available frontends: {listing}"])
+        return available[name]
+    filename = Path(path).name.lower()
+    suffix = Path(path).suffix.lower()
+    claiming = [f for f in available.values() if any(filename.endswith(e) for e in f.extensions)]
+    if len(claiming) == 1:
+        return claiming[0]
+    if not claiming:
+        what = f"extension {suffix!r}" if suffix else "no extension"
+        raise ConfigError(f"{path}: no frontend for files with {what}",
+                          notes=[f"pass --frontend NAME (available frontends: {listing})"])
+    names = ", ".join(f.name for f in claiming)
+    raise ConfigError(f"{path}: extension {suffix!r} is claimed by several frontends ({names})",
+                      notes=["pass --frontend NAME to choose one"])

@@ -1,0 +1,46 @@
+"""Shared test options: ``--update-golden`` rewrites golden files instead of comparing them."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Callable
+
+import pytest
+
+from spidp.testing import assert_golden, expected_name
+
+_UPDATED_KEY = pytest.StashKey[list[str]]()
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--update-golden", action="store_true", default=False,
+                     help="rewrite the expected files of golden tests and list the ones that changed")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.stash[_UPDATED_KEY] = []
+
+
+@pytest.fixture
+def golden(request: pytest.FixtureRequest) -> Callable[..., None]:
+    """``golden(case_dir, actual_bytes, name=None)``: compare, or update with --update-golden."""
+    update = request.config.getoption("--update-golden")
+    updated = request.config.stash[_UPDATED_KEY]
+
+    def check(case_dir: str | os.PathLike[str], actual: bytes, name: str | None = None) -> None:
+        if assert_golden(case_dir, actual, update, name):
+            updated.append(os.path.relpath(Path(case_dir) / (name or expected_name(case_dir))))
+
+    return check
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    if not config.getoption("--update-golden"):
+        return
+    updated = config.stash[_UPDATED_KEY]
+    terminalreporter.section("golden files")
+    if updated:
+        for path in updated:
+            terminalreporter.write_line(f"updated {path}")
+    else:
+        terminalreporter.write_line("no golden file changed")
