@@ -1,0 +1,399 @@
+"""The robot model: fused serial-chain kinematics, collision spheres, Jacobians and IK.
+
+pytorch-kinematics loads and describes the URDF; its per-joint static transforms and axes are
+then folded into a short fused chain (one matmul per joint), which is several times faster for
+the planner's small batches. Tests check the fused path against pytorch-kinematics and UR's DH
+formula. All methods are batched over leading dims and keep the input's dtype and device.
+"""
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import torch
+import trimesh
+from torch import Tensor
+
+from ..diagnostics import ConfigError
+from .lie import hat, pose_to_vec, rotation_error, so3_exp, so3_log, vec_to_pose
+from .spheres import SphereSet, fit_link_spheres, fit_spheres, load_sphere_toml
+
+__all__ = ["Robot", "Attachment", "pose_to_vec", "vec_to_pose", "so3_log", "so3_exp"]
+
+
+def _ur5_urdf_path() -> Path:
+    return Path(str(resources.files("spidp.data") / "robots" / "ur5" / "ur5.urdf"))
+
+
+def _load_chain(urdf: Path, end_link: str, base_link: str | None):
+    """Build a pytorch-kinematics serial chain, turning its failures into ConfigErrors."""
+    import pytorch_kinematics as pk
+
+    if not urdf.is_file():
+        raise ConfigError(f"URDF file not found: {urdf}", path=str(urdf))
+    data = urdf.read_bytes()
+    try:
+        root = ET.fromstring(data)
+    except ET.ParseError as exc:
+        raise ConfigError(f"URDF is not valid XML: {exc}", path=str(urdf)) from None
+    links = [el.get("name") for el in root.findall("link")]
+    for wanted in (end_link, base_link):
+        if wanted is not None and wanted not in links:
+            raise ConfigError(f"link '{wanted}' is not in the URDF", path=str(urdf),
+                              notes=[f"links: {', '.join(str(n) for n in links)}"])
+    try:
+        chain = pk.build_serial_chain_from_urdf(data, end_link, root_link_name=base_link or "")
+    except Exception as exc:  # pytorch-kinematics raises assorted types for bad URDFs
+        raise ConfigError(f"cannot build a kinematic chain to '{end_link}': {exc}", path=str(urdf)) from None
+    return chain, root
+
+
+@dataclass(frozen=True)
+class _FusedChain:
+    """Per actuated joint: the static transform before it and its axis; then the end offset.
+
+    ``link_parent[name]``/``link_offset[name]`` place every link of the chain (fixed ones too)
+    relative to the frame of the actuated joint that moves it (-1 = the base).
+    """
+
+    pre: Tensor          # (dof, 4, 4)
+    axes: Tensor         # (dof, 3)
+    post: Tensor         # (4, 4) last joint frame -> end link
+    link_parent: dict[str, int]
+    link_offset: dict[str, Tensor]
+
+    @staticmethod
+    def from_chain(chain, dtype: torch.dtype) -> "_FusedChain":
+        eye = torch.eye(4, dtype=dtype)
+        acc = eye.clone()
+        pre, axes = [], []
+        parent: dict[str, int] = {}
+        offset: dict[str, Tensor] = {}
+        names = chain.get_frame_names(exclude_fixed=False)
+        for i, name in enumerate(names):
+            frame = chain.find_frame(name)
+            if i > 0:  # the serial chain's root has no incoming transform
+                jo = frame.joint.offset.get_matrix()[0].to(dtype) if frame.joint.offset is not None else eye
+                lo = frame.link.offset.get_matrix()[0].to(dtype) if frame.link.offset is not None else eye
+                acc = acc @ lo @ jo
+            if i > 0 and frame.joint.joint_type == "revolute":
+                pre.append(acc)
+                axes.append(frame.joint.axis.to(dtype))
+                acc = eye.clone()
+            elif i > 0 and frame.joint.joint_type != "fixed":
+                raise ConfigError(f"joint '{frame.joint.name}' is {frame.joint.joint_type}; "
+                                  "only revolute and fixed joints are supported")
+            link_name = frame.link.name or name
+            parent[link_name] = len(pre) - 1
+            offset[link_name] = acc.clone()
+        return _FusedChain(torch.stack(pre), torch.stack(axes), acc, parent, offset)
+
+    def to(self, device, dtype) -> "_FusedChain":
+        return _FusedChain(self.pre.to(device, dtype), self.axes.to(device, dtype), self.post.to(device, dtype),
+                           dict(self.link_parent), {k: v.to(device, dtype) for k, v in self.link_offset.items()})
+
+
+def _joint_rotation(axis: Tensor, angle: Tensor) -> Tensor:
+    """4x4 rotation about a unit ``axis`` (3,) by ``angle`` (...); Rodrigues, no branches."""
+    k = hat(axis)
+    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
+    rot = torch.eye(3, dtype=angle.dtype, device=angle.device) + s * k + (1.0 - c) * (k @ k)
+    top = torch.cat((rot, torch.zeros(*rot.shape[:-1], 1, dtype=rot.dtype, device=rot.device)), -1)
+    bottom = torch.zeros(*rot.shape[:-2], 1, 4, dtype=rot.dtype, device=rot.device)
+    bottom[..., 0, 3] = 1.0
+    return torch.cat((top, bottom), -2)
+
+
+@dataclass
+class Attachment:
+    """Geometry fixed to the TCP (gripper, held object) as spheres in the TCP frame.
+
+    The TCP z axis points out of the flange; standard objects hang along +z from ``offset``.
+    """
+
+    name: str
+    centers: Tensor  # (A, 3), TCP frame
+    radii: Tensor    # (A,)
+
+    @classmethod
+    def from_spheres(cls, name: str, centers, radii) -> "Attachment":
+        c = torch.as_tensor(centers, dtype=torch.float64).reshape(-1, 3)
+        r = torch.as_tensor(radii, dtype=torch.float64).reshape(-1)
+        if c.shape[0] != r.shape[0] or bool((r <= 0).any()):
+            raise ConfigError(f"attachment '{name}': need one positive radius per centre")
+        return cls(name, c, r)
+
+    @classmethod
+    def from_mesh(cls, name: str, mesh, n_spheres: int = 8) -> "Attachment":
+        """Fit spheres to a mesh given in the TCP frame (a trimesh or a file path)."""
+        if not isinstance(mesh, trimesh.Trimesh):
+            path = Path(mesh)
+            if not path.is_file():
+                raise ConfigError(f"attachment '{name}': mesh file not found: {path}", path=str(path))
+            mesh = trimesh.load(path, force="mesh")
+        c, r = fit_spheres(mesh, max_spheres=n_spheres)
+        return cls(name, c, r)
+
+    @classmethod
+    def box(cls, name: str, size, offset=(0.0, 0.0, 0.0), n_spheres: int = 8) -> "Attachment":
+        """A box of ``size`` (x, y, z) centred at ``offset`` in the TCP frame."""
+        mesh = trimesh.creation.box(extents=[float(v) for v in size])
+        mesh.apply_translation([float(v) for v in offset])
+        return cls.from_mesh(name, mesh, n_spheres)
+
+    @classmethod
+    def cylinder(cls, name: str, radius: float, height: float, offset=(0.0, 0.0, 0.0),
+                 n_spheres: int = 6) -> "Attachment":
+        """A cylinder along the TCP z axis, centred at ``offset``."""
+        mesh = trimesh.creation.cylinder(radius=radius, height=height, sections=48)
+        mesh.apply_translation([float(v) for v in offset])
+        return cls.from_mesh(name, mesh, n_spheres)
+
+    @classmethod
+    def cup(cls, radius: float = 0.04, height: float = 0.10) -> "Attachment":
+        """A held cup: cylinder r=4 cm, h=10 cm, its axis on TCP z, its near end at the TCP."""
+        return cls.cylinder("cup", radius, height, offset=(0.0, 0.0, height / 2))
+
+    @classmethod
+    def wine_glass(cls) -> "Attachment":
+        """A held wine glass: stem r=0.5 cm, 8 cm long from the TCP, bowl r=4 cm above it."""
+        stem_z = torch.linspace(0.0, 0.08, 5, dtype=torch.float64)
+        stem = torch.stack((torch.zeros(5, dtype=torch.float64), torch.zeros(5, dtype=torch.float64), stem_z), -1)
+        bowl = torch.tensor([[0.0, 0.0, 0.115]], dtype=torch.float64)
+        return cls.from_spheres("wine_glass", torch.cat((stem, bowl)),
+                                torch.cat((torch.full((5,), 0.012, dtype=torch.float64),
+                                           torch.tensor([0.045], dtype=torch.float64))))
+
+    @classmethod
+    def parallel_gripper(cls, body_length: float = 0.09, finger_length: float = 0.05,
+                         opening: float = 0.085) -> "Attachment":
+        """A parallel gripper (Robotiq 2F-85 sized): body r=4.5 cm x 9 cm, two 5 cm fingers."""
+        body_z = torch.linspace(0.025, body_length - 0.02, 3, dtype=torch.float64)
+        body = torch.stack((torch.zeros(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64), body_z), -1)
+        fz = torch.linspace(body_length + 0.01, body_length + finger_length - 0.01, 3, dtype=torch.float64)
+        half = opening / 2
+        fingers = torch.cat([torch.stack((torch.full((3,), s * half, dtype=torch.float64),
+                                          torch.zeros(3, dtype=torch.float64), fz), -1) for s in (-1.0, 1.0)])
+        radii = torch.cat((torch.full((3,), 0.05, dtype=torch.float64), torch.full((6,), 0.015, dtype=torch.float64)))
+        return cls.from_spheres("parallel_gripper", torch.cat((body, fingers)), radii)
+
+    def to(self, device=None, dtype=None) -> "Attachment":
+        return Attachment(self.name, self.centers.to(device=device, dtype=dtype),
+                          self.radii.to(device=device, dtype=dtype))
+
+
+class Robot:
+    """A serial-chain arm with collision spheres. Build with ``Robot.ur5()`` or ``Robot.from_urdf``."""
+
+    def __init__(self, name: str, joint_names: list[str], lower: Tensor, upper: Tensor, max_velocity: Tensor,
+                 fused: _FusedChain, spheres: SphereSet, tcp_offset: Tensor, chain=None,
+                 end_link: str = "") -> None:
+        self.name = name
+        self.joint_names = list(joint_names)
+        self.dof = len(joint_names)
+        self.lower, self.upper, self.max_velocity = lower, upper, max_velocity
+        self.tcp_offset = tcp_offset
+        self.chain = chain  # the pytorch-kinematics chain it was built from (reference / tests)
+        self.end_link = end_link
+        self._fused = fused
+        self._sphere_set = spheres
+        self.sphere_link_names = list(spheres.link_names)
+        self.n_spheres = len(self.sphere_link_names)
+        # Sphere centres expressed in the frame of the joint that moves them (index -1 = base).
+        frame_idx, local = [], []
+        for link, center in zip(spheres.link_names, spheres.centers):
+            k = fused.link_parent[link]
+            off = fused.link_offset[link].to(center)
+            frame_idx.append(k)
+            local.append(off[:3, :3] @ center + off[:3, 3])
+        ref = tcp_offset
+        self._sphere_frame = torch.tensor(frame_idx, dtype=torch.long, device=ref.device)
+        self._sphere_local = (torch.stack(local) if local else torch.zeros(0, 3)).to(ref)
+        self._sphere_radii = spheres.radii.to(ref)
+
+    # ----------------------------------------------------------------------------- builders
+    @classmethod
+    def ur5(cls, tcp_offset: Tensor | None = None, elbow_limit: float | None = None) -> "Robot":
+        """The shipped UR5 (CB3) in the controller's BASE frame; ``elbow_limit`` e.g. ``math.pi``."""
+        path = _ur5_urdf_path()
+        robot = cls.from_urdf(path, "tool0", spheres=path.with_name("ur5_spheres.toml"))
+        robot.name = "ur5"
+        if elbow_limit is not None:
+            robot.lower = robot.lower.clone()
+            robot.upper = robot.upper.clone()
+            robot.lower[2], robot.upper[2] = -abs(elbow_limit), abs(elbow_limit)
+        return robot.with_tcp(tcp_offset) if tcp_offset is not None else robot
+
+    @classmethod
+    def from_urdf(cls, path: str | Path, end_link: str, spheres: str | Path | None = None,
+                  fit_spheres: bool = True, base_link: str | None = None) -> "Robot":
+        """Any serial URDF; spheres from a sidecar TOML, or fitted from its <collision> elements."""
+        path = Path(path)
+        chain, xml_root = _load_chain(path, end_link, base_link)
+        chain = chain.to(dtype=torch.float64)
+        fused = _FusedChain.from_chain(chain, torch.float64)
+        if spheres is not None:
+            sphere_set = load_sphere_toml(Path(spheres), known_links=list(fused.link_parent))
+        elif fit_spheres:
+            sphere_set = fit_link_spheres(xml_root, path.parent, list(fused.link_parent))
+        else:
+            sphere_set = SphereSet.empty()
+        joint_names = chain.get_joint_parameter_names()
+        lower, upper = (torch.as_tensor(x, dtype=torch.float64) for x in chain.get_joint_limits())
+        vel = torch.as_tensor(chain.get_joint_velocity_limits()[1], dtype=torch.float64).abs()
+        name = xml_root.get("name") or path.stem
+        return cls(name, joint_names, lower, upper, vel, fused, sphere_set, torch.eye(4, dtype=torch.float64),
+                   chain=chain, end_link=end_link)
+
+    def _copy(self, **changes) -> "Robot":
+        args = dict(name=self.name, joint_names=self.joint_names, lower=self.lower, upper=self.upper,
+                    max_velocity=self.max_velocity, fused=self._fused, spheres=self._sphere_set,
+                    tcp_offset=self.tcp_offset, chain=self.chain, end_link=self.end_link)
+        args.update(changes)
+        return Robot(**args)
+
+    def to(self, device=None, dtype=None) -> "Robot":
+        """A copy with every tensor on ``device``/``dtype`` (None keeps the current one)."""
+        device = device if device is not None else self.tcp_offset.device
+        dtype = dtype if dtype is not None else self.tcp_offset.dtype
+        mv = lambda t: t.to(device=device, dtype=dtype)  # noqa: E731
+        return self._copy(lower=mv(self.lower), upper=mv(self.upper), max_velocity=mv(self.max_velocity),
+                          fused=self._fused.to(device, dtype), spheres=self._sphere_set.to(device, dtype),
+                          tcp_offset=mv(self.tcp_offset))
+
+    def with_tcp(self, tcp_offset: Tensor) -> "Robot":
+        """A copy whose TCP is ``flange @ tcp_offset`` (4x4, e.g. from URScript set_tcp)."""
+        return self._copy(tcp_offset=tcp_offset.to(self.tcp_offset))
+
+    # ----------------------------------------------------------------------------- kinematics
+    def _consts(self, q: Tensor) -> _FusedChain:
+        f = self._fused
+        if f.pre.device != q.device or f.pre.dtype != q.dtype:
+            f = f.to(q.device, q.dtype)
+        return f
+
+    def fk(self, q: Tensor) -> Tensor:
+        """Joint frames (after each joint's rotation) and the TCP last: (..., dof) -> (..., dof+1, 4, 4)."""
+        if q.shape[-1] != self.dof:
+            raise ValueError(f"expected {self.dof} joint values, got shape {tuple(q.shape)}")
+        f = self._consts(q)
+        frames = []
+        t = None
+        for j in range(self.dof):
+            local = f.pre[j] @ _joint_rotation(f.axes[j], q[..., j])
+            t = local if t is None else t @ local
+            frames.append(t)
+        frames.append(t @ (f.post @ self.tcp_offset.to(q)))
+        return torch.stack(frames, dim=-3)
+
+    def tcp_pose(self, q: Tensor) -> Tensor:
+        """TCP pose in the base frame: (..., dof) -> (..., 4, 4)."""
+        return self.fk(q)[..., -1, :, :]
+
+    def _axes_origins(self, frames: Tensor) -> tuple[Tensor, Tensor]:
+        f = self._consts(frames)
+        z = (frames[..., :-1, :3, :3] @ f.axes[..., None]).squeeze(-1)   # (..., dof, 3)
+        return z, frames[..., :-1, :3, 3]
+
+    def tcp_jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """TCP pose and geometric Jacobian (base frame, rows [v; w]): (..., 4, 4), (..., 6, dof)."""
+        frames = self.fk(q)
+        z, o = self._axes_origins(frames)
+        p = frames[..., -1, :3, 3]
+        v = torch.linalg.cross(z, p[..., None, :] - o, dim=-1)
+        return frames[..., -1, :, :], torch.cat((v, z), dim=-1).transpose(-1, -2)
+
+    def _all_spheres(self, attachment: Attachment | None, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(frame index per sphere, local centre, radii), attachment spheres last on the TCP frame."""
+        idx, local, radii = self._sphere_frame.to(like.device), self._sphere_local.to(like), self._sphere_radii.to(like)
+        if attachment is not None:
+            n = attachment.centers.shape[0]
+            idx = torch.cat((idx, torch.full((n,), self.dof, dtype=torch.long, device=like.device)))
+            local = torch.cat((local, attachment.centers.to(like)))
+            radii = torch.cat((radii, attachment.radii.to(like)))
+        return idx, local, radii
+
+    def _place(self, frames: Tensor, idx: Tensor, local: Tensor) -> Tensor:
+        # Frame -1 (the base) is the identity; prepend it so index k+1 picks the right frame.
+        eye = torch.eye(4, dtype=frames.dtype, device=frames.device).expand(*frames.shape[:-3], 1, 4, 4)
+        with_base = torch.cat((eye, frames), dim=-3)
+        t = with_base[..., idx + 1, :, :]                                   # (..., S, 4, 4)
+        return (t[..., :3, :3] @ local[..., None]).squeeze(-1) + t[..., :3, 3]
+
+    def spheres(self, q: Tensor, attachment: Attachment | None = None) -> tuple[Tensor, Tensor]:
+        """Sphere centres (..., S, 3) in the base frame and radii (S,); S = robot + attachment."""
+        idx, local, radii = self._all_spheres(attachment, q)
+        return self._place(self.fk(q), idx, local), radii
+
+    def sphere_jacobian(self, q: Tensor, attachment: Attachment | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Centres (..., S, 3), radii (S,), and d(centre)/dq (..., S, 3, dof) = z_j x (c - o_j)."""
+        frames = self.fk(q)
+        idx, local, radii = self._all_spheres(attachment, q)
+        centers = self._place(frames, idx, local)
+        z, o = self._axes_origins(frames)                                   # (..., dof, 3)
+        lever = centers[..., :, None, :] - o[..., None, :, :]               # (..., S, dof, 3)
+        jac = torch.linalg.cross(z[..., None, :, :].expand_as(lever), lever, dim=-1)
+        joints = torch.arange(self.dof, device=q.device)
+        mask = (joints[None, :] <= idx[:, None]).to(q.dtype)                # joint j moves sphere s
+        return centers, radii, (jac * mask[..., None]).transpose(-1, -2)
+
+    # ----------------------------------------------------------------------------- inverse kinematics
+    def inverse_kinematics(self, pose: Tensor, q_seed: Tensor, n_random_seeds: int = 0, max_iters: int = 200,
+                           tol: float = 1e-10, damping: float = 1e-2,
+                           generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """Batched damped least squares (Levenberg-Marquardt) to a TCP pose, within joint limits.
+
+        ``pose`` (..., 4, 4), ``q_seed`` (..., dof). With ``n_random_seeds`` > 0 extra uniform seeds
+        are tried too; the converged solution nearest the given seed wins. Returns ``(q, converged)``
+        where converged means position and rotation errors are both below ``sqrt(tol)``-ish levels
+        (squared error norm < ``tol``).
+        """
+        batch = torch.broadcast_shapes(pose.shape[:-2], q_seed.shape[:-1])
+        pose = pose.expand(*batch, 4, 4)
+        q0 = q_seed.expand(*batch, self.dof)
+        seeds = [q0]
+        if n_random_seeds > 0:
+            u = torch.rand(n_random_seeds, *batch, self.dof, generator=generator, dtype=q0.dtype,
+                           device="cpu").to(q0.device)
+            lo, hi = self.lower.to(q0), self.upper.to(q0)
+            seeds.extend(lo + u * (hi - lo))
+        q = torch.stack(seeds)                                              # (N, ..., dof)
+        target = pose.expand(q.shape[0], *pose.shape)
+        q, err = self._lm_solve(target, q, max_iters, tol, damping)
+        ok = err < tol
+        dist = (q - q0).abs().sum(-1) + torch.where(ok, 0.0, math.inf) + err
+        best = dist.argmin(0)
+        pick = lambda t: torch.gather(t, 0, best[None, ..., None].expand(1, *t.shape[1:])).squeeze(0)  # noqa: E731
+        q_best = pick(q)
+        return q_best, torch.gather(ok, 0, best[None]).squeeze(0)
+
+    def _pose_error(self, q: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
+        t, jac = self.tcp_jacobian(q)
+        e = torch.cat((target[..., :3, 3] - t[..., :3, 3], rotation_error(t[..., :3, :3], target[..., :3, :3])), -1)
+        return e, jac
+
+    def _lm_solve(self, target: Tensor, q: Tensor, max_iters: int, tol: float, damping: float):
+        lo, hi = self.lower.to(q), self.upper.to(q)
+        q = q.clamp(lo, hi)
+        e, jac = self._pose_error(q, target)
+        err = (e * e).sum(-1)
+        lam = torch.full_like(err, damping)
+        eye = torch.eye(6, dtype=q.dtype, device=q.device)
+        for _ in range(max_iters):
+            if bool((err < tol).all()):
+                break
+            jjt = jac @ jac.transpose(-1, -2) + (lam * lam)[..., None, None] * eye
+            dq = (jac.transpose(-1, -2) @ torch.linalg.solve(jjt, e[..., None])).squeeze(-1)
+            q_new = (q + dq).clamp(lo, hi)
+            e_new, jac_new = self._pose_error(q_new, target)
+            err_new = (e_new * e_new).sum(-1)
+            better = err_new < err
+            q = torch.where(better[..., None], q_new, q)
+            e = torch.where(better[..., None], e_new, e)
+            jac = torch.where(better[..., None, None], jac_new, jac)
+            err = torch.where(better, err_new, err)
+            lam = torch.where(better, (lam * 0.5).clamp_min(1e-6), (lam * 4.0).clamp_max(1e3))
+        return q, err
