@@ -418,3 +418,15 @@ def test_repeated_keyword_argument() -> None:
     assert error.message == "keyword argument 'depth' given twice"
     assert error.span == Span(16, 21)
     assert error.notes == ["'depth' was first given at bad.spi:1:8"]
+
+
+def test_sub_program_may_be_called_before_its_definition() -> None:
+    program = parse("grip()\nsub grip:\n  Close(force=5)\nend")
+    assert program.body[0].expr.name == "grip" and program.body[1].name == "grip"
+
+
+def test_documented_example_is_the_peg_in_hole_fixture() -> None:
+    doc = (Path(__file__).parents[1] / "docs" / "skill-language.md").read_text()
+    example = doc.split("## A complete example", 1)[1].split("```\n", 2)[1]
+    assert example == (FIXTURES / "peg_in_hole.spi").read_text()
+    assert parse(example).body
