@@ -1,0 +1,399 @@
+"""Signed distance field of a scene: built once, cached on disk, queried in batches by the planner.
+
+Static obstacles share one grid in the base frame (union by min). Each movable obstacle keeps its
+own grid in its local frame, so a query transforms the points by that obstacle's pose, which can
+then be a differentiable input. Primitives are sampled with their exact formulas; meshes are
+filled on the grid (winding number) and turned into a signed field by Euclidean distance
+transforms, with exact point-triangle distances in a two-voxel band around the surface.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from ..source import write_atomic
+from .checker import local_distance, triangle_distance, winding_number
+from .scene import Obstacle, Scene
+
+METHODS = ("trilinear", "gradmean26")
+DEFAULT_METHOD = "trilinear"  # more accurate and as fast as gradmean26: see bench/sdf.py, docs/scenes.md
+FAR = 1.0e3                  # distance (m) reported by a scene without obstacles
+_FORMAT = "spidp-sdf-2"
+_MOVABLE_MARGIN = 0.1        # m of free space kept around a movable obstacle in its own grid
+_SLAB_POINTS = 1_000_000     # grid points evaluated per chunk while building
+
+
+def _code_version() -> str:
+    return hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("SPIDP_CACHE_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "spidp" / "sdf"
+
+
+# ------------------------------------------------------------------------------ grids
+@dataclass
+class Grid:
+    """Signed distances (m) at the points ``origin + index * resolution`` of one frame."""
+
+    values: np.ndarray      # (nx, ny, nz) float64
+    origin: np.ndarray      # (3,)
+    resolution: float
+    _torch: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.values.shape)
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.origin + (np.asarray(self.shape) - 1) * self.resolution
+
+    def points(self, start: int, stop: int) -> np.ndarray:
+        """Coordinates of the grid points with x index in [start, stop), flattened C-order."""
+        axes = [self.origin[0] + np.arange(start, stop) * self.resolution]
+        axes += [self.origin[k] + np.arange(self.shape[k]) * self.resolution for k in (1, 2)]
+        pts = np.empty((stop - start, self.shape[1], self.shape[2], 3))
+        for k in range(3):
+            pts[..., k] = axes[k].reshape([-1 if j == k else 1 for j in range(3)])
+        return pts.reshape(-1, 3)
+
+    def slabs(self):
+        """Chunks ``(start, stop, points)`` along x that bound the temporary memory."""
+        per = max(1, _SLAB_POINTS // (self.shape[1] * self.shape[2]))
+        for s in range(0, self.shape[0], per):
+            e = min(self.shape[0], s + per)
+            yield s, e, self.points(s, e)
+
+    def gradmean26(self) -> np.ndarray:
+        """The 26-neighbour gradient at every grid point, (nx*ny*nz, 3); see ``SDF.query``."""
+        h = self.resolution
+        v = np.pad(self.values, 1, mode="reflect", reflect_type="odd")
+        core = v[1:-1, 1:-1, 1:-1]
+        g = np.zeros(self.shape + (3,))
+        total = 0.0
+        n = self.shape
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dz in (-1, 0, 1):
+                    k = np.array([dx, dy, dz], dtype=np.float64)
+                    norm = float(np.linalg.norm(k))
+                    if norm == 0:
+                        continue
+                    w = 1.0 / norm ** 2
+                    total += w
+                    nb = v[1 + dx:1 + dx + n[0], 1 + dy:1 + dy + n[1], 1 + dz:1 + dz + n[2]]
+                    g += (w * (nb - core) / (norm * h))[..., None] * (k / norm)
+        return (g * (3.0 / total)).reshape(-1, 3)
+
+    def tensors(self, dtype: torch.dtype, device: torch.device, need_grad26: bool) -> dict:
+        """The grid as contiguous tensors of one dtype/device, made once and kept."""
+        key = (dtype, str(device))
+        t = self._torch.get(key)
+        if t is None:
+            sx, sy, sz = self.shape[1] * self.shape[2], self.shape[2], 1
+            offsets = [bx * sx + by * sy + bz * sz for bx in (0, 1) for by in (0, 1) for bz in (0, 1)]
+            t = {
+                "values": torch.as_tensor(self.values.reshape(-1), dtype=dtype, device=device),
+                "h": self.resolution,
+                "lo": torch.as_tensor(self.origin, dtype=dtype, device=device),
+                "hi": torch.as_tensor(self.upper, dtype=dtype, device=device),
+                "cells": torch.tensor([n - 2 for n in self.shape], dtype=dtype, device=device),
+                "top": torch.tensor([n - 1 for n in self.shape], dtype=dtype, device=device),
+                "strides": torch.tensor([sx, sy, sz], dtype=torch.long, device=device),
+                "offsets": torch.tensor(offsets, dtype=torch.long, device=device),
+            }
+            self._torch[key] = t
+        if need_grad26 and "grad26" not in t:
+            t["grad26"] = torch.as_tensor(self.gradmean26(), dtype=dtype, device=device)
+        return t
+
+
+def _grid_for(lo: np.ndarray, hi: np.ndarray, resolution: float) -> Grid:
+    n = np.ceil((hi - lo) / resolution - 1e-9).astype(int) + 1
+    n = np.maximum(n, 2)
+    return Grid(np.full(tuple(n.tolist()), np.inf), np.asarray(lo, dtype=np.float64), float(resolution))
+
+
+# ------------------------------------------------------------------------------ building
+def _local_bounds(o: Obstacle) -> tuple[np.ndarray, np.ndarray]:
+    if o.kind == "box":
+        half = 0.5 * np.asarray(o.size)
+    elif o.kind == "sphere":
+        half = np.full(3, o.size[0])
+    elif o.kind == "cylinder":
+        half = np.array([o.size[0], o.size[0], 0.5 * o.size[1]])
+    else:
+        return np.asarray(o.mesh.bounds[0], dtype=np.float64), np.asarray(o.mesh.bounds[1], dtype=np.float64)
+    return -half, half
+
+
+def _add_primitive(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
+    for s, e, pts in grid.slabs():
+        local = pts - pose[:3, 3]
+        if not np.array_equal(pose[:3, :3], np.eye(3)):
+            local = local @ pose[:3, :3]
+        d = local_distance(o, local).reshape((e - s,) + grid.shape[1:])
+        np.minimum(grid.values[s:e], d, out=grid.values[s:e])
+
+
+def _add_mesh(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
+    """Fill the mesh on the grid points, distance-transform inside and outside, then make the
+    two-voxel band around the surface exact."""
+    h = grid.resolution
+    tri_local = np.asarray(o.mesh.triangles, dtype=np.float64)
+    tri = tri_local @ pose[:3, :3].T + pose[:3, 3]
+    lo_idx = np.floor((tri.reshape(-1, 3).min(0) - grid.origin) / h).astype(int) - 2
+    hi_idx = np.ceil((tri.reshape(-1, 3).max(0) - grid.origin) / h).astype(int) + 3
+    lo_idx = np.clip(lo_idx, 0, np.asarray(grid.shape))
+    hi_idx = np.clip(hi_idx, 0, np.asarray(grid.shape))
+    if np.any(hi_idx <= lo_idx):
+        warnings.warn(f"obstacle {o.name!r} lies outside the SDF grid bounds and is ignored by the "
+                      "planner (the exact checker still sees it)", stacklevel=3)
+        return
+    box = tuple(slice(a, b) for a, b in zip(lo_idx, hi_idx))
+    axes = [grid.origin[k] + np.arange(lo_idx[k], hi_idx[k]) * h for k in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    unsigned = triangle_distance(pts, tri)
+    if o.surface_only:
+        solid = unsigned <= 0.5 * math.sqrt(3) * h
+    else:
+        solid = winding_number(pts, tri) > 0.5
+    occupied = np.zeros(grid.shape, dtype=bool)
+    occupied[box] = solid.reshape(occupied[box].shape)
+    if not occupied.any():
+        occupied[box] = (unsigned <= 0.5 * math.sqrt(3) * h).reshape(occupied[box].shape)
+    outside = ndimage.distance_transform_edt(~occupied, sampling=h)
+    inside = ndimage.distance_transform_edt(occupied, sampling=h) if occupied.any() else 0.0
+    field_ = np.where(occupied, -(inside - 0.5 * h), outside - 0.5 * h)
+    local = field_[box].reshape(-1)
+    exact = unsigned if o.surface_only else np.where(solid, -unsigned, unsigned)
+    band = np.abs(local) < 2 * h
+    local = np.where(band, exact, local)
+    field_[box] = local.reshape(field_[box].shape)
+    np.minimum(grid.values, field_, out=grid.values)
+
+
+def _add(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
+    (_add_mesh if o.kind == "mesh" else _add_primitive)(grid, o, pose)
+
+
+def _obstacle_digest(o: Obstacle) -> dict:
+    item = {"name": o.name, "kind": o.kind, "pose": o.pose_np.round(12).tolist(),
+            "size": list(o.size), "scale": o.scale, "movable": o.movable, "surface_only": o.surface_only}
+    if o.kind == "mesh":
+        h = hashlib.sha256()
+        if o.mesh_path is not None and Path(o.mesh_path).is_file():
+            h.update(Path(o.mesh_path).read_bytes())
+        else:
+            h.update(np.ascontiguousarray(o.mesh.vertices, dtype=np.float64).tobytes())
+            h.update(np.ascontiguousarray(o.mesh.faces, dtype=np.int64).tobytes())
+        item["mesh"] = h.hexdigest()
+    return item
+
+
+def content_key(scene: Scene, resolution: float, bounds) -> str:
+    """Hash of everything the field depends on: obstacles (and mesh bytes), grid, code version."""
+    payload = {"format": _FORMAT, "code": _code_version(), "resolution": float(resolution),
+               "bounds": [list(map(float, b)) for b in bounds],
+               "obstacles": [_obstacle_digest(o) for o in scene.obstacles]}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:32]
+
+
+# ------------------------------------------------------------------------------ lookup
+def _interpolate(t: dict, p: torch.Tensor, method: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance and gradient at points (N, 3) of one grid's frame, extrapolated outside it."""
+    c = torch.clamp(p, min=t["lo"], max=t["hi"])
+    h = t["h"]
+    f = (c - t["lo"]) / h
+    i0 = torch.minimum(f.detach().floor(), t["cells"]).clamp_(min=0)
+    w = f - i0
+    base = (i0.long() * t["strides"]).sum(-1)
+    corner = t["values"][base.unsqueeze(-1) + t["offsets"]]          # (N, 8), bits (x, y, z)
+    wx, wy, wz = w.unbind(-1)
+    lo_z, hi_z = corner[:, 0::2], corner[:, 1::2]                       # (N, 4) over (x, y)
+    dz = hi_z - lo_z
+    cz = lo_z + wz.unsqueeze(-1) * dz
+    dy = cz[:, 1::2] - cz[:, 0::2]                                      # (N, 2) over x
+    cy = cz[:, 0::2] + wy.unsqueeze(-1) * dy
+    value = cy[:, 0] + wx * (cy[:, 1] - cy[:, 0])
+    if method == "trilinear":
+        dzy = dz[:, 0::2] + wy.unsqueeze(-1) * (dz[:, 1::2] - dz[:, 0::2])
+        grad = torch.stack([cy[:, 1] - cy[:, 0],
+                            dy[:, 0] + wx * (dy[:, 1] - dy[:, 0]),
+                            dzy[:, 0] + wx * (dzy[:, 1] - dzy[:, 0])], -1) / h
+    else:
+        nearest = torch.minimum(torch.round(f.detach()), t["top"]).long()
+        grad = t["grad26"][(nearest * t["strides"]).sum(-1)]
+        value = value.detach() + ((c - c.detach()) * grad).sum(-1)       # autograd sees ``grad``
+    out = p - c
+    out2 = (out * out).sum(-1)
+    grad = grad * (out == 0)                                            # clamped axes: no slope
+    beyond = (out2 > 0) & (value >= 0)
+    far = torch.sqrt((out2 + value * value).clamp_min(torch.finfo(p.dtype).tiny))
+    far_grad = (out + value.unsqueeze(-1) * grad) / far.unsqueeze(-1)
+    value = torch.where(beyond, far, value)
+    grad = torch.where(beyond.unsqueeze(-1), far_grad, grad)
+    return value, grad
+
+
+class SDF:
+    """Batched, differentiable signed-distance queries for one scene."""
+
+    def __init__(self, static: Grid | None, movable: dict[str, tuple[Grid, torch.Tensor]],
+                 key: str = "", from_cache: bool = False,
+                 device: torch.device | None = None, dtype: torch.dtype = torch.float64) -> None:
+        self.static = static
+        self.movable = movable
+        self.key = key
+        self.from_cache = from_cache
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+
+    # -------------------------------------------------------------- construction
+    @classmethod
+    def build(cls, scene: Scene, resolution: float | None = None, bounds=None,
+              cache_dir: str | os.PathLike | None = None, use_cache: bool = True) -> "SDF":
+        """Build (or load from the content-hash cache) the fields of ``scene``."""
+        res = float(resolution if resolution is not None else scene.resolution)
+        bounds = bounds if bounds is not None else scene.bounds
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
+        if not res > 0 or lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
+            raise ValueError(f"bad SDF grid: resolution {res}, bounds {bounds}")
+        key = content_key(scene, res, (lo, hi))
+        cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        file = cache / f"{key}.npz"
+        if use_cache and file.is_file():
+            loaded = cls._load(file, scene, key)
+            if loaded is not None:
+                return loaded
+        static = None
+        if scene.static:
+            static = _grid_for(lo, hi, res)
+            for o in scene.static:
+                _add(static, o, o.pose_np)
+        movable = {}
+        for o in scene.movable:
+            a, b = _local_bounds(o)
+            margin = max(_MOVABLE_MARGIN, 5 * res)
+            grid = _grid_for(a - margin, b + margin, res)
+            _add(grid, o, np.eye(4))
+            movable[o.name] = (grid, o.pose.clone())
+        sdf = cls(static, movable, key)
+        if use_cache:
+            sdf._save(file)
+        return sdf
+
+    def _save(self, file: Path) -> None:
+        arrays: dict[str, np.ndarray] = {"format": np.array(_FORMAT)}
+        if self.static is not None:
+            arrays.update(static_values=self.static.values, static_origin=self.static.origin,
+                          static_res=np.array(self.static.resolution))
+        for i, (name, (grid, _)) in enumerate(self.movable.items()):
+            arrays.update({f"m{i}_name": np.array(name), f"m{i}_values": grid.values,
+                           f"m{i}_origin": grid.origin, f"m{i}_res": np.array(grid.resolution)})
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        try:
+            file.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(file, buffer.getvalue())
+        except OSError as exc:
+            warnings.warn(f"SDF cache not written ({file}): {exc}", stacklevel=3)
+
+    @classmethod
+    def _load(cls, file: Path, scene: Scene, key: str) -> "SDF | None":
+        try:
+            with np.load(file, allow_pickle=False) as z:
+                static = None
+                if "static_values" in z:
+                    static = Grid(z["static_values"], z["static_origin"], float(z["static_res"]))
+                movable = {}
+                i = 0
+                while f"m{i}_name" in z:
+                    name = str(z[f"m{i}_name"])
+                    grid = Grid(z[f"m{i}_values"], z[f"m{i}_origin"], float(z[f"m{i}_res"]))
+                    movable[name] = (grid, scene.obstacle(name).pose.clone())
+                    i += 1
+        except Exception:  # a truncated or foreign file: rebuild instead
+            return None
+        return cls(static, movable, key, from_cache=True)
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "SDF":
+        """The same fields, preferring ``device``/``dtype`` (tensors are made there now)."""
+        sdf = SDF(self.static, self.movable, self.key, self.from_cache,
+                  device if device is not None else self.device, dtype or self.dtype)
+        for grid in self._grids():
+            grid.tensors(sdf.dtype, sdf.device, need_grad26=False)
+        return sdf
+
+    def _grids(self) -> list[Grid]:
+        return ([self.static] if self.static is not None else []) + [g for g, _ in self.movable.values()]
+
+    # -------------------------------------------------------------- queries
+    def query(self, points: torch.Tensor, method: str = DEFAULT_METHOD,
+              obstacle_poses: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Signed distance (..., ) and its spatial gradient (..., 3) at base-frame points (..., 3).
+
+        Methods, on grid values V at points x_i = origin + i h:
+
+        - ``"trilinear"``: V interpolated trilinearly from the 8 corners of the cell holding the
+          point; the gradient is the exact derivative of that interpolant (piecewise bilinear).
+        - ``"gradmean26"`` (the paper's): the same trilinear value; the gradient is taken at the
+          nearest grid point n as the weighted mean of the differences toward its 26 neighbours
+          k in {-1,0,1}^3 \\ {0}:  g = 3 / sum_k w_k * sum_k w_k (V[n+k] - V[n]) / (|k| h) * k/|k|,
+          with w_k = 1/|k|^2 (exact for linear fields; grid borders are extended by odd
+          reflection). Autograd of the distance uses this same g.
+
+        Outside a grid's box the value is extrapolated conservatively from the nearest box point
+        c: sqrt(|p - c|^2 + V(c)^2) when V(c) >= 0 (a lower bound of the true distance when all
+        obstacles lie inside the grid), V(c) otherwise. Everything is differentiable by autograd
+        w.r.t. ``points`` and the 4x4 poses in ``obstacle_poses`` (by name, movable obstacles;
+        a pose may carry leading batch dims that broadcast against those of ``points``).
+        """
+        if method not in METHODS:
+            raise ValueError(f"unknown SDF method {method!r}; expected one of {METHODS}")
+        if points.shape[-1] != 3:
+            raise ValueError(f"points must have shape (..., 3), got {tuple(points.shape)}")
+        lead = points.shape[:-1]
+        need26 = method == "gradmean26"
+        results: list[tuple[torch.Tensor, torch.Tensor]] = []
+        if self.static is not None:
+            t = self.static.tensors(points.dtype, points.device, need26)
+            d, g = _interpolate(t, points.reshape(-1, 3), method)
+            results.append((d.reshape(lead), g.reshape(lead + (3,))))
+        poses = obstacle_poses or {}
+        unknown = set(poses) - set(self.movable)
+        if unknown:
+            raise ValueError(f"obstacle_poses for non-movable or unknown obstacle(s): {sorted(unknown)}")
+        for name, (grid, default) in self.movable.items():
+            pose = torch.as_tensor(poses.get(name, default)).to(device=points.device, dtype=points.dtype)
+            extra = points.dim() - 1 - (pose.dim() - 2)
+            pose = pose.reshape(pose.shape[:-2] + (1,) * max(extra, 0) + (4, 4))
+            rot, trans = pose[..., :3, :3], pose[..., :3, 3]
+            local = ((points - trans).unsqueeze(-2) @ rot).squeeze(-2)
+            t = grid.tensors(points.dtype, points.device, need26)
+            shape = local.shape[:-1]
+            d, g = _interpolate(t, local.reshape(-1, 3), method)
+            g = (rot @ g.reshape(shape + (3,)).unsqueeze(-1)).squeeze(-1)
+            results.append((d.reshape(shape), g))
+        if not results:
+            return (torch.full(lead, FAR, dtype=points.dtype, device=points.device),
+                    torch.zeros(lead + (3,), dtype=points.dtype, device=points.device))
+        if len(results) == 1:
+            return results[0]
+        shape = torch.broadcast_shapes(*(d.shape for d, _ in results))
+        dist = torch.stack([d.expand(shape) for d, _ in results])
+        grad = torch.stack([g.expand(shape + (3,)) for _, g in results])
+        best, which = dist.min(dim=0)
+        return best, grad.gather(0, which[None, ..., None].expand((1,) + shape + (3,)))[0]
