@@ -1,0 +1,98 @@
+"""Shared Lark helpers for the frontends: loading a packaged grammar and turning Lark's
+exceptions into spidp ``ParseError``s that point at the offending text.
+
+The API is small on purpose:
+
+- ``load_grammar(filename)``: the text of ``spidp/grammars/<filename>``;
+- ``terminal_names(lark, overrides)``: a map from Lark terminal names (``RPAR``, ``__ANON_3``)
+  to what a user reads (``')'``, ``a name``);
+- ``to_parse_error(exc, source, names, block_openers)``: the ``ParseError`` for a Lark
+  ``UnexpectedInput``, with its span, a message such as ``unexpected 'end'`` and a note
+  ``expected one of: ...``; at end of file it also names the innermost open block.
+"""
+from __future__ import annotations
+
+from importlib import resources
+from typing import Iterable, Mapping
+
+from lark import Lark, Token
+from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
+from lark.lexer import PatternStr
+
+from spidp.diagnostics import ParseError
+from spidp.source import SourceText, Span
+
+_MAX_SHOWN = 30  # characters of an offending token quoted in a message
+
+
+def load_grammar(filename: str) -> str:
+    """Read a grammar shipped as package data in ``spidp.grammars``."""
+    return resources.files("spidp.grammars").joinpath(filename).read_text(encoding="utf-8")
+
+
+def terminal_names(lark: Lark, overrides: Mapping[str, str]) -> dict[str, str]:
+    """Friendly names for every terminal: ``overrides`` first, then the quoted literal of
+    string terminals (``'end'``, ``')'``), else the terminal name in lower case."""
+    names: dict[str, str] = {"$END": "end of file"}
+    for term in lark.terminals:
+        if term.name in overrides:
+            names[term.name] = overrides[term.name]
+        elif isinstance(term.pattern, PatternStr):
+            names[term.name] = f"'{term.pattern.value}'"
+        else:
+            names[term.name] = term.name.lower()
+    return names
+
+
+def _quote(text: str) -> str:
+    text = text if len(text) <= _MAX_SHOWN else text[:_MAX_SHOWN] + "..."
+    return "'" + text.replace("\n", "\\n").replace("\r", "\\r") + "'"
+
+
+def _expected_note(expected: Iterable[str], names: Mapping[str, str]) -> list[str]:
+    shown = sorted({names.get(t, t.lower()) for t in expected})
+    return [f"expected one of: {', '.join(shown)}"] if shown else []
+
+
+def _open_block(exc: UnexpectedToken, source: SourceText,
+                block_openers: Mapping[str, str]) -> str | None:
+    """Describe the innermost block still open when the parser stopped, if any."""
+    state = getattr(exc, "state", None)
+    stack = getattr(state, "value_stack", None) or []
+    for item in reversed(stack):
+        if isinstance(item, Token) and item.type in block_openers:
+            line, col = source.line_col(item.start_pos)
+            return f"the {block_openers[item.type]} opened at line {line}, column {col} is not closed"
+    return None
+
+
+def to_parse_error(exc: UnexpectedInput, source: SourceText, names: Mapping[str, str],
+                   block_openers: Mapping[str, str] | None = None) -> ParseError:
+    """The ``ParseError`` for a Lark error. ``block_openers`` maps the terminal types that
+    open a block (``DEF``, ``WHILE``) to a description used when the file ends inside it."""
+    end = len(source.text)
+    if isinstance(exc, UnexpectedCharacters):
+        pos = exc.pos_in_stream
+        char = source.text[pos] if pos < end else ""
+        return ParseError(f"unexpected character {_quote(char)}", source=source,
+                          span=Span(pos, min(pos + 1, end)),
+                          notes=_expected_note(exc.allowed or (), names))
+    if isinstance(exc, UnexpectedToken):
+        tok = exc.token
+        expected = exc.accepts or exc.expected
+        if tok.type == "$END":
+            notes = _expected_note(expected, names)
+            where = _open_block(exc, source, block_openers or {})
+            if where:
+                notes.insert(0, where)
+            return ParseError("unexpected end of file", source=source, span=Span(end, end),
+                              notes=notes)
+        kind = names.get(tok.type, "")
+        prefix = "" if kind.startswith("'") else f"{kind} " if kind else ""
+        return ParseError(f"unexpected {prefix}{_quote(str(tok))}", source=source,
+                          span=Span(tok.start_pos, tok.end_pos),
+                          notes=_expected_note(expected, names))
+    if isinstance(exc, UnexpectedEOF):
+        return ParseError("unexpected end of file", source=source, span=Span(end, end),
+                          notes=_expected_note(exc.expected, names))
+    return ParseError(f"syntax error: {exc}", source=source, span=Span(0, 0))
