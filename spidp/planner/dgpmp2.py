@@ -1,0 +1,392 @@
+"""DGPMP2-ND: batched Gauss-Newton trajectory optimization on a factor graph, differentiable.
+
+Each iteration linearizes all factors at the current trajectory, solves the block-tridiagonal
+system ``(K^-1 + H^T W H) dtheta = -(K^-1 (theta - mu) + H^T W h)`` (here the GP prior, start and
+goal priors form ``K^-1``) and steps ``theta += r * dtheta`` per problem. Problems are batched:
+they are grouped by (waypoint count, attachment) and each group is one batched solve; inside a
+group every problem keeps its own step rate, stopping state and scene (SDF queries are grouped by
+SDF object). Two gradient modes: ``unrolled`` (autograd through every iteration) and ``implicit``
+(no-grad iterations, then one adjoint solve at the solution through the optimality residual).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ..diagnostics import ConfigError, InfeasibleError
+from .blocktri import _BlockTriSolve, damp, factor, solve
+from .factors import NormalEquations, collision_error, gp_matrices, gp_prior_error, limit_error, pose_error
+from .lie import so3_log
+
+__all__ = ["PlanProblem", "PlannerConfig", "PlanResult", "plan"]
+
+
+@dataclass
+class PlanProblem:
+    """One motion to plan. Exactly one of ``goal_q`` / ``goal_pose`` (TCP, base frame) is given."""
+
+    start: Tensor
+    goal_q: Tensor | None = None
+    goal_pose: Tensor | None = None
+    duration: float = 2.0
+    n_waypoints: int = 32
+    sdf: object | None = None           # spidp.planner.sdf.SDF (anything with .query(points, ...))
+    attachment: object | None = None    # spidp.planner.robot.Attachment
+    demo: Tensor | None = None          # (M, 4, 4) or (M, 7) TCP poses, resampled to the waypoints
+    init: Tensor | None = None          # (n, 2 dof) warm start
+    obstacle_poses: dict | None = None  # {movable obstacle name: (4, 4)} passed to sdf.query
+
+
+@dataclass
+class PlannerConfig:
+    """Factor weights (as standard deviations), step schedule and stopping rules.
+
+    Defaults follow the paper where it gives values (r0 = 0.3, patience 25, 5 % relative
+    decrease); ``decay`` multiplies r once per collision-free iteration. The paper's "factor 0.1"
+    is read as a 10 % decrease (decay = 0.9): multiplying by 0.1 would freeze the trajectory two
+    iterations after it first becomes collision-free, before the smoothness terms have acted.
+    """
+
+    qc: float = 1.0                 # GP power spectral density (per joint, rad^2/s^3)
+    sigma_start: float = 1e-4
+    sigma_goal: float = 1e-4        # joint goal (rad) and goal velocity (rad/s)
+    sigma_goal_pose: float = 1e-4   # pose goal: position (m) and log-map rotation (rad)
+    sigma_obs: float = 0.01         # collision hinge (m)
+    sigma_limit: float = 1e-3       # joint position / velocity limits
+    sigma_demo: float = 0.05        # demonstration prior (m, rad)
+    epsilon: float = 0.03           # safety distance of the collision hinge (m)
+    velocity_limits: bool = True
+    r0: float = 0.3
+    decay: float = 0.9
+    r_min: float = 0.0
+    patience: int = 25
+    rel_tol: float = 0.05
+    j_max: int = 100
+    step_tol: float = 1e-4          # stop when max |r dtheta| < step_tol and no collision error;
+                                    # "converged" when the full step max |dtheta| is below it too
+    check_every: int = 5            # stopping is checked (one host sync) every k iterations
+    damping: float = 1e-6
+    damping_mode: str = "identity"  # or "diag"
+    grad_mode: str = "implicit"     # or "unrolled"
+    sdf_method: str | None = None   # passed to SDF.query when set
+    ik_random_seeds: int = 16
+
+
+@dataclass
+class PlanResult:
+    q: Tensor
+    qd: Tensor
+    errors: dict[str, float]
+    min_clearance: float            # SDF distance minus sphere radius, minimum over the trajectory
+    collision_free: bool            # by the planner's SDF; use checker.check_trajectory for exact
+    goal_error: dict[str, float]    # {"position": m, "rotation": rad} or {"joint": rad}
+    iterations: int
+    stop_reason: str
+    converged: bool
+    final_step: float = 0.0         # max |dtheta| (full GN step) at the last iteration: distance
+                                    # from stationarity, which bounds how exact implicit gradients are
+
+
+@dataclass
+class _Batch:
+    """The tensors of one group of problems with the same waypoint count and attachment."""
+
+    idx: list[int]
+    t: int
+    start: Tensor          # (B, dof)
+    goal_q: Tensor         # (B, dof)  joint goal target (or IK solution for pose goals)
+    has_goal_q: Tensor     # (B,)
+    goal_pose: Tensor      # (B, 4, 4)
+    has_pose: Tensor       # (B,)
+    demo: Tensor           # (B, T, 4, 4)
+    has_demo: Tensor       # (B,)
+    phi: Tensor            # (B, 1, n, n)
+    qinv: Tensor           # (B, 1, n, n)
+    sdf_groups: list[tuple[object, dict | None, list[int]]]
+    has_sdf: Tensor        # (B,)
+    attachment: object | None
+    init: Tensor           # (B, T, n)
+    inputs: list[Tensor] = field(default_factory=list)   # tensors that require grad
+
+
+def plan(robot, problems: list, config: PlannerConfig | None = None) -> list[PlanResult]:
+    """Plan every problem in one batched solve per (waypoint count, attachment) group."""
+    config = config or PlannerConfig()
+    if config.grad_mode not in ("implicit", "unrolled"):
+        raise ConfigError(f"unknown planner grad_mode {config.grad_mode!r} (expected 'implicit' or 'unrolled')")
+    if not problems:
+        return []
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, p in enumerate(problems):
+        _validate(robot, p, i)
+        groups.setdefault((p.n_waypoints, id(p.attachment)), []).append(i)
+    results: list[PlanResult | None] = [None] * len(problems)
+    for idx in groups.values():
+        batch = _prepare(robot, [problems[i] for i in idx], idx, config)
+        for i, res in zip(idx, _solve(robot, batch, config)):
+            results[i] = res
+    return results  # type: ignore[return-value]
+
+
+# ------------------------------------------------------------------------------------- setup
+def _validate(robot, p, i: int) -> None:
+    where = f"planning problem {i}"
+    if p.start.shape[-1:] != (robot.dof,) or p.start.ndim != 1:
+        raise ConfigError(f"{where}: start must have shape ({robot.dof},), got {tuple(p.start.shape)}")
+    if (p.goal_q is None) == (p.goal_pose is None):
+        raise ConfigError(f"{where}: give exactly one of goal_q and goal_pose")
+    if p.goal_q is not None and tuple(p.goal_q.shape) != (robot.dof,):
+        raise ConfigError(f"{where}: goal_q must have shape ({robot.dof},), got {tuple(p.goal_q.shape)}")
+    if p.goal_pose is not None and tuple(p.goal_pose.shape) != (4, 4):
+        raise ConfigError(f"{where}: goal_pose must be a 4x4 matrix, got {tuple(p.goal_pose.shape)}")
+    if p.n_waypoints < 2:
+        raise ConfigError(f"{where}: n_waypoints must be at least 2, got {p.n_waypoints}")
+    if not p.duration > 0:
+        raise ConfigError(f"{where}: duration must be positive, got {p.duration}")
+    if p.init is not None and tuple(p.init.shape) != (p.n_waypoints, 2 * robot.dof):
+        raise ConfigError(f"{where}: init must have shape ({p.n_waypoints}, {2 * robot.dof}), "
+                          f"got {tuple(p.init.shape)}")
+
+
+def _prepare(robot, probs: list, idx: list[int], cfg: PlannerConfig) -> _Batch:
+    ref = probs[0].start
+    dtype = ref.dtype if ref.dtype.is_floating_point else torch.float64
+    dev = ref.device
+    robot = robot.to(device=dev, dtype=dtype)
+    b, t, d = len(probs), probs[0].n_waypoints, robot.dof
+    start = torch.stack([p.start.to(dtype) for p in probs])
+    eye4 = torch.eye(4, dtype=dtype, device=dev)
+    goal_pose = torch.stack([p.goal_pose.to(dtype) if p.goal_pose is not None else eye4 for p in probs])
+    has_pose = torch.tensor([p.goal_pose is not None for p in probs], dtype=dtype, device=dev)
+    goal_q = torch.stack([p.goal_q.to(dtype) if p.goal_q is not None else p.start.to(dtype).detach()
+                          for p in probs])
+    if bool(has_pose.any()):
+        goal_q = torch.where(has_pose[:, None] > 0, _solve_ik(robot, probs, idx, goal_pose, start, cfg), goal_q)
+    demo = torch.stack([_demo_poses(p, t, dtype, dev) if p.demo is not None else eye4.expand(t, 4, 4)
+                        for p in probs])
+    has_demo = torch.tensor([p.demo is not None for p in probs], dtype=dtype, device=dev)
+    dt = torch.tensor([p.duration / (t - 1) for p in probs], dtype=dtype, device=dev)
+    phi, qinv = gp_matrices(dt, torch.full((d,), cfg.qc, dtype=dtype, device=dev))
+    sdf_groups: dict[tuple[int, int], tuple[object, dict | None, list[int]]] = {}
+    for k, p in enumerate(probs):
+        if p.sdf is not None:
+            sdf_groups.setdefault((id(p.sdf), id(p.obstacle_poses)), (p.sdf, p.obstacle_poses, []))[2].append(k)
+    has_sdf = torch.tensor([p.sdf is not None for p in probs], dtype=dtype, device=dev)
+    # The GP posterior mean between rest states: a straight joint-space line timed by a cubic.
+    s = torch.linspace(0.0, 1.0, t, dtype=dtype, device=dev)[None, :, None]
+    delta = (goal_q - start)[:, None]
+    q_line = start[:, None] + (3 * s**2 - 2 * s**3) * delta
+    qd_line = (6 * (s - s**2)) * delta / (dt[:, None, None] * (t - 1))
+    line = torch.cat((q_line, qd_line), -1)
+    init = torch.stack([p.init.to(line) if p.init is not None else line[k] for k, p in enumerate(probs)])
+    inputs = [x for p in probs for x in (p.start, p.goal_q, p.goal_pose, p.demo) if x is not None and x.requires_grad]
+    inputs += [v for p in probs if p.obstacle_poses for v in p.obstacle_poses.values() if v.requires_grad]
+    batch = _Batch(idx, t, start, goal_q, has_pose.new_tensor([p.goal_q is not None for p in probs]), goal_pose,
+                   has_pose, demo, has_demo, phi[:, None], qinv[:, None], list(sdf_groups.values()), has_sdf,
+                   probs[0].attachment, init, inputs)
+    _check_endpoints(robot, batch, cfg)
+    return batch
+
+
+def _demo_poses(p, t: int, dtype, dev) -> Tensor:
+    from .demo import as_poses, resample_poses  # local import keeps the solver importable alone
+    return resample_poses(as_poses(p.demo.to(device=dev, dtype=dtype)), t)
+
+
+def _solve_ik(robot, probs, idx, goal_pose: Tensor, start: Tensor, cfg: PlannerConfig) -> Tensor:
+    """Joint goal seeds for pose goals (detached: only the pose factor carries the gradient)."""
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        q, ok = robot.inverse_kinematics(goal_pose.detach(), start.detach(), n_random_seeds=cfg.ik_random_seeds,
+                                         generator=gen)
+    for k, p in enumerate(probs):
+        if p.goal_pose is not None and not bool(ok[k]):
+            err = (robot.tcp_pose(q[k])[:3, 3] - goal_pose[k, :3, 3]).norm().item()
+            raise InfeasibleError(f"planning problem {idx[k]}: the goal pose is unreachable "
+                                  f"(inverse kinematics ends {err * 1000:.1f} mm away)",
+                                  notes=[f"goal position {goal_pose[k, :3, 3].tolist()} (base frame, m)"])
+    return q
+
+
+def _sphere_clearance(robot, batch: _Batch, q: Tensor, cfg: PlannerConfig) -> tuple[Tensor, Tensor]:
+    """SDF distance minus radius (B, T', S) for q (B, T', dof); +inf where a problem has no SDF."""
+    centers, radii = robot.spheres(q, batch.attachment)
+    dist = torch.full(centers.shape[:-1], math.inf, dtype=q.dtype, device=q.device)
+    for sdf, poses, members in batch.sdf_groups:
+        m = torch.tensor(members, device=q.device)
+        dd, _ = _query(sdf, centers[m], poses, cfg)
+        dist = dist.index_copy(0, m, dd)
+    return dist - radii, radii
+
+
+def _check_endpoints(robot, batch: _Batch, cfg: PlannerConfig) -> None:
+    if not batch.sdf_groups:
+        return
+    with torch.no_grad():
+        for name, q in (("start", batch.start), ("goal", batch.goal_q)):
+            clear, _ = _sphere_clearance(robot, batch, q[:, None], cfg)
+            worst = clear.flatten(1).amin(1)
+            for k in (worst < 0).nonzero().flatten().tolist():
+                s = int(clear[k].flatten().argmin())
+                link = (robot.sphere_link_names[s] if s < robot.n_spheres
+                        else f"attachment '{getattr(batch.attachment, 'name', '?')}'")
+                raise InfeasibleError(
+                    f"planning problem {batch.idx[k]}: the {name} configuration is in collision "
+                    f"(sphere {s} on {link} is {-worst[k].item() * 1000:.1f} mm inside an obstacle)",
+                    notes=[f"{name} q = {[round(v, 4) for v in q[k].tolist()]}"])
+
+
+def _query(sdf, points: Tensor, poses: dict | None, cfg: PlannerConfig) -> tuple[Tensor, Tensor]:
+    kw = {}
+    if cfg.sdf_method is not None:
+        kw["method"] = cfg.sdf_method
+    if poses:
+        kw["obstacle_poses"] = poses
+    return sdf.query(points, **kw)
+
+
+# ------------------------------------------------------------------------------------- factors
+def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
+               keep_residuals: bool = False) -> tuple[NormalEquations, Tensor, Tensor]:
+    """All factors at ``theta``; returns the normal equations, collision error (B,) and clearance (B,)."""
+    b, t, n = theta.shape
+    d = n // 2
+    q = theta[..., :d]
+    ne = NormalEquations(b, t, d, theta, keep_residuals=keep_residuals)
+    ne.add_gp(gp_prior_error(theta, batch.phi), batch.phi, batch.qinv)
+    zeros = batch.start.new_zeros(b, d)
+    ones = theta.new_ones(b, 1, n)
+    w_start = ones / cfg.sigma_start**2
+    ne.add_diag_factor("start", theta[:, :1] - torch.cat((batch.start, zeros), -1)[:, None], ones, w_start, at=0)
+    w_goal = torch.cat((batch.has_goal_q[:, None].expand(b, d), theta.new_ones(b, d)), -1)[:, None] / cfg.sigma_goal**2
+    ne.add_diag_factor("goal", theta[:, -1:] - torch.cat((batch.goal_q, zeros), -1)[:, None], ones, w_goal, at=-1)
+    if bool(batch.has_pose.any()):
+        pose, jac = robot.tcp_jacobian(q[:, -1])
+        e, je = pose_error(pose, jac, batch.goal_pose)
+        w = (batch.has_pose / cfg.sigma_goal_pose**2)[:, None, None].expand(b, 1, 6)
+        ne.add_q_factor("goal_pose", e[:, None], je[:, None], w, at=-1)
+    lo, hi = robot.lower.to(theta), robot.upper.to(theta)
+    if cfg.velocity_limits:
+        vmax = robot.max_velocity.to(theta)
+        lo, hi = torch.cat((lo, -vmax)), torch.cat((hi, vmax))
+    else:
+        lo, hi = torch.cat((lo, theta.new_full((d,), -math.inf))), torch.cat((hi, theta.new_full((d,), math.inf)))
+    h, jd = limit_error(theta, lo, hi)
+    ne.add_diag_factor("limits", h, jd, torch.full_like(h, 1.0 / cfg.sigma_limit**2))
+    coll = theta.new_zeros(b)
+    clearance = theta.new_full((b,), math.inf)
+    if batch.sdf_groups:
+        centers, radii, cjac = robot.sphere_jacobian(q, batch.attachment)
+        dist = torch.full(centers.shape[:-1], 1e3, dtype=theta.dtype, device=theta.device)
+        grad = torch.zeros_like(centers)
+        for sdf, poses, members in batch.sdf_groups:
+            m = torch.tensor(members, device=theta.device)
+            dd, gg = _query(sdf, centers[m], poses, cfg)
+            dist = dist.index_copy(0, m, dd)
+            grad = grad.index_copy(0, m, gg)
+        hc, jc = collision_error(dist, grad, radii, cjac, cfg.epsilon)
+        w = (batch.has_sdf / cfg.sigma_obs**2)[:, None, None].expand_as(hc)
+        ne.add_q_factor("collision", hc, jc, w)
+        coll = (hc * batch.has_sdf[:, None, None]).flatten(1).sum(1)
+        clearance = torch.where(batch.has_sdf > 0, (dist - radii).flatten(1).amin(1), clearance)
+    if bool(batch.has_demo.any()):
+        pose, jac = robot.tcp_jacobian(q)
+        e, je = pose_error(pose, jac, batch.demo)
+        w = (batch.has_demo / cfg.sigma_demo**2)[:, None, None].expand(b, t, 6)
+        ne.add_q_factor("demo", e, je, w)
+    return ne, coll, clearance
+
+
+# ------------------------------------------------------------------------------------- solver
+def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
+    robot = robot.to(device=batch.start.device, dtype=batch.start.dtype)
+    theta = batch.init
+    if cfg.grad_mode == "implicit":
+        theta = theta.detach()
+    b = theta.shape[0]
+    r = theta.new_full((b,), cfg.r0)
+    active = torch.ones(b, dtype=torch.bool, device=theta.device)
+    iters = torch.zeros(b, dtype=torch.long, device=theta.device)
+    reason = torch.zeros(b, dtype=torch.long, device=theta.device)  # 0 j_max, 1 conv, 2 coll stall, 3 rel
+    best_coll = theta.new_full((b,), math.inf)
+    since_coll = torch.zeros(b, dtype=torch.long, device=theta.device)
+    hist = theta.new_full((cfg.patience + 1, b), math.inf)
+    last_step = theta.new_zeros(b)
+    with torch.set_grad_enabled(cfg.grad_mode == "unrolled" and torch.is_grad_enabled()):
+        for j in range(cfg.j_max):
+            ne, coll, _ = _linearize(robot, batch, theta, cfg)
+            dd, ll, g = ne.assemble()
+            with torch.no_grad():
+                fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
+            if theta.requires_grad or dd.requires_grad or g.requires_grad:
+                step = -_BlockTriSolve.apply(damp(dd, fac.damping, cfg.damping_mode), ll, g, fac)
+            else:
+                step = -solve(fac, g)
+            rate = torch.where(active, r, torch.zeros_like(r))
+            theta = theta + rate[:, None, None] * step
+            with torch.no_grad():
+                cost = ne.total_cost().detach()
+                coll = coll.detach()
+                full = step.detach().abs().flatten(1).amax(1)
+                last_step = torch.where(active, full, last_step)
+                iters = iters + active.long()
+                improved = coll < best_coll - 1e-12
+                best_coll = torch.minimum(best_coll, coll)
+                since_coll = torch.where(improved, 0, since_coll + 1)
+                hist = torch.cat((hist[1:], cost[None]))
+                old = hist[0]
+                converged = (coll == 0) & (rate * full < cfg.step_tol)
+                stall = (coll > 0) & (since_coll >= cfg.patience)
+                slow = torch.isfinite(old) & ((old - cost) < cfg.rel_tol * old)
+                stop = active & (converged | stall | slow)
+                reason = torch.where(stop, torch.where(converged, 1, torch.where(stall, 2, 3)), reason)
+                active = active & ~stop
+                r = torch.where(coll > 0, r, (r * cfg.decay).clamp_min(cfg.r_min))
+            if (j + 1) % cfg.check_every == 0 and not bool(active.any()):
+                break
+    if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():
+        theta = _attach_implicit(robot, batch, theta.detach(), cfg)
+    return _results(robot, batch, theta, cfg, iters, reason, last_step)
+
+
+def _attach_implicit(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig) -> Tensor:
+    """theta* with the implicit-function gradient ``d theta*/dx = -A^-1 dg/dx`` attached.
+
+    ``g(theta*, x) = K^-1(theta* - mu) + H^T W h`` is the optimality residual; its Jacobian in theta
+    is approximated by the Gauss-Newton matrix ``A`` already used by the solver, so the backward
+    pass is one solve with the same block factorization. The value returned is exactly theta*.
+    """
+    ne, _, _ = _linearize(robot, batch, theta, cfg)
+    dd, ll, g = ne.assemble()
+    fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
+    s = -_BlockTriSolve.apply(damp(dd.detach(), fac.damping, cfg.damping_mode), ll.detach(), g, fac)
+    return theta + (s - s.detach())
+
+
+def _results(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, iters: Tensor, reason: Tensor,
+             last_step: Tensor) -> list[PlanResult]:
+    names = {0: "j_max", 1: "step below tolerance", 2: "collision error stalled",
+             3: "total error decrease below rel_tol"}
+    d = theta.shape[-1] // 2
+    with torch.no_grad():
+        ne, coll, clearance = _linearize(robot, batch, theta.detach(), cfg)
+        q_end = theta[:, -1, :d].detach()
+        pose = robot.tcp_pose(q_end)
+        pos_err = (pose[:, :3, 3] - batch.goal_pose[:, :3, 3]).norm(dim=-1)
+        rot_err = so3_log(batch.goal_pose[:, :3, :3].mT @ pose[:, :3, :3]).norm(dim=-1)
+        joint_err = (q_end - batch.goal_q).abs().amax(-1)
+        costs = {k: v.tolist() for k, v in ne.costs.items()}
+    out = []
+    for k in range(theta.shape[0]):
+        goal_err = ({"position": pos_err[k].item(), "rotation": rot_err[k].item()} if batch.has_pose[k] > 0
+                    else {"joint": joint_err[k].item()})
+        rk = int(reason[k])
+        out.append(PlanResult(
+            q=theta[k, :, :d], qd=theta[k, :, d:], errors={n: c[k] for n, c in costs.items()},
+            min_clearance=clearance[k].item(), collision_free=bool(clearance[k] > 0), goal_error=goal_err,
+            iterations=int(iters[k]), stop_reason=names[rk], converged=coll[k].item() == 0 and last_step[k].item() < cfg.step_tol,
+            final_step=last_step[k].item()))
+    return out
