@@ -42,6 +42,7 @@ class Slot:
     optimizable: bool = False
     doc: str = ""
     neutral: bool = False  # an operand of a computed value: using a parameter here does not fix it
+    aliases: tuple[str, ...] = ()  # other keywords accepted for this slot
 
     def __post_init__(self) -> None:
         if self.kind not in SLOT_KINDS:
@@ -62,7 +63,7 @@ class Signature:
 
     def slot(self, name: str) -> Slot | None:
         for s in self.slots:
-            if s.name == name:
+            if s.name == name or name in s.aliases:
                 return s
         return None
 
@@ -201,18 +202,22 @@ URSCRIPT_SIGNATURES: tuple[Signature, ...] = (
 
 
 # ---------------------------------------------------------------- skill pseudocode
-def _motion_skill(name: str, doc: str) -> Signature:
-    return _sig(name, Slot("target", "pose_or_joints", None, REQUIRED, True, "target"),
-                Slot("v", "scalar", "m/s", 0.25, True, "speed"),
+def _motion_skill(name: str, doc: str, target: object = REQUIRED) -> Signature:
+    return _sig(name, Slot("target", "pose_or_joints", None, target, True, "target"),
+                Slot("v", "scalar", "m/s", 0.25, True, "speed", aliases=("speed",)),
                 Slot("a", "scalar", "m/s^2", 1.2, True, "acceleration"),
-                Slot("planned", "bool", None, False, False, "plan a collision-free motion"), doc=doc)
+                Slot("planned", "bool", None, False, False, "plan a collision-free motion"),
+                Slot("offset", "scalar", "m", 0.0, True, "distance above the target"),
+                Slot("blend", "scalar", "m", 0.0, True, "blend radius"),
+                Slot("demonstration", "vector", None, None, False, "demonstrated trajectory (reference)"),
+                Slot("waypoints", "int", None, None, False, "number of planner waypoints"), doc=doc)
 
 
 SKILL_SIGNATURES: tuple[Signature, ...] = (
     _motion_skill("MoveArm", "move to a target"),
     _motion_skill("Approach", "move towards an object"),
     _motion_skill("Transfer", "carry an object"),
-    _motion_skill("Depart", "move away from an object"),
+    _motion_skill("Depart", "move away from an object (default: straight up by offset)", target=None),
     _sig("SpiralSearch", Slot("spiral_extents", "vector", "m", REQUIRED, True, "extent of the search spiral"),
          Slot("contact_force", "scalar", "N", REQUIRED, True, "pressing force"),
          Slot("pitch", "scalar", "m", 0.001, True, "distance between spiral turns"),
@@ -222,7 +227,8 @@ SKILL_SIGNATURES: tuple[Signature, ...] = (
          Slot("speed", "scalar", "m/s", 0.01, True, "insertion speed"), doc="force-controlled insertion"),
     _sig("Grasp", Slot("width", "scalar", "m", REQUIRED, True, "gripper opening"),
          Slot("force", "scalar", "N", 20.0, True, "gripping force"), doc="close the gripper"),
-    _sig("Release", doc="open the gripper"),
+    _sig("Release", Slot("width", "scalar", "m", None, True, "opening width (default: fully open)"),
+         doc="open the gripper"),
     _sig("Place", Slot("target", "pose", None, REQUIRED, True, "placing pose"),
          Slot("force", "scalar", "N", 10.0, True, "contact force"),
          Slot("speed", "scalar", "m/s", 0.05, True, "placing speed"), doc="put an object down"),
