@@ -51,6 +51,29 @@ def _load_chain(urdf: Path, end_link: str, base_link: str | None):
     return chain, root
 
 
+def _xml_joints(root: ET.Element) -> dict[str, tuple[Tensor, Tensor]]:
+    """Joint origin (4x4) and axis per joint name, parsed in float64.
+
+    pytorch-kinematics stores URDF numbers as float32, which costs ~1e-8 m on a UR5; the fused
+    chain takes its numbers from here and its structure from pytorch-kinematics.
+    """
+    out = {}
+    for j in root.findall("joint"):
+        origin = j.find("origin")
+        xyz = [float(v) for v in ((origin.get("xyz") if origin is not None else None) or "0 0 0").split()]
+        r, p, y = [float(v) for v in ((origin.get("rpy") if origin is not None else None) or "0 0 0").split()]
+        axis_el = j.find("axis")
+        axis = torch.tensor([float(v) for v in ((axis_el.get("xyz") if axis_el is not None else None)
+                                                or "1 0 0").split()], dtype=torch.float64)
+        rot = (so3_exp(torch.tensor([0.0, 0.0, y], dtype=torch.float64))
+               @ so3_exp(torch.tensor([0.0, p, 0.0], dtype=torch.float64))
+               @ so3_exp(torch.tensor([r, 0.0, 0.0], dtype=torch.float64)))
+        m = torch.eye(4, dtype=torch.float64)
+        m[:3, :3], m[:3, 3] = rot, torch.tensor(xyz, dtype=torch.float64)
+        out[j.get("name")] = (m, axis / axis.norm())
+    return out
+
+
 @dataclass(frozen=True)
 class _FusedChain:
     """Per actuated joint: the static transform before it and its axis; then the end offset.
@@ -66,7 +89,7 @@ class _FusedChain:
     link_offset: dict[str, Tensor]
 
     @staticmethod
-    def from_chain(chain, dtype: torch.dtype) -> "_FusedChain":
+    def from_chain(chain, xml_joints: dict[str, tuple[Tensor, Tensor]], dtype: torch.dtype) -> "_FusedChain":
         eye = torch.eye(4, dtype=dtype)
         acc = eye.clone()
         pre, axes = [], []
@@ -77,11 +100,14 @@ class _FusedChain:
             frame = chain.find_frame(name)
             if i > 0:  # the serial chain's root has no incoming transform
                 jo = frame.joint.offset.get_matrix()[0].to(dtype) if frame.joint.offset is not None else eye
+                if frame.joint.name in xml_joints:
+                    jo = xml_joints[frame.joint.name][0].to(dtype)
                 lo = frame.link.offset.get_matrix()[0].to(dtype) if frame.link.offset is not None else eye
                 acc = acc @ lo @ jo
             if i > 0 and frame.joint.joint_type == "revolute":
                 pre.append(acc)
-                axes.append(frame.joint.axis.to(dtype))
+                axes.append(xml_joints[frame.joint.name][1].to(dtype) if frame.joint.name in xml_joints
+                            else frame.joint.axis.to(dtype))
                 acc = eye.clone()
             elif i > 0 and frame.joint.joint_type != "fixed":
                 raise ConfigError(f"joint '{frame.joint.name}' is {frame.joint.joint_type}; "
@@ -234,7 +260,7 @@ class Robot:
         path = Path(path)
         chain, xml_root = _load_chain(path, end_link, base_link)
         chain = chain.to(dtype=torch.float64)
-        fused = _FusedChain.from_chain(chain, torch.float64)
+        fused = _FusedChain.from_chain(chain, _xml_joints(xml_root), torch.float64)
         if spheres is not None:
             sphere_set = load_sphere_toml(Path(spheres), known_links=list(fused.link_parent))
         elif fit_spheres:

@@ -1,0 +1,234 @@
+"""UR5 model: FK vs the DH formula and pytorch-kinematics, Jacobians, spheres, IK, URDF loading."""
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from spidp.diagnostics import ConfigError
+from spidp.planner.robot import Attachment, Robot, _ur5_urdf_path
+from spidp.planner.spheres import collision_meshes, fit_spheres
+
+D = torch.float64
+DH_D = [0.089159, 0, 0, 0.10915, 0.09465, 0.0823]
+DH_A = [0, -0.425, -0.39225, 0, 0, 0]
+DH_ALPHA = [math.pi / 2, 0, 0, math.pi / 2, -math.pi / 2, 0]
+
+
+def dh_fk(q: torch.Tensor) -> torch.Tensor:
+    """Standard DH: T_i = Rz(q) Tz(d) Tx(a) Rx(alpha), written out independently of the model."""
+    t = torch.eye(4, dtype=D).expand(*q.shape[:-1], 4, 4)
+    for i in range(6):
+        ct, st = torch.cos(q[..., i]), torch.sin(q[..., i])
+        ca, sa = math.cos(DH_ALPHA[i]), math.sin(DH_ALPHA[i])
+        z, o = torch.zeros_like(ct), torch.ones_like(ct)
+        m = torch.stack([
+            torch.stack([ct, -st * ca, st * sa, DH_A[i] * ct], -1),
+            torch.stack([st, ct * ca, -ct * sa, DH_A[i] * st], -1),
+            torch.stack([z, z + sa, z + ca, z + DH_D[i]], -1),
+            torch.stack([z, z, z, o], -1)], -2)
+        t = t @ m
+    return t
+
+
+@pytest.fixture(scope="module")
+def robot() -> Robot:
+    return Robot.ur5()
+
+
+def rand_q(n: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(n, 6, generator=g, dtype=D) * 2 - 1) * math.pi * 2
+
+
+def test_model_facts(robot):
+    assert robot.dof == 6 and len(robot.joint_names) == 6
+    assert torch.allclose(robot.upper, torch.full((6,), 2 * math.pi, dtype=D))
+    assert torch.allclose(robot.max_velocity, torch.full((6,), math.pi, dtype=D))
+    assert 40 <= robot.n_spheres <= 60 and len(robot.sphere_link_names) == robot.n_spheres
+    elbow = Robot.ur5(elbow_limit=math.pi)
+    assert elbow.upper[2].item() == pytest.approx(math.pi) and elbow.upper[1].item() == pytest.approx(2 * math.pi)
+
+
+def test_fk_matches_dh_formula(robot):
+    q = rand_q(100)
+    assert (robot.tcp_pose(q) - dh_fk(q)).abs().max().item() < 1e-9
+    home = robot.tcp_pose(torch.zeros(6, dtype=D))  # arm stretched along -x of the controller base
+    assert home[:3, 3].tolist() == pytest.approx([-0.81725, -0.19145, -0.005491], abs=1e-6)
+
+
+def test_fast_fk_matches_pytorch_kinematics(robot):
+    q = rand_q(100, seed=1)
+    ref = robot.chain.forward_kinematics(q, end_only=False)  # its URDF numbers are float32-rounded
+    frames = robot.fk(q)
+    for j, link in enumerate(["shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link",
+                              "wrist_2_link", "wrist_3_link"]):
+        assert (frames[:, j] - ref[link].get_matrix()).abs().max().item() < 1e-7
+    assert (frames[:, -1] - ref["tool0"].get_matrix()).abs().max().item() < 1e-7
+
+
+def test_tcp_jacobian_matches_autograd_and_finite_differences(robot):
+    q = rand_q(5, seed=2)
+    pose, jac = robot.tcp_jacobian(q)
+    for b in range(5):
+        jpos = torch.autograd.functional.jacobian(lambda x: robot.tcp_pose(x)[:3, 3], q[b])
+        assert torch.allclose(jac[b, :3], jpos, atol=1e-12)
+        # angular part: d R / dq_j = [w_j]x R
+        jrot = torch.autograd.functional.jacobian(lambda x: robot.tcp_pose(x)[:3, :3], q[b])
+        r = pose[b, :3, :3]
+        for j in range(6):
+            w = jac[b, 3:, j]
+            expected = torch.linalg.cross(w.expand(3, 3), r.T).T
+            assert torch.allclose(jrot[..., j], expected, atol=1e-12)
+        h = 1e-6
+        for j in range(6):
+            dq = torch.zeros(6, dtype=D)
+            dq[j] = h
+            fd = (robot.tcp_pose(q[b] + dq)[:3, 3] - robot.tcp_pose(q[b] - dq)[:3, 3]) / (2 * h)
+            assert torch.allclose(fd, jac[b, :3, j], atol=1e-8)
+
+
+def test_sphere_jacobian_matches_autograd(robot):
+    q = rand_q(3, seed=3)
+    cup = Attachment.cup()
+    centers, radii, jac = robot.sphere_jacobian(q, cup)
+    s = robot.n_spheres + cup.centers.shape[0]
+    assert centers.shape == (3, s, 3) and radii.shape == (s,) and jac.shape == (3, s, 3, 6)
+    c2, _ = robot.spheres(q, cup)
+    assert torch.allclose(centers, c2)
+    for b in range(3):
+        auto = torch.autograd.functional.jacobian(lambda x: robot.spheres(x, cup)[0], q[b])  # (S, 3, 6)
+        assert torch.allclose(jac[b], auto, atol=1e-12)
+    # attachment spheres ride on the TCP frame
+    tcp = robot.tcp_pose(q)
+    placed = (tcp[:, None, :3, :3] @ cup.centers[None, :, :, None]).squeeze(-1) + tcp[:, None, :3, 3]
+    assert torch.allclose(centers[:, robot.n_spheres:], placed)
+
+
+def test_batch_dims_dtype_and_tcp_offset(robot):
+    q = rand_q(6).reshape(2, 3, 6).float()
+    r32 = robot.to(dtype=torch.float32)
+    assert r32.fk(q).shape == (2, 3, 7, 4, 4) and r32.fk(q).dtype == torch.float32
+    offset = torch.eye(4, dtype=D)
+    offset[2, 3] = 0.15
+    tool = robot.with_tcp(offset)
+    qd = rand_q(4)
+    assert torch.allclose(tool.tcp_pose(qd), robot.tcp_pose(qd) @ offset)
+    q_req = qd.clone().requires_grad_(True)
+    c, _ = robot.spheres(q_req)
+    c.sum().backward()
+    assert torch.isfinite(q_req.grad).all()
+
+
+def _cylinder_surface(mesh: trimesh.Trimesh, n: int) -> np.ndarray:
+    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=0)
+    return np.concatenate([pts, mesh.vertices])
+
+
+def test_spheres_enclose_the_urdf_collision_primitives(robot):
+    prims = collision_meshes(ET.fromstring(_ur5_urdf_path().read_bytes()), _ur5_urdf_path().parent)
+    sset = robot._sphere_set
+    assert set(prims) <= set(sset.link_names)
+    for link, meshes in prims.items():
+        sel = [i for i, n in enumerate(sset.link_names) if n == link]
+        c, r = sset.centers[sel].numpy(), sset.radii[sel].numpy()
+        for mesh in meshes:
+            pts = _cylinder_surface(mesh, 3000)
+            outside = (np.linalg.norm(pts[:, None] - c[None], axis=-1) - r).min(1)
+            assert outside.max() < 1e-3, (link, outside.max())
+
+
+@pytest.mark.parametrize("shape", ["box", "cylinder", "mesh"])
+def test_fit_spheres_encloses(shape):
+    if shape == "box":
+        mesh = trimesh.creation.box(extents=[0.3, 0.1, 0.05])
+    elif shape == "cylinder":
+        mesh = trimesh.creation.cylinder(radius=0.04, height=0.25, sections=48)
+    else:
+        mesh = trimesh.creation.annulus(r_min=0.03, r_max=0.06, height=0.04)
+    centers, radii = fit_spheres(mesh, max_spheres=8)
+    assert centers.shape[0] <= 8
+    pts, _ = trimesh.sample.sample_surface(mesh, 5000, seed=7)
+    d = (np.linalg.norm(pts[:, None] - centers.numpy()[None], axis=-1) - radii.numpy()).min(1)
+    assert d.max() <= 0.0
+    assert radii.max().item() < 0.6 * float(np.linalg.norm(mesh.extents))  # not one huge ball
+
+
+def test_ik_converges_and_is_accurate(robot):
+    g = torch.Generator().manual_seed(5)
+    q_true = (torch.rand(40, 6, generator=g, dtype=D) * 2 - 1) * math.pi
+    target = robot.tcp_pose(q_true)
+    seeds = q_true + (torch.rand(40, 6, generator=g, dtype=D) * 2 - 1) * 1.0   # poor seeds, ~1 rad off
+    q, ok = robot.inverse_kinematics(target, seeds, n_random_seeds=4, generator=g)
+    rate = ok.double().mean().item()
+    print(f"IK convergence from poor seeds (+-1 rad, 4 extra random seeds): {100 * rate:.0f} %")
+    assert rate >= 0.9
+    reached = robot.tcp_pose(q[ok])
+    assert (reached[:, :3, 3] - target[ok][:, :3, 3]).norm(dim=-1).max().item() < 1e-6
+    from spidp.planner.lie import rotation_error
+    assert rotation_error(reached[:, :3, :3], target[ok][:, :3, :3]).norm(dim=-1).max().item() < 1e-6
+    assert ((q >= robot.lower) & (q <= robot.upper)).all()
+
+
+def test_ik_reports_unreachable(robot):
+    far = torch.eye(4, dtype=D)
+    far[0, 3] = 2.0
+    _, ok = robot.inverse_kinematics(far, torch.zeros(6, dtype=D))
+    assert not bool(ok)
+
+
+URDF_TWO_LINK = """<?xml version="1.0"?>
+<robot name="two">
+  <link name="base"><collision><geometry><box size="0.1 0.1 0.1"/></geometry></collision></link>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
+    <origin xyz="0 0 0.1"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" velocity="2" effort="1"/></joint>
+  <link name="l1"><collision><origin xyz="0.15 0 0" rpy="0 1.5707963 0"/>
+    <geometry><cylinder radius="0.03" length="0.3"/></geometry></collision></link>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0.3 0 0"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" velocity="2" effort="1"/></joint>
+  <link name="l2"><collision><geometry><sphere radius="0.05"/></geometry></collision></link>
+</robot>
+"""
+
+
+def test_from_urdf_fits_spheres_and_reports_errors(tmp_path):
+    path = tmp_path / "two.urdf"
+    path.write_text(URDF_TWO_LINK)
+    robot = Robot.from_urdf(path, "l2")
+    assert robot.dof == 2 and robot.n_spheres > 0
+    assert set(robot.sphere_link_names) == {"base", "l1", "l2"}
+    _, _, jac = robot.sphere_jacobian(torch.zeros(2, dtype=D))
+    auto = torch.autograd.functional.jacobian(lambda x: robot.spheres(x)[0], torch.zeros(2, dtype=D))
+    assert torch.allclose(jac, auto, atol=1e-12)
+
+    with pytest.raises(ConfigError, match="not found"):
+        Robot.from_urdf(tmp_path / "missing.urdf", "l2")
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<robot><link")
+    with pytest.raises(ConfigError, match="not valid XML"):
+        Robot.from_urdf(bad, "l2")
+    with pytest.raises(ConfigError, match="'hand' is not in the URDF") as err:
+        Robot.from_urdf(path, "hand")
+    assert "base, l1, l2" in str(err.value)
+    side = tmp_path / "two_spheres.toml"
+    side.write_text("[[elbow]]\ncenter = [0, 0, 0]\nradius = 0.1\n")
+    with pytest.raises(ConfigError, match="'elbow', which is not on the chain"):
+        Robot.from_urdf(path, "l2", spheres=side)
+    mesh_urdf = tmp_path / "mesh.urdf"
+    mesh_urdf.write_text(URDF_TWO_LINK.replace('<sphere radius="0.05"/>', '<mesh filename="package://x/nope.stl"/>'))
+    with pytest.raises(ConfigError, match="collision mesh not found"):
+        Robot.from_urdf(mesh_urdf, "l2")
+
+
+def test_standard_attachments():
+    for att in (Attachment.cup(), Attachment.wine_glass(), Attachment.parallel_gripper()):
+        assert att.centers.shape[0] == att.radii.shape[0] > 0 and bool((att.radii > 0).all())
+    cup = Attachment.cup()
+    pts, _ = trimesh.sample.sample_surface(trimesh.creation.cylinder(radius=0.04, height=0.1), 2000, seed=0)
+    pts = pts + np.array([0, 0, 0.05])
+    d = (np.linalg.norm(pts[:, None] - cup.centers.numpy()[None], axis=-1) - cup.radii.numpy()).min(1)
+    assert d.max() <= 0.0
+    with pytest.raises(ConfigError):
+        Attachment.from_spheres("bad", [[0, 0, 0]], [-1.0])
