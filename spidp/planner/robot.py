@@ -122,17 +122,6 @@ class _FusedChain:
                            dict(self.link_parent), {k: v.to(device, dtype) for k, v in self.link_offset.items()})
 
 
-def _joint_rotation(axis: Tensor, angle: Tensor) -> Tensor:
-    """4x4 rotation about a unit ``axis`` (3,) by ``angle`` (...); Rodrigues, no branches."""
-    k = hat(axis)
-    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
-    rot = torch.eye(3, dtype=angle.dtype, device=angle.device) + s * k + (1.0 - c) * (k @ k)
-    top = torch.cat((rot, torch.zeros(*rot.shape[:-1], 1, dtype=rot.dtype, device=rot.device)), -1)
-    bottom = torch.zeros(*rot.shape[:-2], 1, 4, dtype=rot.dtype, device=rot.device)
-    bottom[..., 0, 3] = 1.0
-    return torch.cat((top, bottom), -2)
-
-
 @dataclass
 class Attachment:
     """Geometry fixed to the TCP (gripper, held object) as spheres in the TCP frame.
@@ -209,6 +198,13 @@ class Attachment:
     def to(self, device=None, dtype=None) -> "Attachment":
         return Attachment(self.name, self.centers.to(device=device, dtype=dtype),
                           self.radii.to(device=device, dtype=dtype))
+
+
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    """Broadcasting cross product over the last dim (elementwise; avoids expand copies)."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), dim=-1)
 
 
 class Robot:
@@ -306,14 +302,29 @@ class Robot:
         if q.shape[-1] != self.dof:
             raise ValueError(f"expected {self.dof} joint values, got shape {tuple(q.shape)}")
         f = self._consts(q)
-        frames = []
-        t = None
+        # local rotation of joint j: pre_R (I + s K + (1-c) K^2) = A + s B + (1-c) C, constants A, B, C
+        k = hat(f.axes)
+        a = f.pre[:, :3, :3]
+        b, c = a @ k, a @ (k @ k)
+        s, co = torch.sin(q)[..., None, None], (1.0 - torch.cos(q))[..., None, None]
+        rots, trans = [], []
+        r_w = t_w = None
         for j in range(self.dof):
-            local = f.pre[j] @ _joint_rotation(f.axes[j], q[..., j])
-            t = local if t is None else t @ local
-            frames.append(t)
-        frames.append(t @ (f.post @ self.tcp_offset.to(q)))
-        return torch.stack(frames, dim=-3)
+            r_l = a[j] + s[..., j, :, :] * b[j] + co[..., j, :, :] * c[j]
+            if r_w is None:
+                r_w, t_w = r_l, f.pre[j, :3, 3].expand(*q.shape[:-1], 3)
+            else:
+                t_w = t_w + (r_w @ f.pre[j, :3, 3:]).squeeze(-1)
+                r_w = r_w @ r_l
+            rots.append(r_w)
+            trans.append(t_w)
+        end = f.post @ self.tcp_offset.to(q)
+        trans.append(t_w + (r_w @ end[:3, 3:]).squeeze(-1))
+        rots.append(r_w @ end[:3, :3])
+        top = torch.cat((torch.stack(rots, -3), torch.stack(trans, -2)[..., None]), -1)
+        bottom = torch.zeros(*top.shape[:-2], 1, 4, dtype=q.dtype, device=q.device)
+        bottom[..., 0, 3] = 1.0
+        return torch.cat((top, bottom), -2)
 
     def tcp_pose(self, q: Tensor) -> Tensor:
         """TCP pose in the base frame: (..., dof) -> (..., 4, 4)."""
@@ -329,7 +340,7 @@ class Robot:
         frames = self.fk(q)
         z, o = self._axes_origins(frames)
         p = frames[..., -1, :3, 3]
-        v = torch.linalg.cross(z, p[..., None, :] - o, dim=-1)
+        v = _cross(z, p[..., None, :] - o)
         return frames[..., -1, :, :], torch.cat((v, z), dim=-1).transpose(-1, -2)
 
     def _all_spheres(self, attachment: Attachment | None, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -345,9 +356,8 @@ class Robot:
     def _place(self, frames: Tensor, idx: Tensor, local: Tensor) -> Tensor:
         # Frame -1 (the base) is the identity; prepend it so index k+1 picks the right frame.
         eye = torch.eye(4, dtype=frames.dtype, device=frames.device).expand(*frames.shape[:-3], 1, 4, 4)
-        with_base = torch.cat((eye, frames), dim=-3)
-        t = with_base[..., idx + 1, :, :]                                   # (..., S, 4, 4)
-        return (t[..., :3, :3] @ local[..., None]).squeeze(-1) + t[..., :3, 3]
+        t = torch.cat((eye, frames), dim=-3)[..., :3, :].index_select(-3, idx + 1)  # (..., S, 3, 4)
+        return (t[..., :3] * local[..., None, :]).sum(-1) + t[..., 3]            # elementwise: faster than bmm
 
     def spheres(self, q: Tensor, attachment: Attachment | None = None) -> tuple[Tensor, Tensor]:
         """Sphere centres (..., S, 3) in the base frame and radii (S,); S = robot + attachment."""
@@ -361,7 +371,7 @@ class Robot:
         centers = self._place(frames, idx, local)
         z, o = self._axes_origins(frames)                                   # (..., dof, 3)
         lever = centers[..., :, None, :] - o[..., None, :, :]               # (..., S, dof, 3)
-        jac = torch.linalg.cross(z[..., None, :, :].expand_as(lever), lever, dim=-1)
+        jac = _cross(z[..., None, :, :], lever)
         joints = torch.arange(self.dof, device=q.device)
         mask = (joints[None, :] <= idx[:, None]).to(q.dtype)                # joint j moves sphere s
         return centers, radii, (jac * mask[..., None]).transpose(-1, -2)

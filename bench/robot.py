@@ -1,0 +1,70 @@
+"""Time the UR5 kinematics (fused FK vs pytorch-kinematics, Jacobians) and IK convergence.
+
+Usage: python bench/robot.py   (float64, CPU unless --device cuda). Prints figures, then a JSON line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import torch
+
+from spidp.planner.robot import Attachment, Robot
+
+
+def per_call_ms(fn, reps: int = 50) -> float:
+    fn()
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+    return 1000 * (time.perf_counter() - t0) / reps
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (small ops stall on more)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    robot = Robot.ur5().to(device=args.device)
+    chain = robot.chain.to(dtype=torch.float64, device=args.device)
+    cup = Attachment.cup().to(device=args.device)
+    g = torch.Generator().manual_seed(0)
+    out: dict[str, float] = {}
+    for batch in (32, 512):
+        q = ((torch.rand(batch, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
+        out[f"fk_ms_b{batch}"] = per_call_ms(lambda: robot.fk(q))
+        out[f"pk_fk_ms_b{batch}"] = per_call_ms(lambda: chain.forward_kinematics(q, end_only=False))
+        out[f"tcp_jacobian_ms_b{batch}"] = per_call_ms(lambda: robot.tcp_jacobian(q))
+        out[f"sphere_jacobian_ms_b{batch}"] = per_call_ms(lambda: robot.sphere_jacobian(q, cup))
+        print(f"batch {batch:4d}: fk {out[f'fk_ms_b{batch}']:.3f} ms (pytorch-kinematics all frames "
+              f"{out[f'pk_fk_ms_b{batch}']:.3f} ms), tcp_jacobian {out[f'tcp_jacobian_ms_b{batch}']:.3f} ms, "
+              f"sphere_jacobian ({robot.n_spheres}+{cup.radii.numel()} spheres) "
+              f"{out[f'sphere_jacobian_ms_b{batch}']:.3f} ms")
+    n = 200
+    q_true = ((torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
+    target = robot.tcp_pose(q_true)
+    seeds = ((torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
+    t0 = time.perf_counter()
+    _, ok1 = robot.inverse_kinematics(target, seeds)
+    t1 = time.perf_counter()
+    _, ok5 = robot.inverse_kinematics(target, seeds, n_random_seeds=4, generator=g)
+    t2 = time.perf_counter()
+    out["ik_rate_random_seed"] = ok1.double().mean().item()
+    out["ik_rate_random_seed_plus4"] = ok5.double().mean().item()
+    out["ik_ms_200_targets"] = 1000 * (t1 - t0)
+    out["ik_ms_200_targets_5_seeds"] = 1000 * (t2 - t1)
+    print(f"IK, {n} random targets from one random seed each: {100 * out['ik_rate_random_seed']:.1f} % converged "
+          f"({out['ik_ms_200_targets']:.0f} ms); with 4 extra random seeds: "
+          f"{100 * out['ik_rate_random_seed_plus4']:.1f} % ({out['ik_ms_200_targets_5_seeds']:.0f} ms)")
+    print(json.dumps({"bench": "robot", "device": args.device, "threads": args.threads, **out}))
+
+
+if __name__ == "__main__":
+    main()
