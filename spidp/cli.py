@@ -73,6 +73,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SpidpError as err:
         print(err.render(), file=sys.stderr)
         return err.exit_code
+    except BrokenPipeError:  # `spidp-transpile ... | head`: the reader left; stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 @dataclass
