@@ -42,7 +42,7 @@ LANGUAGE = "urscript"
 _FRIENDLY = {
     "NAME": "a name", "NUMBER": "a number", "STRING": "a string", "LABEL": "a label",
     "POSE_OPEN": "'p['", "OPAQUE": "a template slot", "DIRECTIVE": "a template directive",
-    "VERSION_GATE": "a version prefix",
+    "VERSION_GATE": "a version prefix", "NUMBER_LIST": "'['", "NUMBER_POSE": "'p['",
 }
 _BLOCKS = {"DEF": "'def' block", "THREAD": "'thread' block", "SEC": "'sec' block",
            "IF": "'if' block", "WHILE": "'while' block"}
