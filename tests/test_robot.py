@@ -198,7 +198,7 @@ def test_from_urdf_fits_spheres_and_reports_errors(tmp_path):
     path.write_text(URDF_TWO_LINK)
     robot = Robot.from_urdf(path, "l2")
     assert robot.dof == 2 and robot.n_spheres > 0
-    assert set(robot.sphere_link_names) == {"base", "l1", "l2"}
+    assert set(robot.sphere_link_names) == {"l1", "l2"}  # base spheres never move: not in the model
     _, _, jac = robot.sphere_jacobian(torch.zeros(2, dtype=D))
     auto = torch.autograd.functional.jacobian(lambda x: robot.spheres(x)[0], torch.zeros(2, dtype=D))
     assert torch.allclose(jac, auto, atol=1e-12)

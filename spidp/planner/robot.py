@@ -222,19 +222,25 @@ class Robot:
         self.end_link = end_link
         self._fused = fused
         self._sphere_set = spheres
-        self.sphere_link_names = list(spheres.link_names)
-        self.n_spheres = len(self.sphere_link_names)
-        # Sphere centres expressed in the frame of the joint that moves them (index -1 = base).
-        frame_idx, local = [], []
-        for link, center in zip(spheres.link_names, spheres.centers):
+        # Sphere centres expressed in the frame of the joint that moves them. Spheres fixed to the
+        # base (no joint moves them) are left out of the collision model: the base stands on its
+        # mounting surface, and no plan can move it away from an obstacle anyway.
+        frame_idx, local, radii, names = [], [], [], []
+        for link, center, radius in zip(spheres.link_names, spheres.centers, spheres.radii):
             k = fused.link_parent[link]
+            if k < 0:
+                continue
             off = fused.link_offset[link].to(center)
             frame_idx.append(k)
             local.append(off[:3, :3] @ center + off[:3, 3])
+            radii.append(radius)
+            names.append(link)
+        self.sphere_link_names = names
+        self.n_spheres = len(names)
         ref = tcp_offset
         self._sphere_frame = torch.tensor(frame_idx, dtype=torch.long, device=ref.device)
         self._sphere_local = (torch.stack(local) if local else torch.zeros(0, 3)).to(ref)
-        self._sphere_radii = spheres.radii.to(ref)
+        self._sphere_radii = (torch.stack(radii) if radii else torch.zeros(0)).to(ref)
 
     # ----------------------------------------------------------------------------- builders
     @classmethod
