@@ -16,7 +16,7 @@ import trimesh
 
 from .scene import Obstacle, Scene
 
-_PAIR_CHUNK = 2_000_000  # point x triangle pairs per numpy chunk (bounds temporary memory)
+_PAIR_CHUNK = 65_536  # point x triangle pairs per numpy chunk (small: stays in cache)
 
 
 # ------------------------------------------------------------------------ exact distances
@@ -43,47 +43,69 @@ def cylinder_distance(p: np.ndarray, radius: float, height: float) -> np.ndarray
     return np.minimum(np.maximum(dr, dz), 0.0) + outside
 
 
+def _chunks(n_points: int, n_faces: int):
+    step = max(1, _PAIR_CHUNK // max(1, n_faces))
+    return ((s, min(n_points, s + step)) for s in range(0, n_points, step))
+
+
 def triangle_distance(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """Unsigned distance from points (N, 3) to their nearest triangle of ``tri`` (F, 3, 3)."""
+    """Unsigned distance from points (N, 3) to their nearest triangle of ``tri`` (F, 3, 3).
+
+    Every point-triangle term is written with dot products against per-triangle vectors, so the
+    work per chunk is a few (n, 3) @ (3, F) products (no (n, F, 3) temporaries).
+    """
+    p = np.asarray(p, dtype=np.float64)
     out = np.empty(len(p))
-    step = max(1, _PAIR_CHUNK // max(1, len(tri)))
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     n = np.cross(b - a, c - a)
-    area2 = np.einsum("ij,ij->i", n, n)
+    area2 = (n * n).sum(-1)
     ok = area2 > 1e-30
     n_unit = n / np.sqrt(np.where(ok, area2, 1.0))[:, None]
-    for s in range(0, len(p), step):
-        x = p[s:s + step, None, :]                      # (n, 1, 3)
-        best = np.full(x.shape[:2], np.inf)
-        for u, v in ((a, b), (b, c), (c, a)):           # edges
-            e = v - u
-            t = np.clip(np.einsum("nfk,fk->nf", x - u, e) / np.maximum((e * e).sum(-1), 1e-300), 0, 1)
-            best = np.minimum(best, np.linalg.norm(x - u - t[..., None] * e, axis=-1))
-        h = np.einsum("nfk,fk->nf", x - a, n_unit)      # signed height over the plane
-        foot = x - h[..., None] * n_unit
-        inside = ok.copy()[None, :]
-        for u, v in ((a, b), (b, c), (c, a)):           # foot on the inner side of every edge
-            inside = inside & (np.einsum("fk,nfk->nf", n, np.cross(v - u, foot - u)) >= 0)
-        best = np.where(inside, np.minimum(best, np.abs(h)), best)
-        out[s:s + step] = best.min(axis=1)
+    edges = [(u, v - u) for u, v in ((a, b), (b, c), (c, a))]
+    inward = [np.cross(n, e) for _, e in edges]                  # points into the triangle
+    for s, e_ in _chunks(len(p), len(tri)):
+        x = p[s:e_]
+        xx = (x * x).sum(-1)[:, None]
+        best = np.full((len(x), len(tri)), np.inf)
+        inside = np.broadcast_to(ok, best.shape).copy()
+        for (u, e), m in zip(edges, inward):
+            we = x @ e.T - (u * e).sum(-1)                        # (x - u) . e
+            ee = np.maximum((e * e).sum(-1), 1e-300)
+            t = np.clip(we / ee, 0.0, 1.0)
+            ww = xx - 2 * x @ u.T + (u * u).sum(-1)               # |x - u|^2
+            best = np.minimum(best, ww - 2 * t * we + t * t * ee)
+            inside &= x @ m.T - (u * m).sum(-1) >= 0
+        height = x @ n_unit.T - (a * n_unit).sum(-1)
+        best = np.where(inside, np.minimum(best, height * height), best)
+        out[s:e_] = np.sqrt(np.maximum(best.min(axis=1), 0.0))
     return out
 
 
 def winding_number(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """Generalised winding number of a triangle soup around points (N, 3): 1 inside, 0 outside.
 
-    Sum of signed solid angles (Van Oosterom-Strackee) over 4 pi; robust for closed meshes and
-    still meaningful near small defects.
+    Sum of signed solid angles (Van Oosterom-Strackee) over 4 pi, with the triple product and
+    the dot products expanded so that they are matrix products with the query points.
     """
+    p = np.asarray(p, dtype=np.float64)
     out = np.empty(len(p))
-    step = max(1, _PAIR_CHUNK // max(1, len(tri)))
-    for s in range(0, len(p), step):
-        a, b, c = (tri[None, :, k] - p[s:s + step, None] for k in range(3))
-        la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
-        det = np.einsum("nfk,nfk->nf", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("nfk,nfk->nf", a, b) * lc
-               + np.einsum("nfk,nfk->nf", a, c) * lb + np.einsum("nfk,nfk->nf", b, c) * la)
-        out[s:s + step] = np.arctan2(det, den).sum(axis=1) / (2 * math.pi)
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    triple = np.einsum("fk,fk->f", a, np.cross(b, c))
+    normal_sum = np.cross(a, b) + np.cross(b, c) + np.cross(c, a)
+    dot = lambda u, v: (u * v).sum(-1)  # noqa: E731
+    for s, e in _chunks(len(p), len(tri)):
+        x = p[s:e]
+        xx = (x * x).sum(-1)[:, None]
+        xa, xb, xc = x @ a.T, x @ b.T, x @ c.T
+        la = np.sqrt(np.maximum(xx - 2 * xa + dot(a, a), 0.0))
+        lb = np.sqrt(np.maximum(xx - 2 * xb + dot(b, b), 0.0))
+        lc = np.sqrt(np.maximum(xx - 2 * xc + dot(c, c), 0.0))
+        ab = dot(a, b) - xa - xb + xx
+        ac = dot(a, c) - xa - xc + xx
+        bc = dot(b, c) - xb - xc + xx
+        det = triple - x @ normal_sum.T
+        den = la * lb * lc + ab * lc + ac * lb + bc * la
+        out[s:e] = np.arctan2(det, den).sum(axis=1) / (2 * math.pi)
     return out
 
 
@@ -144,6 +166,7 @@ class CheckResult:
     per_waypoint: np.ndarray        # (T,) min distance at each waypoint
     per_segment: np.ndarray         # (T-1,) min distance over the dense samples of each segment
     n_samples: int
+    ignored_spheres: list[int]      # spheres fixed to the base (no joint moves them): not checked
 
 
 def densify(q: np.ndarray, max_joint_step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -165,13 +188,28 @@ def _sphere_names(robot, attachment, n_total: int) -> list[str]:
     return names + [label] * extra
 
 
+def fixed_spheres(robot, attachment=None) -> np.ndarray:
+    """Indices of spheres that no joint moves (the base link): they touch the surface the robot
+    stands on in every plan, and no plan can change that, so checking them only adds noise."""
+    lower, upper = getattr(robot, "lower", None), getattr(robot, "upper", None)
+    if not isinstance(lower, torch.Tensor) or not isinstance(upper, torch.Tensor):
+        return np.zeros(0, dtype=np.int64)
+    lo, hi = torch.clamp(lower, min=-math.pi), torch.clamp(upper, max=math.pi)
+    q = torch.stack([0.25 * lo + 0.75 * hi, 0.75 * lo + 0.25 * hi])
+    with torch.no_grad():
+        centers, _ = robot.spheres(q, attachment)
+    moved = (centers[0] - centers[1]).norm(dim=-1).cpu().numpy()
+    return np.flatnonzero(moved < 1e-9)
+
+
 def check_trajectory(robot, scene: Scene, q, attachment=None, max_joint_step: float = 0.01,
                      margin: float = 0.0, obstacle_poses: dict | None = None,
-                     batch: int = 512) -> CheckResult:
+                     ignore_base: bool = True, batch: int = 512) -> CheckResult:
     """Check waypoints ``q`` (T, dof) against the exact scene geometry.
 
-    ``robot`` needs ``spheres(q, attachment) -> (centers (N, S, 3), radii (S,))`` and
-    ``sphere_link_names``. ``obstacle_poses`` overrides the pose of movable obstacles by name.
+    ``robot`` needs ``spheres(q, attachment) -> (centers (N, S, 3), radii (S,))``,
+    ``sphere_link_names`` and ``lower``/``upper``. ``obstacle_poses`` overrides the pose of
+    movable obstacles by name. With ``ignore_base``, spheres that no joint moves are skipped.
     """
     if max_joint_step <= 0:
         raise ValueError("max_joint_step must be positive")
@@ -187,6 +225,7 @@ def check_trajectory(robot, scene: Scene, q, attachment=None, max_joint_step: fl
     best_sphere = np.zeros(len(dense), dtype=np.int64)
     best_obstacle = np.zeros(len(dense), dtype=np.int64)
     n_spheres = 0
+    ignored = fixed_spheres(robot, attachment) if ignore_base else np.zeros(0, dtype=np.int64)
     lower = getattr(robot, "lower", None)
     device = lower.device if isinstance(lower, torch.Tensor) else None
     dtype = lower.dtype if isinstance(lower, torch.Tensor) else torch.float64
@@ -199,6 +238,7 @@ def check_trajectory(robot, scene: Scene, q, attachment=None, max_joint_step: fl
             n_spheres = c.shape[1]
             for k, o in enumerate(scene.obstacles):
                 d = obstacle_distance(o, c, poses[o.name]) - r        # (n, S)
+                d[:, ignored] = np.inf
                 j = d.argmin(axis=1)
                 dmin = d[np.arange(len(d)), j]
                 better = dmin < best[s:s + batch]
@@ -226,4 +266,4 @@ def check_trajectory(robot, scene: Scene, q, attachment=None, max_joint_step: fl
                           obstacle=scene.obstacles[best_obstacle[i]].name,
                           distance=float(best[i]), penetration=float(max(0.0, -best[i])))
     return CheckResult(min_distance, min_distance > margin, contact, per_waypoint, per_segment,
-                       len(dense))
+                       len(dense), ignored.tolist())

@@ -30,6 +30,7 @@ DEFAULT_METHOD = "trilinear"  # more accurate and as fast as gradmean26: see ben
 FAR = 1.0e3                  # distance (m) reported by a scene without obstacles
 _FORMAT = "spidp-sdf-2"
 _MOVABLE_MARGIN = 0.1        # m of free space kept around a movable obstacle in its own grid
+_MESH_REGION = 0.25          # m around a mesh where its field comes from distance transforms
 _SLAB_POINTS = 1_000_000     # grid points evaluated per chunk while building
 
 
@@ -148,40 +149,50 @@ def _add_primitive(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
         np.minimum(grid.values[s:e], d, out=grid.values[s:e])
 
 
-def _add_mesh(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
-    """Fill the mesh on the grid points, distance-transform inside and outside, then make the
-    two-voxel band around the surface exact."""
+def _index_box(grid: Grid, lo: np.ndarray, hi: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]:
+    """Grid index range [a, b) covering the world box [lo, hi] plus ``pad`` voxels, clipped."""
     h = grid.resolution
-    tri_local = np.asarray(o.mesh.triangles, dtype=np.float64)
-    tri = tri_local @ pose[:3, :3].T + pose[:3, 3]
-    lo_idx = np.floor((tri.reshape(-1, 3).min(0) - grid.origin) / h).astype(int) - 2
-    hi_idx = np.ceil((tri.reshape(-1, 3).max(0) - grid.origin) / h).astype(int) + 3
-    lo_idx = np.clip(lo_idx, 0, np.asarray(grid.shape))
-    hi_idx = np.clip(hi_idx, 0, np.asarray(grid.shape))
-    if np.any(hi_idx <= lo_idx):
+    a = np.floor((lo - grid.origin) / h).astype(int) - pad
+    b = np.ceil((hi - grid.origin) / h).astype(int) + pad + 1
+    top = np.asarray(grid.shape)
+    return np.clip(a, 0, top), np.clip(b, 0, top)
+
+
+def _add_mesh(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
+    """Fill the mesh on the grid points, distance-transform inside and outside within a region
+    of ``_MESH_REGION`` m around it, make the two-voxel band at the surface exact, and extend the
+    field beyond the region by the same conservative bound the lookup uses outside a grid."""
+    h = grid.resolution
+    tri = np.asarray(o.mesh.triangles, dtype=np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    lo, hi = tri.reshape(-1, 3).min(0), tri.reshape(-1, 3).max(0)
+    a, b = _index_box(grid, lo, hi, 2)
+    if np.any(b <= a):
         warnings.warn(f"obstacle {o.name!r} lies outside the SDF grid bounds and is ignored by the "
                       "planner (the exact checker still sees it)", stacklevel=3)
         return
-    box = tuple(slice(a, b) for a, b in zip(lo_idx, hi_idx))
-    axes = [grid.origin[k] + np.arange(lo_idx[k], hi_idx[k]) * h for k in range(3)]
+    ra, rb = _index_box(grid, lo, hi, int(math.ceil(max(_MESH_REGION, 10 * h) / h)))
+    axes = [grid.origin[k] + np.arange(a[k], b[k]) * h for k in range(3)]
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     unsigned = triangle_distance(pts, tri)
-    if o.surface_only:
-        solid = unsigned <= 0.5 * math.sqrt(3) * h
-    else:
-        solid = winding_number(pts, tri) > 0.5
-    occupied = np.zeros(grid.shape, dtype=bool)
-    occupied[box] = solid.reshape(occupied[box].shape)
-    if not occupied.any():
-        occupied[box] = (unsigned <= 0.5 * math.sqrt(3) * h).reshape(occupied[box].shape)
+    shell = unsigned <= 0.5 * math.sqrt(3) * h
+    solid = shell if o.surface_only else winding_number(pts, tri) > 0.5
+    if not solid.any():
+        solid = shell
+    near = tuple(slice(a[k] - ra[k], b[k] - ra[k]) for k in range(3))
+    occupied = np.zeros(tuple((rb - ra).tolist()), dtype=bool)
+    occupied[near] = solid.reshape(occupied[near].shape)
     outside = ndimage.distance_transform_edt(~occupied, sampling=h)
-    inside = ndimage.distance_transform_edt(occupied, sampling=h) if occupied.any() else 0.0
-    field_ = np.where(occupied, -(inside - 0.5 * h), outside - 0.5 * h)
-    local = field_[box].reshape(-1)
+    inside = ndimage.distance_transform_edt(occupied, sampling=h)
+    region = np.where(occupied, -(inside - 0.5 * h), outside - 0.5 * h)
     exact = unsigned if o.surface_only else np.where(solid, -unsigned, unsigned)
-    band = np.abs(local) < 2 * h
-    local = np.where(band, exact, local)
-    field_[box] = local.reshape(field_[box].shape)
+    local = region[near].reshape(-1)
+    region[near] = np.where(np.abs(local) < 2 * h, exact, local).reshape(region[near].shape)
+    # beyond the region: sqrt(d_box^2 + V(nearest region point)^2), a lower bound of the distance
+    idx = [np.clip(np.arange(grid.shape[k]), ra[k], rb[k] - 1) for k in range(3)]
+    gap = [(np.arange(grid.shape[k]) - idx[k]) * h for k in range(3)]
+    boundary = region[np.ix_(idx[0] - ra[0], idx[1] - ra[1], idx[2] - ra[2])]
+    gap2 = gap[0][:, None, None] ** 2 + gap[1][None, :, None] ** 2 + gap[2][None, None, :] ** 2
+    field_ = np.where(gap2 > 0, np.sqrt(gap2 + np.maximum(boundary, 0.0) ** 2), boundary)
     np.minimum(grid.values, field_, out=grid.values)
 
 
