@@ -11,6 +11,7 @@ SDF object). Two gradient modes: ``unrolled`` (autograd through every iteration)
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
@@ -65,14 +66,17 @@ class PlannerConfig:
     patience: int = 25
     rel_tol: float = 0.05
     j_max: int = 100
-    step_tol: float = 1e-4          # stop when max |r dtheta| < step_tol and no collision error;
-                                    # "converged" when the full step max |dtheta| is below it too
+    step_tol: float = 1e-4          # stop: full GN step max |dtheta| < step_tol ("converged"), or
+                                    # max |r dtheta| < step_tol without collision error
     check_every: int = 5            # stopping is checked (one host sync) every k iterations
     damping: float = 1e-6
     damping_mode: str = "identity"  # or "diag"
     grad_mode: str = "implicit"     # or "unrolled"
     sdf_method: str | None = None   # passed to SDF.query when set
     ik_random_seeds: int = 16
+    cpu_threads: int | None = 1     # intra-op threads while planning on CPU (None: leave as is).
+    # The solver's ops are tiny; measured here, thread wake-ups made one 12x12 cholesky_ex
+    # take 2-14 ms with 2 threads against 2 us with one.
 
 
 @dataclass
@@ -124,11 +128,26 @@ def plan(robot, problems: list, config: PlannerConfig | None = None) -> list[Pla
         _validate(robot, p, i)
         groups.setdefault((p.n_waypoints, id(p.attachment)), []).append(i)
     results: list[PlanResult | None] = [None] * len(problems)
-    for idx in groups.values():
-        batch = _prepare(robot, [problems[i] for i in idx], idx, config)
-        for i, res in zip(idx, _solve(robot, batch, config)):
-            results[i] = res
+    with _cpu_threads(config.cpu_threads if problems[0].start.device.type == "cpu" else None):
+        for idx in groups.values():
+            batch = _prepare(robot, [problems[i] for i in idx], idx, config)
+            for i, res in zip(idx, _solve(robot, batch, config)):
+                results[i] = res
     return results  # type: ignore[return-value]
+
+
+@contextmanager
+def _cpu_threads(n: int | None):
+    """Temporarily set torch's intra-op thread count (restored even on errors)."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 # ------------------------------------------------------------------------------------- setup
@@ -200,8 +219,12 @@ def _solve_ik(robot, probs, idx, goal_pose: Tensor, start: Tensor, cfg: PlannerC
     """Joint goal seeds for pose goals (detached: only the pose factor carries the gradient)."""
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
-        q, ok = robot.inverse_kinematics(goal_pose.detach(), start.detach(), n_random_seeds=cfg.ik_random_seeds,
-                                         generator=gen)
+        q, ok = robot.inverse_kinematics(goal_pose.detach(), start.detach(), max_iters=100)
+        if not bool(ok.all()) and cfg.ik_random_seeds > 0:  # retry only the failures, from random seeds
+            bad = (~ok).nonzero().flatten()
+            q2, ok2 = robot.inverse_kinematics(goal_pose.detach()[bad], start.detach()[bad],
+                                               n_random_seeds=cfg.ik_random_seeds, generator=gen)
+            q, ok = q.index_copy(0, bad, q2), ok.index_copy(0, bad, ok2)
     for k, p in enumerate(probs):
         if p.goal_pose is not None and not bool(ok[k]):
             err = (robot.tcp_pose(q[k])[:3, 3] - goal_pose[k, :3, 3]).norm().item()
@@ -338,11 +361,13 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
                 since_coll = torch.where(improved, 0, since_coll + 1)
                 hist = torch.cat((hist[1:], cost[None]))
                 old = hist[0]
-                converged = (coll == 0) & (rate * full < cfg.step_tol)
+                stationary = full < cfg.step_tol
+                converged = stationary | ((coll == 0) & (rate * full < cfg.step_tol))
                 stall = (coll > 0) & (since_coll >= cfg.patience)
                 slow = torch.isfinite(old) & ((old - cost) < cfg.rel_tol * old)
                 stop = active & (converged | stall | slow)
-                reason = torch.where(stop, torch.where(converged, 1, torch.where(stall, 2, 3)), reason)
+                reason = torch.where(stop, torch.where(stationary, 4, torch.where(converged, 1, torch.where(stall, 2, 3))),
+                                     reason)
                 active = active & ~stop
                 r = torch.where(coll > 0, r, (r * cfg.decay).clamp_min(cfg.r_min))
             if (j + 1) % cfg.check_every == 0 and not bool(active.any()):
@@ -369,7 +394,7 @@ def _attach_implicit(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig) ->
 def _results(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, iters: Tensor, reason: Tensor,
              last_step: Tensor) -> list[PlanResult]:
     names = {0: "j_max", 1: "step below tolerance", 2: "collision error stalled",
-             3: "total error decrease below rel_tol"}
+             3: "total error decrease below rel_tol", 4: "converged"}
     d = theta.shape[-1] // 2
     with torch.no_grad():
         ne, coll, clearance = _linearize(robot, batch, theta.detach(), cfg)
@@ -387,6 +412,6 @@ def _results(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, iters: Ten
         out.append(PlanResult(
             q=theta[k, :, :d], qd=theta[k, :, d:], errors={n: c[k] for n, c in costs.items()},
             min_clearance=clearance[k].item(), collision_free=bool(clearance[k] > 0), goal_error=goal_err,
-            iterations=int(iters[k]), stop_reason=names[rk], converged=coll[k].item() == 0 and last_step[k].item() < cfg.step_tol,
+            iterations=int(iters[k]), stop_reason=names[rk], converged=last_step[k].item() < cfg.step_tol,
             final_step=last_step[k].item()))
     return out
