@@ -101,7 +101,7 @@ def _nodes(children: Sequence[Any]) -> list[Any]:
 
 def _literal(text: str, start: int) -> ir.Number:
     """A Number from a literal's text, which may start with a sign (``-.4817``)."""
-    is_int = not any(ch in text for ch in ".eE")
+    is_int = text.lstrip("+-").isdigit()
     try:
         value: int | float = int(text) if is_int else float(text)
     except ValueError:
@@ -294,7 +294,7 @@ class _Builder:
     def name(self, c: list) -> ir.Name:
         return ir.Name(_span(c[0], c[0]), str(c[0]))
 
-    def list(self, c: list) -> ir.ListExpr:
+    def list_expr(self, c: list) -> ir.ListExpr:
         items = (c[1] or []) if len(c) > 1 else _number_items(c[0])
         return ir.ListExpr(_span(c[0], c[-1]), items)
 

@@ -286,3 +286,22 @@ def test_error_messages():
     assert "empty right-hand side" in render("global reg = # offset\nsync()")[0]
     assert render("x = ;")[0].endswith("unexpected character ';'")
     assert "not a statement" in render("h.f")[0]
+
+
+def test_utf8_crlf_and_final_newline_fixtures():
+    prog = load("utf8_labels.script")
+    labels = {n.number: n for n in prog.walk() if isinstance(n, ir.Label)}
+    assert (labels[4].text, labels[4].flag) == ("移动到取料点", "breakAfter")
+    assert labels[5].text == "Script: pose_register.script" and labels[2].text == "mode≔0"
+    assert prog.comments[1].text == "#évite un \"bang\" sur l'axe"
+    popup = next(c for c in prog.calls() if c.name == "popup")
+    blocking = popup.args[2]
+    assert blocking.keyword == "blocking" and blocking.value.value is True
+    assert prog.source.text[blocking.span.start:blocking.span.end] == "blocking=  True"
+    raw = (FIXTURES[0].parent / "crlf_tabs.script").read_bytes()
+    assert raw.count(b"\r\n") == raw.count(b"\n") > 20 and b"\t\t" in raw
+    crlf = load("crlf_tabs.script")
+    assert [p.name for p in crlf.body[0].body if isinstance(p, ir.FuncDef)] == ["spiral_step"]
+    assert not (FIXTURES[0].parent / "no_final_newline.script").read_bytes().endswith(b"\n")
+    assert load("no_final_newline.script").body[0].span.end == len(
+        load("no_final_newline.script").source.text)
