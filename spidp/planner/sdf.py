@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
+from ..diagnostics import ConfigError
 from ..source import write_atomic
 from .checker import local_distance, triangle_distance, winding_number
 from .scene import Obstacle, Scene
@@ -51,6 +52,7 @@ class Grid:
     values: np.ndarray      # (nx, ny, nz) float64
     origin: np.ndarray      # (3,)
     resolution: float
+    closed: bool = True     # every obstacle of the grid lies inside its box (see SDF.query)
     _torch: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -108,6 +110,7 @@ class Grid:
             t = {
                 "values": torch.as_tensor(self.values.reshape(-1), dtype=dtype, device=device),
                 "h": self.resolution,
+                "closed": self.closed,
                 "lo": torch.as_tensor(self.origin, dtype=dtype, device=device),
                 "hi": torch.as_tensor(self.upper, dtype=dtype, device=device),
                 "cells": torch.tensor([n - 2 for n in self.shape], dtype=dtype, device=device),
@@ -140,13 +143,25 @@ def _local_bounds(o: Obstacle) -> tuple[np.ndarray, np.ndarray]:
     return -half, half
 
 
-def _add_primitive(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
+def _inside(o: Obstacle, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether the obstacle's base-frame bounding box lies within [lo, hi] (never for planes)."""
+    if o.kind == "plane":
+        return False
+    a, b = _local_bounds(o)
+    corners = np.array([[x, y, z] for x in (a[0], b[0]) for y in (a[1], b[1]) for z in (a[2], b[2])])
+    world = corners @ o.pose_np[:3, :3].T + o.pose_np[:3, 3]
+    return bool(np.all(world >= lo) and np.all(world <= hi))
+
+
+def _add_primitive(grid: Grid, o: Obstacle, pose: np.ndarray, out: np.ndarray | None = None) -> None:
+    """Union (min) the exact distances of ``o`` into ``out`` (default: the grid's values)."""
+    out = grid.values if out is None else out
     for s, e, pts in grid.slabs():
         local = pts - pose[:3, 3]
         if not np.array_equal(pose[:3, :3], np.eye(3)):
             local = local @ pose[:3, :3]
         d = local_distance(o, local).reshape((e - s,) + grid.shape[1:])
-        np.minimum(grid.values[s:e], d, out=grid.values[s:e])
+        np.minimum(out[s:e], d, out=out[s:e])
 
 
 def _index_box(grid: Grid, lo: np.ndarray, hi: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]:
@@ -193,7 +208,19 @@ def _add_mesh(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
     boundary = region[np.ix_(idx[0] - ra[0], idx[1] - ra[1], idx[2] - ra[2])]
     gap2 = gap[0][:, None, None] ** 2 + gap[1][None, :, None] ** 2 + gap[2][None, None, :] ** 2
     field_ = np.where(gap2 > 0, np.sqrt(gap2 + np.maximum(boundary, 0.0) ** 2), boundary)
+    # ... and never below the distance to the mesh's own bounding box (also a lower bound)
+    lo_m, hi_m = (np.asarray(v, dtype=np.float64) for v in o.mesh.bounds)
+    hull = Obstacle("hull", "box", pose @ _translation(0.5 * (lo_m + hi_m)), tuple(hi_m - lo_m))
+    beyond = np.full(grid.shape, np.inf)
+    _add_primitive(grid, hull, hull.pose_np, out=beyond)
+    field_ = np.where(gap2 > 0, np.maximum(field_, beyond), field_)
     np.minimum(grid.values, field_, out=grid.values)
+
+
+def _translation(t: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, 3] = t
+    return m
 
 
 def _add(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
@@ -251,6 +278,8 @@ def _interpolate(t: dict, p: torch.Tensor, method: str) -> tuple[torch.Tensor, t
     out = p - c
     out2 = (out * out).sum(-1)
     grad = grad * (out == 0)                                            # clamped axes: no slope
+    if not t["closed"]:           # geometry may continue past the box: extend it unchanged
+        return value, grad
     beyond = (out2 > 0) & (value >= 0)
     far = torch.sqrt((out2 + value * value).clamp_min(torch.finfo(p.dtype).tiny))
     far_grad = (out + value.unsqueeze(-1) * grad) / far.unsqueeze(-1)
@@ -281,7 +310,8 @@ class SDF:
         bounds = bounds if bounds is not None else scene.bounds
         lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
         if not res > 0 or lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
-            raise ValueError(f"bad SDF grid: resolution {res}, bounds {bounds}")
+            raise ConfigError(f"bad SDF grid: resolution {res} must be > 0 and bounds {bounds} must be "
+                              "[[x, y, z], [x, y, z]] with the high corner above the low one")
         key = content_key(scene, res, (lo, hi))
         cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         file = cache / f"{key}.npz"
@@ -292,6 +322,7 @@ class SDF:
         static = None
         if scene.static:
             static = _grid_for(lo, hi, res)
+            static.closed = all(_inside(o, lo, hi) for o in scene.static)
             for o in scene.static:
                 _add(static, o, o.pose_np)
         movable = {}
@@ -310,7 +341,8 @@ class SDF:
         arrays: dict[str, np.ndarray] = {"format": np.array(_FORMAT)}
         if self.static is not None:
             arrays.update(static_values=self.static.values, static_origin=self.static.origin,
-                          static_res=np.array(self.static.resolution))
+                          static_res=np.array(self.static.resolution),
+                          static_closed=np.array(self.static.closed))
         for i, (name, (grid, _)) in enumerate(self.movable.items()):
             arrays.update({f"m{i}_name": np.array(name), f"m{i}_values": grid.values,
                            f"m{i}_origin": grid.origin, f"m{i}_res": np.array(grid.resolution)})
@@ -328,7 +360,8 @@ class SDF:
             with np.load(file, allow_pickle=False) as z:
                 static = None
                 if "static_values" in z:
-                    static = Grid(z["static_values"], z["static_origin"], float(z["static_res"]))
+                    static = Grid(z["static_values"], z["static_origin"], float(z["static_res"]),
+                                  bool(z["static_closed"]))
                 movable = {}
                 i = 0
                 while f"m{i}_name" in z:
@@ -366,14 +399,17 @@ class SDF:
           with w_k = 1/|k|^2 (exact for linear fields; grid borders are extended by odd
           reflection). Autograd of the distance uses this same g.
 
-        Outside a grid's box the value is extrapolated conservatively from the nearest box point
-        c: sqrt(|p - c|^2 + V(c)^2) when V(c) >= 0 (a lower bound of the true distance when all
-        obstacles lie inside the grid), V(c) otherwise. Everything is differentiable by autograd
+        Outside a grid's box the value is extrapolated from the nearest box point c, never above
+        the distance to the geometry inside the box: when all the grid's obstacles lie inside it
+        (always for a movable obstacle's own grid), sqrt(|p - c|^2 + V(c)^2) if V(c) >= 0 (the
+        tightest such bound) and V(c) otherwise; when some obstacle crosses the box (a plane, a
+        large table), V(c), which is also exact for geometry extruded across the boundary.
+        Everything is differentiable by autograd
         w.r.t. ``points`` and the 4x4 poses in ``obstacle_poses`` (by name, movable obstacles;
         a pose may carry leading batch dims that broadcast against those of ``points``).
         """
         if method not in METHODS:
-            raise ValueError(f"unknown SDF method {method!r}; expected one of {METHODS}")
+            raise ConfigError(f"unknown SDF lookup method {method!r}", notes=[f"expected one of: {', '.join(METHODS)}"])
         if points.shape[-1] != 3:
             raise ValueError(f"points must have shape (..., 3), got {tuple(points.shape)}")
         lead = points.shape[:-1]
@@ -386,7 +422,8 @@ class SDF:
         poses = obstacle_poses or {}
         unknown = set(poses) - set(self.movable)
         if unknown:
-            raise ValueError(f"obstacle_poses for non-movable or unknown obstacle(s): {sorted(unknown)}")
+            raise ConfigError(f"obstacle_poses names obstacles that are not movable: {', '.join(sorted(unknown))}",
+                              notes=[f"movable obstacles: {', '.join(self.movable) or 'none'}"])
         for name, (grid, default) in self.movable.items():
             pose = torch.as_tensor(poses.get(name, default)).to(device=points.device, dtype=points.dtype)
             extra = points.dim() - 1 - (pose.dim() - 2)

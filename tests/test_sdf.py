@@ -1,0 +1,208 @@
+"""SDF grid: exact values on the grid, both lookup methods, autograd, movable poses, meshes, cache."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from spidp.diagnostics import ConfigError
+from spidp.planner.checker import obstacle_distance
+from spidp.planner.scene import Obstacle, Scene, frame_with_z, make_pose, rotvec_to_matrix
+from spidp.planner.sdf import FAR, SDF, content_key
+
+BOUNDS = ((-0.6, -0.6, -0.2), (0.6, 0.6, 0.8))
+RES = 0.02
+
+
+def primitives(movable: bool = False) -> list[Obstacle]:
+    return [
+        Obstacle("box", "box", make_pose((0.3, 0.0, 0.2), rotvec_to_matrix([0, 0, 0.4])), (0.2, 0.3, 0.16)),
+        Obstacle("ball", "sphere", make_pose((-0.25, 0.2, 0.4)), (0.1,), movable=movable),
+        Obstacle("post", "cylinder", make_pose((0.0, -0.3, 0.3)), (0.06, 0.3)),
+        Obstacle("floor", "plane", make_pose((0, 0, -0.1))),
+    ]
+
+
+def exact(obstacles, p: np.ndarray) -> np.ndarray:
+    return np.min([obstacle_distance(o, p) for o in obstacles], axis=0)
+
+
+@pytest.fixture(scope="module")
+def field(tmp_path_factory):
+    scene = Scene("prims", primitives(), BOUNDS, RES)
+    return scene, SDF.build(scene, cache_dir=tmp_path_factory.mktemp("cache"))
+
+
+def near_points(obstacles, n: int, seed: int = 0) -> torch.Tensor:
+    """Random points within 5 cm of some obstacle surface, inside the grid."""
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array(BOUNDS[0]) + 0.05, np.array(BOUNDS[1]) - 0.05
+    p = rng.uniform(lo, hi, size=(20 * n, 3))
+    d = exact(obstacles, p)
+    return torch.from_numpy(p[np.abs(d) < 0.05][:n])
+
+
+def test_grid_values_are_exact_primitive_distances(field):
+    scene, sdf = field
+    g = sdf.static
+    idx = np.random.default_rng(1).integers(0, g.shape, size=(200, 3))
+    pts = g.origin + idx * g.resolution
+    assert np.allclose(g.values[tuple(idx.T)], exact(scene.obstacles, pts), atol=1e-12)
+    d, _ = sdf.query(torch.from_numpy(pts))
+    assert np.allclose(d.numpy(), exact(scene.obstacles, pts), atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["trilinear", "gradmean26"])
+def test_lookup_accuracy_near_surfaces(field, method):
+    scene, sdf = field
+    p = near_points(scene.obstacles, 400)
+    d, g = sdf.query(p, method)
+    err = np.abs(d.numpy() - exact(scene.obstacles, p.numpy()))
+    assert np.median(err) < 0.1 * RES and err.max() < 0.5 * RES
+    norm = g.norm(dim=-1)
+    assert torch.median(norm) > 0.9 and norm.max() < 1.5
+
+
+@pytest.mark.parametrize("method", ["trilinear", "gradmean26"])
+def test_autograd_matches_returned_gradient(field, method):
+    _, sdf = field
+    p = near_points(field[0].obstacles, 100).requires_grad_(True)
+    d, g = sdf.query(p, method)
+    (dp,) = torch.autograd.grad(d.sum(), p)
+    assert torch.allclose(dp, g, atol=1e-12)
+
+
+def test_trilinear_gradient_is_derivative_of_value(field):
+    _, sdf = field
+    p = near_points(field[0].obstacles, 50, seed=3)
+    _, g = sdf.query(p)
+    eps = 1e-6
+    for k in range(3):
+        e = torch.zeros(3, dtype=p.dtype)
+        e[k] = eps
+        fd = (sdf.query(p + e)[0] - sdf.query(p - e)[0]) / (2 * eps)
+        assert torch.allclose(fd, g[:, k], atol=1e-5)
+
+
+def test_gradmean26_is_exact_for_a_linear_field():
+    normal = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    scene = Scene("plane", [Obstacle("p", "plane", make_pose((0, 0, 0.1), frame_with_z(normal)))], BOUNDS, 0.05)
+    sdf = SDF.build(scene, use_cache=False)
+    p = torch.from_numpy(np.random.default_rng(0).uniform(BOUNDS[0], BOUNDS[1], size=(200, 3)))
+    _, g = sdf.query(p, "gradmean26")
+    assert torch.allclose(g, torch.from_numpy(normal).expand_as(g), atol=1e-12)
+
+
+OUTSIDE = [[2.0, 0.0, 0.2], [0.0, -3.0, 0.5], [1.0, 1.0, 2.0], [0.3, 0.0, 0.9], [0.61, 0.0, 0.2]]
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_outside_bounds_is_finite_and_conservative(closed):
+    obstacles = primitives()[:3] if closed else primitives()     # the plane crosses the box
+    sdf = SDF.build(Scene("o", obstacles, BOUNDS, RES), use_cache=False)
+    assert sdf.static.closed == closed
+    p = torch.tensor(OUTSIDE, dtype=torch.float64, requires_grad=True)
+    d, g = sdf.query(p)
+    truth = exact(obstacles, p.detach().numpy())
+    assert torch.isfinite(d).all() and torch.isfinite(g).all()
+    assert np.all(d.detach().numpy() <= truth + 1e-9)
+    (dp,) = torch.autograd.grad(d.sum(), p)
+    assert torch.isfinite(dp).all() and torch.allclose(dp, g, atol=1e-12)
+    if closed:   # the bound approaches the truth far away
+        assert d[1].item() > 0.9 * truth[1]
+
+
+def test_float32_and_batched_shapes(field):
+    _, sdf = field
+    p64 = near_points(field[0].obstacles, 60).reshape(3, 4, 5, 3)
+    d64, g64 = sdf.query(p64)
+    d32, g32 = sdf.query(p64.float())
+    assert d32.dtype == torch.float32 and d32.shape == (3, 4, 5) and g32.shape == (3, 4, 5, 3)
+    assert torch.allclose(d32.double(), d64, atol=1e-5)
+    assert sdf.to(dtype=torch.float32).query(p64.float(), "gradmean26")[0].dtype == torch.float32
+
+
+def test_movable_obstacle_pose_is_a_differentiable_input(tmp_path):
+    obstacles = primitives(movable=True)
+    scene = Scene("mov", obstacles, BOUNDS, RES)
+    sdf = SDF.build(scene, cache_dir=tmp_path)
+    assert sdf.static is not None and list(sdf.movable) == ["ball"]
+    pose = make_pose((0.1, 0.1, 0.5)).requires_grad_(True)
+    p = torch.tensor([[0.1031, 0.0913, 0.6477], [0.2527, 0.1069, 0.5043], [0.0037, -0.0071, 0.4969]],
+                     dtype=torch.float64)
+    d, g = sdf.query(p, obstacle_poses={"ball": pose})
+    moved = [obstacles[0], obstacles[2], obstacles[3],
+             Obstacle("ball", "sphere", pose.detach(), (0.1,))]
+    assert np.allclose(d.detach().numpy(), exact(moved, p.numpy()), atol=0.2 * RES)
+    (dpose,) = torch.autograd.grad(d.sum(), pose)
+    eps = 1e-6
+    for k in range(3):
+        e = torch.zeros(4, 4, dtype=torch.float64)
+        e[k, 3] = eps
+        fd = (sdf.query(p, obstacle_poses={"ball": pose.detach() + e})[0].sum()
+              - sdf.query(p, obstacle_poses={"ball": pose.detach() - e})[0].sum()) / (2 * eps)
+        assert abs(fd.item() - dpose[k, 3].item()) < 1e-5
+    # a batch of poses broadcasts over the leading dimension of the points
+    poses = torch.stack([make_pose((0.1, 0.1, 0.5)), make_pose((0.1, 0.1, 0.1))])
+    db, _ = sdf.query(p.expand(2, 3, 3), obstacle_poses={"ball": poses})
+    assert torch.allclose(db[0], d.detach()) and not torch.allclose(db[1], d.detach())
+    with pytest.raises(ConfigError, match="not movable"):
+        sdf.query(p, obstacle_poses={"box": pose})
+
+
+def test_mesh_field_matches_analytic_box(tmp_path):
+    mesh = trimesh.creation.box([0.3, 0.2, 0.16])
+    rot = rotvec_to_matrix([0.2, -0.1, 0.5])
+    pose = make_pose((0.1, 0.05, 0.3), rot)
+    scene = Scene("mesh", [Obstacle("m", "mesh", pose, mesh=mesh)], BOUNDS, RES)
+    sdf = SDF.build(scene, use_cache=False)
+    box = Obstacle("b", "box", pose, (0.3, 0.2, 0.16))
+    rng = np.random.default_rng(2)
+    p = rng.uniform(BOUNDS[0], BOUNDS[1], size=(3000, 3))
+    truth = obstacle_distance(box, p)
+    d, _ = sdf.query(torch.from_numpy(p))
+    err = np.abs(d.numpy() - truth)
+    near = np.abs(truth) < 0.04
+    assert err[near].max() < 0.5 * RES          # exact band + trilinear
+    assert err.max() < 1.5 * RES                # distance transform far away
+    assert (d.numpy() < 0).sum() == pytest.approx((truth < 0).sum(), rel=0.1)
+
+
+def test_empty_scene_is_far_everywhere():
+    sdf = SDF.build(Scene("empty", [], BOUNDS, RES), use_cache=False)
+    d, g = sdf.query(torch.zeros(5, 3))
+    assert torch.all(d == FAR) and torch.all(g == 0)
+
+
+def test_cache_hit_and_invalidation(tmp_path):
+    scene = Scene("c", primitives(), BOUNDS, 0.05)
+    first = SDF.build(scene, cache_dir=tmp_path)
+    again = SDF.build(scene, cache_dir=tmp_path)
+    assert not first.from_cache and again.from_cache and again.key == first.key
+    assert np.array_equal(again.static.values, first.static.values)
+    assert content_key(scene, 0.04, scene.bounds) != first.key
+    assert content_key(scene, 0.05, ((-1, -1, -1), (1, 1, 1))) != first.key
+    changed = Scene("c", primitives()[:3] + [Obstacle("floor", "plane", make_pose((0, 0, -0.11)))], BOUNDS, 0.05)
+    rebuilt = SDF.build(changed, cache_dir=tmp_path)
+    assert not rebuilt.from_cache and rebuilt.key != first.key
+    (tmp_path / f"{first.key}.npz").write_bytes(b"corrupt")
+    assert not SDF.build(scene, cache_dir=tmp_path).from_cache
+
+
+def test_mesh_bytes_are_part_of_the_key(tmp_path):
+    path = tmp_path / "m.stl"
+    trimesh.creation.box([0.1, 0.1, 0.1]).export(path)
+    mesh = trimesh.load(path, force="mesh")
+    scene = Scene("m", [Obstacle("m", "mesh", make_pose(), mesh_path=path, mesh=mesh)], BOUNDS, 0.05)
+    key = content_key(scene, 0.05, BOUNDS)
+    trimesh.creation.box([0.1, 0.1, 0.12]).export(path)
+    assert content_key(scene, 0.05, BOUNDS) != key
+
+
+def test_bad_method_and_grid_are_config_errors(field):
+    _, sdf = field
+    with pytest.raises(ConfigError, match="unknown SDF lookup method"):
+        sdf.query(torch.zeros(1, 3), method="nearest")
+    with pytest.raises(ConfigError, match="bad SDF grid"):
+        SDF.build(Scene("x", [], BOUNDS, RES), resolution=-1.0, use_cache=False)
