@@ -1,0 +1,130 @@
+"""Exact checker: hand-computed distances, mesh vs analytic box, and trajectories through/around a wall."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from spidp.planner.checker import (box_distance, check_trajectory, cylinder_distance, densify,
+                                   mesh_distance, obstacle_distance, sphere_distance)
+from spidp.planner.scene import Obstacle, Scene, load_scene, make_pose, rotvec_to_matrix
+
+SCENES = Path(__file__).resolve().parents[1] / "examples" / "scenes"
+
+
+class YawLiftArm:
+    """Test robot: joint 0 turns a horizontal arm about z, joint 1 lifts it (prismatic).
+    Spheres (r = 0.05) at 0.4 m and 0.6 m along the arm at height 0.3 + q1, plus a base sphere."""
+
+    dof = 2
+    lower = torch.tensor([-math.pi, -0.2], dtype=torch.float64)
+    upper = torch.tensor([math.pi, 0.6], dtype=torch.float64)
+    n_spheres = 3
+    sphere_link_names = ["base", "arm", "arm"]
+
+    def spheres(self, q, attachment=None):
+        q = torch.as_tensor(q, dtype=torch.float64)
+        yaw, lift = q[..., 0], q[..., 1]
+        rho = torch.tensor([0.4, 0.6], dtype=torch.float64)
+        arm = torch.stack([rho * torch.cos(yaw)[..., None], rho * torch.sin(yaw)[..., None],
+                           (0.3 + lift)[..., None].expand(*lift.shape, 2)], -1)
+        base = torch.tensor([0.0, 0.0, 0.05], dtype=torch.float64).expand(*q.shape[:-1], 1, 3)
+        return torch.cat([base, arm], -2), torch.full((3,), 0.05, dtype=torch.float64)
+
+
+WALL = Obstacle("wall", "box", make_pose((0.5, 0.0, 0.3)), (0.4, 0.02, 0.4))   # top at z = 0.5
+FLOOR = Obstacle("floor", "plane", make_pose((0, 0, 0)))
+
+
+def test_primitive_distances_by_hand():
+    p = np.array([[1.0, 0, 0], [1.0, 1.0, 1.0], [0.1, 0, 0], [0, 0, 0]])
+    assert np.allclose(box_distance(p, (1, 1, 1)), [0.5, math.sqrt(3) * 0.5, -0.4, -0.5])
+    assert np.allclose(sphere_distance(p, 0.5), [0.5, math.sqrt(3) - 0.5, -0.4, -0.5])
+    q = np.array([[0.3, 0, 0], [0, 0, 0.5], [0.3, 0, 0.5], [0.05, 0, 0], [0, 0.4, 0.0]])
+    assert np.allclose(cylinder_distance(q, 0.1, 0.6), [0.2, 0.2, math.hypot(0.2, 0.2), -0.05, 0.3])
+    tilted = Obstacle("p", "plane", make_pose((0, 0, 1.0), rotvec_to_matrix([math.pi / 2, 0, 0])))
+    assert np.allclose(obstacle_distance(tilted, np.array([[0, -2.0, 5.0], [0, 1.0, 0]])), [2.0, -1.0])
+    shifted = Obstacle("b", "box", make_pose((1, 2, 3), rotvec_to_matrix([0, 0, math.pi / 2])), (2, 1, 1))
+    assert np.allclose(obstacle_distance(shifted, np.array([[1, 4, 3], [2, 2, 3]])), [1.0, 0.5])
+
+
+def test_mesh_distance_equals_analytic_box():
+    rot = rotvec_to_matrix([0.3, -0.7, 0.2])
+    mesh = trimesh.creation.box([0.3, 0.2, 0.1])
+    pose = make_pose((0.1, -0.2, 0.4), rot)
+    as_mesh = Obstacle("m", "mesh", pose, mesh=mesh)
+    as_box = Obstacle("b", "box", pose, (0.3, 0.2, 0.1))
+    p = np.random.default_rng(0).normal([0.1, -0.2, 0.4], 0.15, size=(2000, 3))
+    assert np.allclose(obstacle_distance(as_mesh, p), obstacle_distance(as_box, p), atol=1e-9)
+    assert (obstacle_distance(as_mesh, p) < 0).sum() > 50
+    unsigned = mesh_distance(p, mesh, signed=False)
+    assert np.all(unsigned >= 0)
+
+
+def test_densify_respects_the_joint_step():
+    q = np.array([[0.0, 0.0], [0.1, -0.05], [0.1, -0.05], [0.35, 0.0]])
+    dense, where = densify(q, 0.01)
+    assert np.abs(np.diff(dense, axis=0)).max() <= 0.01 + 1e-12
+    assert np.allclose(dense[0], q[0]) and np.allclose(dense[-1], q[-1]) and where[-1] == 3
+
+
+def test_trajectory_through_the_wall_is_flagged_at_the_right_time():
+    scene = Scene("wall", [WALL, FLOOR])
+    q = np.array([[-0.5, 0.0], [0.5, 0.0]])
+    result = check_trajectory(YawLiftArm(), scene, q, max_joint_step=0.0005)
+    assert not result.collision_free and result.ignored_spheres == [0]
+    contact = result.first_contact
+    # the inner sphere (rho 0.4) touches the wall face y = -0.01 first: 0.4 sin(yaw) = -0.06
+    yaw = math.asin(-0.06 / 0.4)
+    assert contact.time_fraction == pytest.approx((yaw + 0.5) / 1.0, abs=0.001)
+    assert (contact.sphere, contact.link, contact.obstacle, contact.segment) == (1, "arm", "wall", 0)
+    assert contact.penetration == pytest.approx(0.0, abs=0.001)
+    # deepest: the outer sphere, centred in the wall at yaw 0 (0.01 + 0.05 inside)
+    assert result.min_distance == pytest.approx(-0.06, abs=1e-6)
+
+
+def test_trajectory_around_the_wall_is_clean():
+    scene = Scene("wall", [WALL, FLOOR])
+    q = np.array([[-0.5, 0.0], [-0.5, 0.4], [0.5, 0.4], [0.5, 0.0]])
+    result = check_trajectory(YawLiftArm(), scene, q)
+    side = 0.4 * math.sin(0.5) - 0.01 - 0.05
+    assert result.collision_free and result.first_contact is None
+    assert result.min_distance == pytest.approx(side, abs=1e-9)
+    assert result.per_waypoint[0] == pytest.approx(side, abs=1e-9)
+    assert result.per_segment[1] == pytest.approx(0.7 - 0.5 - 0.05, abs=1e-9)   # over the top
+    assert not check_trajectory(YawLiftArm(), scene, q, margin=0.2).collision_free
+
+
+def test_base_spheres_count_when_asked():
+    scene = Scene("floor", [FLOOR])
+    result = check_trajectory(YawLiftArm(), scene, np.zeros((2, 2)), ignore_base=False)
+    assert result.first_contact.link == "base" and result.first_contact.time_fraction == 0.0
+    assert result.min_distance == pytest.approx(0.0)
+
+
+def test_movable_obstacle_pose_override():
+    scene = Scene("wall", [Obstacle("wall", "box", WALL.pose, WALL.size, movable=True)])
+    q = np.array([[-0.5, 0.0], [0.5, 0.0]])
+    lifted = make_pose((0.5, 0.0, 1.0))
+    assert check_trajectory(YawLiftArm(), scene, q, obstacle_poses={"wall": lifted}).collision_free
+
+
+def test_ur5_checker_agrees_with_the_sdf():
+    from spidp.planner.robot import Robot
+    from spidp.planner.sdf import SDF
+
+    robot = Robot.ur5()
+    scene = load_scene(SCENES / "table_cupboard.toml")
+    q = torch.tensor([[0.0, -1.2, 1.0, -1.4, -1.57, 0.0], [0.4, -1.0, 1.3, -1.8, -1.57, 0.3]],
+                     dtype=torch.float64)
+    result = check_trajectory(robot, scene, q)
+    sdf = SDF.build(scene, resolution=0.02, use_cache=False)
+    centers, radii = robot.spheres(q)
+    d, _ = sdf.query(centers)
+    d = d - radii
+    d[:, result.ignored_spheres] = math.inf
+    assert np.allclose(d.min(dim=1).values.numpy(), result.per_waypoint, atol=0.01)
