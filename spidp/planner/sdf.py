@@ -27,7 +27,7 @@ from .checker import local_distance, triangle_distance, winding_number
 from .scene import Obstacle, Scene
 
 METHODS = ("trilinear", "gradmean26")
-DEFAULT_METHOD = "trilinear"  # more accurate and as fast as gradmean26: see bench/sdf.py, docs/scenes.md
+DEFAULT_METHOD = "trilinear"  # its gradient is the true derivative of its value (finite-difference-consistent); see docs/scenes.md
 FAR = 1.0e3                  # distance (m) reported by a scene without obstacles
 _FORMAT = "spidp-sdf-2"
 _MOVABLE_MARGIN = 0.1        # m of free space kept around a movable obstacle in its own grid
