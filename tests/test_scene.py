@@ -84,7 +84,11 @@ def test_rotation_helpers_agree():
 def test_shipped_scenes_load(name):
     scene = load_scene(SCENES / f"{name}.toml")
     assert scene.name == name and scene.obstacles
-    assert any(o.name == "table" for o in scene.obstacles)
+    tables = [o for o in scene.obstacles if o.name.startswith("table")]
+    assert tables and all(float(o.pose[2, 3]) + o.size[2] / 2 <= 1e-9 for o in tables)
+    # the table keeps clear of the robot's base axis (see docs/robot-model.md)
+    assert all(max(abs(float(o.pose[0, 3])) - o.size[0] / 2, abs(float(o.pose[1, 3])) - o.size[1] / 2) >= 0.15 - 1e-9
+               for o in tables)
 
 
 def test_engine_block_scene_has_task_and_watertight_mesh():
@@ -95,7 +99,8 @@ def test_engine_block_scene_has_task_and_watertight_mesh():
     holes = scene.meta["task"]["hole"]
     assert sorted(h["diameter"] for h in holes) == [0.010, 0.012, 0.016]
     assert scene.meta["task"]["position_uncertainty"] == 0.004
-    assert 6 <= len(load_scene(SCENES / "cluttered_cell.toml").obstacles) - 1 <= 10
+    clutter = [o for o in load_scene(SCENES / "cluttered_cell.toml").obstacles if not o.name.startswith("table")]
+    assert 6 <= len(clutter) <= 10
 
 
 @pytest.mark.parametrize("edit, message, line", [
