@@ -87,7 +87,7 @@ def test_shipped_scenes_load(name):
     tables = [o for o in scene.obstacles if o.name.startswith("table")]
     assert tables and all(float(o.pose[2, 3]) + o.size[2] / 2 <= 1e-9 for o in tables)
     # the table keeps clear of the robot's base axis (see docs/robot-model.md)
-    assert all(max(abs(float(o.pose[0, 3])) - o.size[0] / 2, abs(float(o.pose[1, 3])) - o.size[1] / 2) >= 0.15 - 1e-9
+    assert all(max(abs(float(o.pose[0, 3])) - o.size[0] / 2, abs(float(o.pose[1, 3])) - o.size[1] / 2) >= 0.25 - 1e-9
                for o in tables)
 
 
