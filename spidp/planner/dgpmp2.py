@@ -61,6 +61,10 @@ class PlannerConfig:
     epsilon: float = 0.03           # safety distance of the collision hinge (m)
     velocity_limits: bool = True
     r0: float = 0.3
+    schedule_margin: float = 0.0    # r is held while some sphere's SDF clearance is below this (m).
+    # The paper holds r while the hinge error (clearance < epsilon) is positive; spheres near the
+    # mounting surface (e.g. the shoulder over the table) sit in the epsilon band in every
+    # configuration, so that rule never lets r decay. Set to cfg.epsilon for the paper's rule.
     decay: float = 0.9
     r_min: float = 0.0
     patience: int = 25
@@ -112,6 +116,7 @@ class _Batch:
     sdf_groups: list[tuple[object, dict | None, list[int]]]
     has_sdf: Tensor        # (B,)
     attachment: object | None
+    moving: Tensor         # (S,) 1 for spheres some joint moves; base-fixed ones are left out
     init: Tensor           # (B, T, n)
     inputs: list[Tensor] = field(default_factory=list)   # tensors that require grad
 
@@ -205,9 +210,20 @@ def _prepare(robot, probs: list, idx: list[int], cfg: PlannerConfig) -> _Batch:
     inputs += [v for p in probs if p.obstacle_poses for v in p.obstacle_poses.values() if v.requires_grad]
     batch = _Batch(idx, t, start, goal_q, has_pose.new_tensor([p.goal_q is not None for p in probs]), goal_pose,
                    has_pose, demo, has_demo, phi[:, None], qinv[:, None], list(sdf_groups.values()), has_sdf,
-                   probs[0].attachment, init, inputs)
+                   probs[0].attachment, _moving_spheres(robot, probs[0].attachment, start), init, inputs)
     _check_endpoints(robot, batch, cfg)
     return batch
+
+
+def _moving_spheres(robot, attachment, like: Tensor) -> Tensor:
+    """Mask of spheres that can move: base-fixed spheres touch the mounting surface in every plan
+    and no plan can change that (the exact checker ignores the same ones)."""
+    from .checker import fixed_spheres
+    n = robot.spheres(like[:1], attachment)[1].shape[0]
+    mask = torch.ones(n, dtype=like.dtype, device=like.device)
+    fixed = torch.as_tensor(fixed_spheres(robot, attachment), dtype=torch.long)
+    mask[fixed.to(like.device)] = 0.0
+    return mask
 
 
 def _demo_poses(p, t: int, dtype, dev) -> Tensor:
@@ -242,7 +258,7 @@ def _sphere_clearance(robot, batch: _Batch, q: Tensor, cfg: PlannerConfig) -> tu
         m = torch.tensor(members, device=q.device)
         dd, _ = _query(sdf, centers[m], poses, cfg)
         dist = dist.index_copy(0, m, dd)
-    return dist - radii, radii
+    return torch.where(batch.moving > 0, dist - radii, math.inf), radii
 
 
 def _check_endpoints(robot, batch: _Batch, cfg: PlannerConfig) -> None:
@@ -311,10 +327,12 @@ def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
             dist = dist.index_copy(0, m, dd)
             grad = grad.index_copy(0, m, gg)
         hc, jc = collision_error(dist, grad, radii, cjac, cfg.epsilon)
-        w = (batch.has_sdf / cfg.sigma_obs**2)[:, None, None].expand_as(hc)
-        ne.add_q_factor("collision", hc, jc, w)
+        hc = hc * batch.moving
+        w = (batch.has_sdf / cfg.sigma_obs**2)[:, None, None] * batch.moving
+        ne.add_q_factor("collision", hc, jc, w.expand_as(hc))
         coll = (hc * batch.has_sdf[:, None, None]).flatten(1).sum(1)
-        clearance = torch.where(batch.has_sdf > 0, (dist - radii).flatten(1).amin(1), clearance)
+        gap = torch.where(batch.moving > 0, dist - radii, math.inf)
+        clearance = torch.where(batch.has_sdf > 0, gap.flatten(1).amin(1), clearance)
     if bool(batch.has_demo.any()):
         pose, jac = robot.tcp_jacobian(q)
         e, je = pose_error(pose, jac, batch.demo)
@@ -340,7 +358,7 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
     last_step = theta.new_zeros(b)
     with torch.set_grad_enabled(cfg.grad_mode == "unrolled" and torch.is_grad_enabled()):
         for j in range(cfg.j_max):
-            ne, coll, _ = _linearize(robot, batch, theta, cfg)
+            ne, coll, clear = _linearize(robot, batch, theta, cfg)
             dd, ll, g = ne.assemble()
             with torch.no_grad():
                 fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
@@ -353,6 +371,7 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
             with torch.no_grad():
                 cost = ne.total_cost().detach()
                 coll = coll.detach()
+                touching = clear.detach() < cfg.schedule_margin  # spheres closer than this: hold r
                 full = step.detach().abs().flatten(1).amax(1)
                 last_step = torch.where(active, full, last_step)
                 iters = iters + active.long()
@@ -362,14 +381,14 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
                 hist = torch.cat((hist[1:], cost[None]))
                 old = hist[0]
                 stationary = full < cfg.step_tol
-                converged = stationary | ((coll == 0) & (rate * full < cfg.step_tol))
+                converged = stationary | (~touching & (rate * full < cfg.step_tol))
                 stall = (coll > 0) & (since_coll >= cfg.patience)
                 slow = torch.isfinite(old) & ((old - cost) < cfg.rel_tol * old)
                 stop = active & (converged | stall | slow)
                 reason = torch.where(stop, torch.where(stationary, 4, torch.where(converged, 1, torch.where(stall, 2, 3))),
                                      reason)
                 active = active & ~stop
-                r = torch.where(coll > 0, r, (r * cfg.decay).clamp_min(cfg.r_min))
+                r = torch.where(touching, r, (r * cfg.decay).clamp_min(cfg.r_min))
             if (j + 1) % cfg.check_every == 0 and not bool(active.any()):
                 break
     if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():

@@ -1,0 +1,153 @@
+"""DGPMP2-ND benchmark: a fixed, seeded set of UR5 problems in the example scenes.
+
+Every problem has collision-free start and goal configurations (exact checker) and at least half
+of them have a colliding straight-line initialization (exact checker); problems are drawn, seeded,
+until that holds. Success = the plan is collision-free by the exact checker and the TCP ends within
+1 mm / 0.01 rad of the goal. Prints a per-scene table and a final JSON line.
+
+    .venv/bin/python bench/planner.py [--quick] [--per-scene N]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from spidp.planner.checker import check_trajectory
+from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, plan
+from spidp.planner.lie import so3_log
+from spidp.planner.robot import Robot
+from spidp.planner.scene import load_scene
+from spidp.planner.sdf import SDF
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ["table_cupboard", "engine_block", "cluttered_cell"]
+# Sampling box for configurations: base yaw anywhere, shoulder lifting the arm over the table,
+# elbow either way, wrist joints moderate.
+Q_LO = torch.tensor([-math.pi, -2.6, -2.6, -math.pi, -math.pi, -math.pi])
+Q_HI = torch.tensor([math.pi, -0.5, 2.6, math.pi, math.pi, math.pi])
+
+
+def draw_problems(robot, scene, sdf, n: int, gen: torch.Generator, max_draws: int = 4000):
+    """n problems (start, goal) with free endpoints, at least half with a colliding straight line."""
+    colliding, free = [], []
+    need_coll = (n + 1) // 2
+    for _ in range(max_draws):
+        if len(colliding) >= need_coll and len(colliding) + len(free) >= n:
+            break
+        a, b = (Q_LO + torch.rand(6, generator=gen, dtype=torch.float64) * (Q_HI - Q_LO) for _ in range(2))
+        if not all(check_trajectory(robot, scene, q[None]).collision_free for q in (a, b)):
+            continue
+        # the planner's own start/goal check uses its SDF: skip configurations it calls touching
+        if float(sdf_clearance(robot, sdf, torch.stack((a, b)))) <= 0:
+            continue
+        line_free = check_trajectory(robot, scene, torch.stack((a, b)), max_joint_step=0.02).collision_free
+        if not line_free and len(colliding) < n - min(len(free), n - need_coll):
+            colliding.append((a, b))
+        elif line_free and len(free) < n - need_coll:
+            free.append((a, b))
+    probs = colliding + free
+    if len(probs) < n or len(colliding) < need_coll:
+        raise RuntimeError(f"could only draw {len(probs)} problems ({len(colliding)} colliding)")
+    return probs[:n], len(colliding)
+
+
+def sdf_clearance(robot, sdf, q):
+    from spidp.planner.checker import fixed_spheres
+    c, r = robot.spheres(q)
+    d, _ = sdf.query(c)
+    keep = torch.ones(r.shape[0], dtype=torch.bool)
+    keep[torch.as_tensor(fixed_spheres(robot), dtype=torch.long)] = False
+    return (d - r)[..., keep].min()
+
+
+def goal_ok(robot, q_end, goal_q) -> bool:
+    a, b = robot.tcp_pose(q_end), robot.tcp_pose(goal_q)
+    pos = (a[:3, 3] - b[:3, 3]).norm().item()
+    rot = so3_log(b[:3, :3].mT @ a[:3, :3]).norm().item()
+    return pos < 1e-3 and rot < 0.01
+
+
+def timed(fn, repeat: int = 1) -> tuple[float, object]:
+    best, out = math.inf, None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best * 1e3, out
+
+
+def fwd_bwd(robot, problems, cfg):
+    goals = [p.goal_q.clone().requires_grad_(True) for p in problems]
+    ps = [PlanProblem(p.start, goal_q=g, sdf=p.sdf, n_waypoints=p.n_waypoints) for p, g in zip(problems, goals)]
+    res = plan(robot, ps, cfg)
+    loss = sum(r.q.sum() + 0.1 * r.qd.sum() for r in res)
+    loss.backward()
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="3 problems per scene, for a smoke run")
+    ap.add_argument("--per-scene", type=int, default=20)
+    args = ap.parse_args()
+    per_scene = 3 if args.quick else args.per_scene
+    torch.set_default_dtype(torch.float64)
+    robot = Robot.ur5()
+    cfg = PlannerConfig()
+    gen = torch.Generator().manual_seed(1234)
+    rows, all_fwd, all_fb = [], [], {"implicit": [], "unrolled": []}
+    iters_all, success_all, problems_all = [], [], []
+    for name in SCENES:
+        scene = load_scene(ROOT / "examples" / "scenes" / f"{name}.toml")
+        sdf = SDF.build(scene)
+        try:
+            pairs, n_coll = draw_problems(robot, scene, sdf, per_scene, gen)
+        except RuntimeError as exc:
+            raise SystemExit(f"{name}: {exc}") from None
+        probs = [PlanProblem(a, goal_q=b, sdf=sdf, n_waypoints=32) for a, b in pairs]
+        problems_all.extend(probs)
+        succ, iters, fwd = [], [], []
+        for p in probs:
+            with torch.no_grad():
+                ms, res = timed(lambda: plan(robot, [p], cfg)[0])
+            exact = check_trajectory(robot, scene, res.q)
+            succ.append(exact.collision_free and goal_ok(robot, res.q[-1], p.goal_q))
+            iters.append(res.iterations)
+            fwd.append(ms)
+        for mode in ("implicit", "unrolled"):
+            mcfg = PlannerConfig(grad_mode=mode)
+            for p in probs:
+                all_fb[mode].append(timed(lambda: fwd_bwd(robot, [p], mcfg))[0])
+        rows.append((name, len(probs), n_coll, sum(succ), statistics.median(iters), statistics.median(fwd)))
+        all_fwd += fwd
+        iters_all += iters
+        success_all += succ
+    batch = problems_all[:16]
+    b16 = {m: timed(lambda: fwd_bwd(robot, batch, PlannerConfig(grad_mode=m)), repeat=2)[0]
+           for m in ("implicit", "unrolled")}
+    print(f"{'scene':16s} {'n':>3s} {'line-coll':>9s} {'success':>8s} {'med iters':>9s} {'med fwd ms':>10s}")
+    for name, n, nc, s, it, ms in rows:
+        print(f"{name:16s} {n:3d} {nc:9d} {s:5d}/{n:<2d} {it:9.0f} {ms:10.1f}")
+    print(f"batch of {len(batch)} fwd+bwd: implicit {b16['implicit']:.0f} ms, unrolled {b16['unrolled']:.0f} ms")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({
+        "n_problems": len(success_all),
+        "success_rate": round(sum(success_all) / len(success_all), 4),
+        "median_forward_ms": round(statistics.median(all_fwd), 2),
+        "median_fwd_bwd_ms": {m: round(statistics.median(v), 2) for m, v in all_fb.items()},
+        "batch16_fwd_bwd_ms": {m: round(v, 1) for m, v in b16.items()},
+        "median_iterations": statistics.median(iters_all),
+        "peak_rss_mb": round(peak, 1),
+        "torch_threads_while_planning": cfg.cpu_threads,
+    }))
+
+
+if __name__ == "__main__":
+    main()
