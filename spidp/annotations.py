@@ -20,6 +20,7 @@ from .source import SourceText, Span
 KNOWN_VERBS: dict[str, frozenset[str]] = {
     "free": frozenset({"bounds"}),
     "fixed": frozenset(),
+    "plan": frozenset({"demo", "waypoints"}),
 }
 
 BOUNDS_FORMS = "±DELTA, ±[DELTA, ...], [LO, HI] or [[LO, ...], [HI, ...]]"

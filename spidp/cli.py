@@ -30,13 +30,26 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Optimize the numeric parameters of a robot program and write the program "
                     "back, changing only those numbers.")
-    parser.add_argument("program", metavar="PROG", help="the program to optimize")
+    parser.add_argument("program", metavar="PROG", nargs="?", help="the program to optimize")
     parser.add_argument("-o", "--output", metavar="OUT",
                         help="where to write the result (default: PROG with an '.optimized' "
                              "infix, e.g. prog.optimized.script)")
-    parser.add_argument("--iterations", type=_non_negative_int, default=0, metavar="N",
-                        help="optimizer iterations (default 0: write the program unchanged; "
-                             "the optimizer is not part of this version)")
+    parser.add_argument("--iterations", type=_non_negative_int, default=None, metavar="N",
+                        help="SPI-DP iterations (default: [optimizer] iterations of the config, else 50; "
+                             "0 writes the program unchanged)")
+    parser.add_argument("--objective", action="append", default=[], metavar="NAME=WEIGHT",
+                        help="weight of an objective, e.g. --objective cycle_time=1 --objective success=2 "
+                             "(repeatable; see --list-plugins for the names)")
+    parser.add_argument("--scene", metavar="FILE", help="scene file (TOML); default: [scene] file of the config")
+    parser.add_argument("--starts", type=_non_negative_int, default=None, metavar="K",
+                        help="multi-start: optimize K initializations as one batch, keep the best")
+    parser.add_argument("--seed", type=int, default=None, help="random seed (multi-start, task samples)")
+    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate in normalized units")
+    parser.add_argument("--device", default="cpu", help="torch device for the shadow program (cpu or cuda)")
+    parser.add_argument("--report", metavar="FILE.json", help="write a JSON report of the optimization")
+    parser.add_argument("--list-plugins", action="store_true",
+                        help="list the loaded plugins with their frontends, skills and objectives")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--config", metavar="FILE", help="a spidp config file (TOML)")
     parser.add_argument("--frontend", metavar="NAME",
                         help="source language (default: chosen by the file extension)")
@@ -66,8 +79,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code (argparse usage errors exit with 2)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.json and not args.list_params:
-        parser.error("--json needs --list-params")
+    if args.json and not (args.list_params or args.list_plugins):
+        parser.error("--json needs --list-params or --list-plugins")
+    if args.program is None and not args.list_plugins:
+        parser.error("the following arguments are required: PROG")
     try:
         return _run(args)
     except SpidpError as err:
@@ -83,19 +98,26 @@ class _Loaded:
     source: SourceText
     program: Any
     params: list[Any]
+    config: Any = None
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.list_plugins:
+        from .plugins import plugin_listing
+        rows = plugin_listing()
+        print(json.dumps(rows, indent=2) if args.json else _plugins_table(rows))
+        return 0
     prog = Path(args.program)
     out = _output_path(prog, args)
-    if args.iterations > 0:
-        raise ConfigError(f"--iterations {args.iterations}: the optimizer is not available in "
-                          f"this version", notes=["use --iterations 0 (the default)"])
     loaded = _load(prog, args)
     if args.list_params:
         print(_params_json(loaded) if args.json else _params_table(loaded))
         return 0
-    text = emit(loaded.program, {}, loaded.params)
+    values: dict[str, Any] = {}
+    if args.iterations != 0 and any(p.free for p in loaded.params):
+        from .run import optimize_program
+        values = optimize_program(loaded.program, loaded.config, args, loaded.params)
+    text = emit(loaded.program, values, loaded.params)
     if args.diff:
         sys.stdout.write(_diff(loaded.source.text, text, str(prog), str(out or prog)))
     if out is not None:
@@ -149,7 +171,8 @@ def _load(prog: Path, args: argparse.Namespace) -> _Loaded:
         raise SpidpError(f"cannot read: {exc.strerror or exc}", path=str(prog)) from exc
     program = frontend.parse(source.text, str(prog))
     config = load_config(args.config) if args.config else None
-    return _Loaded(source, program, list(find_parameters(program, config)))
+    from .plugins import signature_table
+    return _Loaded(source, program, list(find_parameters(program, config, signature_table())), config)
 
 
 # ---------------------------------------------------------------- output formats
@@ -202,6 +225,16 @@ def _short_value(value: Any, unit: Any) -> str:
     else:
         text = str(value)
     return f"{text} {unit}" if unit else text
+
+
+def _plugins_table(rows: list[dict]) -> str:
+    lines = []
+    for r in rows:
+        lines.append(f"{r['plugin']} ({r['distribution']} {r['version']})")
+        for kind in ("frontends", "skills", "objectives"):
+            if r[kind]:
+                lines.append(f"  {kind}: {', '.join(r[kind])}")
+    return "\n".join(lines)
 
 
 def _diff(old: str, new: str, old_name: str, new_name: str) -> str:

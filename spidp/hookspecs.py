@@ -7,11 +7,15 @@ once per thing it provides.
 """
 from __future__ import annotations
 
-from typing import Callable, Protocol, Sequence
+from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 import pluggy
 
 from . import ir
+
+if TYPE_CHECKING:
+    from .objectives import Objective
+    from .skill import ShadowSkill
 
 PROJECT = "spidp"
 
@@ -43,4 +47,36 @@ def spidp_register_frontends(register: RegisterFrontend) -> None:
 
     A name may be registered only once; an extension claimed by two frontends makes files
     with that extension need ``--frontend``.
+    """
+
+
+class RegisterSkill(Protocol):
+    def __call__(self, skill: "ShadowSkill") -> None: ...
+
+
+class RegisterObjective(Protocol):
+    def __call__(self, name: str, objective: "Objective", description: str) -> None: ...
+
+
+@hookspec
+def spidp_register_skills(register: RegisterSkill) -> None:
+    """Register shadow skills.
+
+    Call ``register(skill)`` once per ``spidp.skill.ShadowSkill`` instance. The skill handles
+    the statement names in ``skill.names``; its typed parameters are the slots of
+    ``skill.signatures`` (``spidp.signatures.Signature``), which are added to the signature
+    table so that the parameter finder knows which arguments of those calls may be optimized.
+    ``skill.bounds`` gives default bounds per slot. A statement name may be handled by one
+    skill only; registering a second one is an error naming both plugins.
+    """
+
+
+@hookspec
+def spidp_register_objectives(register: RegisterObjective) -> None:
+    """Register task objectives.
+
+    Call ``register(name, objective, description)`` once per objective. ``objective(traj, ctx)``
+    takes the predicted ``spidp.shadow.ProgramTrajectory`` and the ``spidp.skill.SkillContext``
+    and returns a differentiable loss per start, shape (K,). Users weight objectives by name:
+    ``--objective NAME=WEIGHT``.
     """

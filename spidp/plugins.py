@@ -14,12 +14,16 @@ from typing import Sequence
 
 import pluggy
 
-from . import builtin_frontends, hookspecs
+from . import builtin_frontends, hookspecs, objectives as builtin_objectives
 from .diagnostics import ConfigError, SpidpError
 from .hookspecs import ParseFunction
 
 AUTOLOAD_ENV = "SPIDP_DISABLE_PLUGIN_AUTOLOAD"
-DEFAULT_PLUGINS = (builtin_frontends,)
+
+
+def _default_plugins() -> tuple:
+    from spidp.skills import builtin as builtin_skills
+    return (builtin_frontends, builtin_skills, builtin_objectives)
 
 
 class PluginError(SpidpError):
@@ -43,8 +47,9 @@ def get_plugin_manager() -> pluggy.PluginManager:
     rebuilds it, e.g. after changing the environment in a test)."""
     pm = pluggy.PluginManager(hookspecs.PROJECT)
     pm.add_hookspecs(hookspecs)
-    for plugin in DEFAULT_PLUGINS:
-        pm.register(plugin, name=f"spidp.{plugin.__name__.rsplit('.', 1)[-1]}")
+    for plugin in _default_plugins():
+        name = plugin.__name__
+        pm.register(plugin, name=name if name.startswith("spidp.") else f"spidp.{name}")
     if not os.environ.get(AUTOLOAD_ENV):
         try:
             pm.load_setuptools_entrypoints(hookspecs.PROJECT)
@@ -114,3 +119,92 @@ def frontend_for(path: str | os.PathLike[str], name: str | None = None) -> Front
     names = ", ".join(f.name for f in claiming)
     raise ConfigError(f"{path}: extension {suffix!r} is claimed by several frontends ({names})",
                       notes=["pass --frontend NAME to choose one"])
+
+
+def _each_impl(hook):
+    """(plugin name, implementation function) of every plain implementation of a hook."""
+    for impl in hook.get_hookimpls():
+        if not (impl.hookwrapper or impl.wrapper):
+            yield impl.plugin_name, impl.function
+
+
+@dataclass(frozen=True)
+class RegisteredSkill:
+    skill: object       # spidp.skill.ShadowSkill
+    plugin: str
+
+
+def skills(pm: pluggy.PluginManager | None = None) -> dict[str, RegisteredSkill]:
+    """Every registered shadow skill by the statement name it handles."""
+    from .skill import ShadowSkill
+
+    pm = pm or get_plugin_manager()
+    found: dict[str, RegisteredSkill] = {}
+    for plugin_name, function in _each_impl(pm.hook.spidp_register_skills):
+        def register(skill, _plugin: str = plugin_name) -> None:
+            if not isinstance(skill, ShadowSkill) or not skill.names:
+                raise PluginError(f"plugin {_plugin} registered {skill!r}, which is not a ShadowSkill "
+                                  f"instance with at least one statement name")
+            for name in skill.names:
+                if name in found:
+                    raise PluginError(f"skill {name!r} registered twice "
+                                      f"(by {found[name].plugin} and by {_plugin})")
+                found[name] = RegisteredSkill(skill, _plugin)
+        function(register=register)
+    return found
+
+
+@dataclass(frozen=True)
+class RegisteredObjective:
+    function: object    # (ProgramTrajectory, SkillContext) -> Tensor (K,)
+    description: str
+    plugin: str
+
+
+def objectives(pm: pluggy.PluginManager | None = None) -> dict[str, RegisteredObjective]:
+    """Every registered objective by name."""
+    pm = pm or get_plugin_manager()
+    found: dict[str, RegisteredObjective] = {}
+    for plugin_name, function in _each_impl(pm.hook.spidp_register_objectives):
+        def register(name: str, objective, description: str = "", _plugin: str = plugin_name) -> None:
+            if not callable(objective) or not isinstance(name, str) or not name.isidentifier():
+                raise PluginError(f"plugin {_plugin} registered a bad objective {name!r}")
+            if name in found:
+                raise PluginError(f"objective {name!r} registered twice (by {found[name].plugin} and by {_plugin})")
+            found[name] = RegisteredObjective(objective, str(description), _plugin)
+        function(register=register)
+    return found
+
+
+def signature_table(pm: pluggy.PluginManager | None = None):
+    """The built-in signature table extended by the signatures of plugin skills."""
+    from .signatures import default_table
+
+    table = default_table()
+    for reg in skills(pm).values():
+        for sig in reg.skill.signatures:
+            if table.lookup(sig.name) is None:
+                table.register(sig)
+    return table
+
+
+def plugin_listing(pm: pluggy.PluginManager | None = None) -> list[dict]:
+    """Loaded plugins with their versions and what each provides (for ``--list-plugins``)."""
+    from . import __version__
+
+    pm = pm or get_plugin_manager()
+    versions = {pm.get_name(plugin): (dist.project_name, dist.version)
+                for plugin, dist in pm.list_plugin_distinfo()}
+    rows: dict[str, dict] = {}
+    for plugin in pm.get_plugins():
+        name = pm.get_name(plugin)
+        dist, version = versions.get(name, ("spidp", __version__))
+        rows[name] = {"plugin": name, "distribution": dist, "version": version,
+                      "frontends": [], "skills": [], "objectives": []}
+    for fe in frontends(pm).values():
+        rows[fe.plugin]["frontends"].append(fe.name)
+    for name, reg in skills(pm).items():
+        rows[reg.plugin]["skills"].append(name)
+    for name, reg in objectives(pm).items():
+        rows[reg.plugin]["objectives"].append(name)
+    return list(rows.values())

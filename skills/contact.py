@@ -1,0 +1,214 @@
+"""Shadow skills for contact: spiral search, insertion and force-controlled placing.
+
+The analytic priors below are smooth in every parameter so that gradients are informative.
+Task quantities (hole position and its uncertainty, capture clearance, force bands, the
+support surface) come from the ``[task]`` table of the scene or config file; the defaults are
+listed in ``TASK_DEFAULTS`` and in docs/skills.md.
+
+SpiralSearch: an Archimedean spiral r = pitch * theta / (2 pi) in the plane normal to the tool
+axis, centred on the TCP position where the search starts (the approach pose), out to the
+spiral extents at ``speed``. The hole is one of M Monte-Carlo samples of the declared
+uncertainty (drawn once per optimization with the seeded generator, so the objective is
+deterministic). A sample is found with probability
+    covered(rho / extent) * capture(pitch) * force_ok(contact_force, speed)
+with smooth sigmoids; the search time to reach radius rho is pi rho^2 / (pitch * speed) and the
+whole pattern takes pi R^2 / (pitch * speed). Success is the mean found probability, duration the
+expected search time (unfound samples take the whole pattern).
+
+Insert: success = sigmoid((F - F_lo)/w) * sigmoid((F_hi - F)/w) * sigmoid((v_max - speed)/w_v);
+duration = depth / speed + settle.
+
+Place: move linearly to the target, then descend under force control until contact with the
+support surface. The gap between the held object's lowest point and the support is measured in
+the scene's SDF (or against ``support_z``), so the duration grows with the distance from the
+target pose to the surface; success depends on the contact force staying in its band.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from spidp.ikgrad import solve_ik
+from spidp.profile import trapezoid_duration
+from spidp.signatures import default_table
+from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
+
+_TABLE = default_table()
+
+TASK_DEFAULTS = {
+    "hole_sigma": 0.001,          # m, isotropic in-plane std. dev. of the hole position
+    "position_uncertainty": 0.0,  # m, the part is offset uniformly by up to +- this along
+    "uncertainty_axis": [1.0, 0.0, 0.0],  # ... this axis (a linear axis)
+    "capture_clearance": 0.001,   # m, the peg drops in when it passes this close to the hole
+    "search_force_min": 5.0,      # N, below this the peg slides over the hole
+    "search_force_per_speed": 400.0,  # N per m/s: a faster search needs more force to drop in
+    "search_force_max": 40.0,     # N, above this stick-slip stalls the search
+    "insert_force_min": 8.0,      # N
+    "insert_force_max": 45.0,     # N, jamming above
+    "insert_speed_max": 0.03,     # m/s
+    "place_force_min": 2.0,       # N
+    "place_force_max": 25.0,      # N, damage above (a wine glass wants less)
+    "place_settle": 0.2,          # s
+    "monte_carlo_samples": 64,
+}
+
+
+def task_value(ctx: SkillContext, key: str):
+    return ctx.task.get(key, TASK_DEFAULTS[key])
+
+
+def _band(x: Tensor, lo: float, hi: float, width: float) -> Tensor:
+    return torch.sigmoid((x - lo) / width) * torch.sigmoid((hi - x) / width)
+
+
+def _scalar(args, name: str, ctx: SkillContext, k: int) -> Tensor:
+    return ctx.tensor(args[name]).reshape(-1).expand(k) if args[name] is not None else None
+
+
+class SpiralSearch(ShadowSkill):
+    names = ("SpiralSearch",)
+    signatures = (_TABLE.lookup("SpiralSearch"),)
+    bounds = {"spiral_extents": (0.001, 0.02), "contact_force": (1.0, 60.0), "pitch": (0.0002, 0.005),
+              "speed": (0.001, 0.05)}
+    doc = "Archimedean spiral search under hole-position uncertainty"
+
+    def hole_samples(self, ctx: SkillContext, centre: Tensor) -> Tensor:
+        """(M, 3) hole positions: the declared hole nearest the initial search centre (``[[task.hole]]``
+        entries with a ``position``; default: the search centre itself) plus Gaussian in-plane
+        noise and a uniform offset of up to +-position_uncertainty along uncertainty_axis."""
+        key = ("hole_samples", id(self))
+        if key not in ctx.cache:
+            m = int(task_value(ctx, "monte_carlo_samples"))
+            gen = ctx.generator or torch.Generator().manual_seed(0)
+            c0 = centre.detach()[0]
+            holes = [ctx.tensor(h["position"]) for h in ctx.task.get("hole", []) if "position" in h]
+            base = min(holes, key=lambda h: float((h - c0).norm())) if holes else c0
+            noise = torch.randn(m, 3, generator=gen, dtype=torch.float64).to(ctx.device, ctx.dtype)
+            noise[:, 2] = 0.0
+            u = 2.0 * torch.rand(m, 1, generator=gen, dtype=torch.float64).to(ctx.device, ctx.dtype) - 1.0
+            axis = ctx.tensor(task_value(ctx, "uncertainty_axis"))
+            ctx.cache[key] = base + noise * float(task_value(ctx, "hole_sigma")) \
+                + u * float(task_value(ctx, "position_uncertainty")) * axis / axis.norm()
+        return ctx.cache[key]
+
+    def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
+        k = state.q.shape[0]
+        tcp = ctx.robot.tcp_pose(state.q)                                # (K, 4, 4)
+        centre, rot = tcp[:, :3, 3], tcp[:, :3, :3]
+        ext = ctx.tensor(args["spiral_extents"])
+        ext = ext.reshape(k if ext.dim() > 1 else 1, -1).expand(k, -1)
+        ex, ey = ext[:, 0], ext[:, -1]
+        force = _scalar(args, "contact_force", ctx, k)
+        pitch = ctx.tensor(args.get("pitch", 0.001)).reshape(-1).expand(k)
+        speed = ctx.tensor(args.get("speed", 0.01)).reshape(-1).expand(k)
+        holes = self.hole_samples(ctx, centre)                           # (M, 3)
+        d = holes[None] - centre[:, None]                                # (K, M, 3)
+        local = (rot.transpose(-1, -2)[:, None] @ d[..., None]).squeeze(-1)
+        rho_e = torch.sqrt((local[..., 0] / ex[:, None]) ** 2 + (local[..., 1] / ey[:, None]) ** 2 + 1e-12)
+        covered = torch.sigmoid((1.0 - rho_e) / 0.05)
+        cap = float(task_value(ctx, "capture_clearance"))
+        capture = torch.sigmoid((2.0 * cap - pitch) / (0.1 * cap))
+        f_min = float(task_value(ctx, "search_force_min")) + float(task_value(ctx, "search_force_per_speed")) * speed
+        force_ok = torch.sigmoid((force - f_min) / 1.0) * torch.sigmoid((float(task_value(ctx, "search_force_max")) - force) / 1.0)
+        found = covered * (capture * force_ok)[:, None]                  # (K, M)
+        area_rate = pitch * speed                                        # m^2/s swept
+        r_equiv2 = (rho_e ** 2) * ex[:, None] * ey[:, None]
+        t_found = math.pi * r_equiv2 / area_rate[:, None]
+        t_full = math.pi * ex * ey / area_rate
+        duration = (found * t_found + (1.0 - found) * t_full[:, None]).mean(-1)
+        success = found.mean(-1)
+        # predicted TCP path: the spiral up to the expected search time
+        n = ctx.samples
+        s = torch.linspace(0.0, 1.0, n, dtype=ctx.dtype, device=ctx.device)
+        r_end = torch.sqrt((duration * area_rate / math.pi).clamp_min(1e-12)).clamp(max=torch.maximum(ex, ey))
+        radius = r_end[:, None] * torch.sqrt(s)[None]
+        theta = 2.0 * math.pi * radius / pitch[:, None]
+        offs = torch.stack((radius * torch.cos(theta), radius * torch.sin(theta), torch.zeros_like(radius)), -1)
+        path = tcp[:, None].expand(k, n, 4, 4).clone()
+        path[..., :3, 3] = centre[:, None] + (rot[:, None] @ offs[..., None]).squeeze(-1)
+        wrench = torch.zeros(k, n, 6, dtype=ctx.dtype, device=ctx.device)
+        wrench[..., 2] = force[:, None]
+        q = state.q[:, None].expand(k, n, -1)
+        return SkillOutput(q=q, tcp=path, wrench=wrench, duration=duration, success=success, end=state,
+                           terms={"contact_force": force})
+
+
+class Insert(ShadowSkill):
+    names = ("Insert",)
+    signatures = (_TABLE.lookup("Insert"),)
+    bounds = {"depth": ("rel", 0.0), "pushing_force": (1.0, 80.0), "speed": (0.001, 0.05)}
+    doc = "force-controlled insertion along the tool axis"
+
+    def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
+        k = state.q.shape[0]
+        depth = _scalar(args, "depth", ctx, k)
+        force = _scalar(args, "pushing_force", ctx, k)
+        speed = ctx.tensor(args.get("speed", 0.01)).reshape(-1).expand(k)
+        success = _band(force, float(task_value(ctx, "insert_force_min")), float(task_value(ctx, "insert_force_max")), 1.5) \
+            * torch.sigmoid((float(task_value(ctx, "insert_speed_max")) - speed) / 0.002)
+        duration = depth.abs() / speed + 0.1
+        tcp0 = ctx.robot.tcp_pose(state.q)
+        end_pose = tcp0.clone()
+        end_pose[:, :3, 3] = tcp0[:, :3, 3] + depth[:, None] * tcp0[:, :3, 2]
+        q1 = solve_ik(ctx.robot, end_pose, state.q, what=f"insertion end at line {stmt.line}",
+                      cache=ctx.cache, key=("ik", stmt.index, "end"))
+        n = ctx.samples
+        s = torch.linspace(0.0, 1.0, n, dtype=ctx.dtype, device=ctx.device)
+        q = state.q[:, None] + s[None, :, None] * (q1 - state.q)[:, None]
+        wrench = torch.zeros(k, n, 6, dtype=ctx.dtype, device=ctx.device)
+        wrench[..., 2] = force[:, None]
+        return SkillOutput(q=q, tcp=ctx.robot.tcp_pose(q), wrench=wrench, duration=duration, success=success,
+                           end=RobotState(q1, state.attachment, state.holding), terms={"contact_force": force})
+
+
+class Place(ShadowSkill):
+    names = ("Place",)
+    signatures = (_TABLE.lookup("Place"),)
+    bounds = {"force": (0.5, 40.0), "speed": (0.005, 0.1)}
+    doc = "move to the target, then descend under force control until contact"
+
+    def support_gap(self, pose: Tensor, state: RobotState, ctx: SkillContext) -> Tensor:
+        """Vertical gap (K,) between the held object's (or the TCP's) lowest point and the support."""
+        att = state.attachment
+        if att is not None:
+            c = (pose[:, None, :3, :3] @ att.centers.to(pose)[None, :, :, None]).squeeze(-1) + pose[:, None, :3, 3]
+            r = att.radii.to(pose)
+        else:
+            c, r = pose[:, None, :3, 3], pose.new_zeros(1)
+        if ctx.sdf is not None:
+            dist, _ = ctx.sdf.query(c)
+            gaps = dist - r
+        else:
+            gaps = c[..., 2] - r - float(ctx.task.get("support_z", 0.0))
+        return -0.002 * torch.logsumexp(-gaps / 0.002, dim=-1)
+
+    def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
+        k = state.q.shape[0]
+        target = ctx.tensor(args["target"]).expand(k, 4, 4)
+        force = ctx.tensor(args.get("force", 10.0)).reshape(-1).expand(k)
+        speed = ctx.tensor(args.get("speed", 0.05)).reshape(-1).expand(k)
+        tcp0 = ctx.robot.tcp_pose(state.q)
+        travel = (target[:, :3, 3] - tcp0[:, :3, 3]).norm(dim=-1)
+        t_move = trapezoid_duration(travel, ctx.tensor(0.25).expand(k), ctx.tensor(1.2).expand(k))
+        gap = self.support_gap(target, state, ctx).clamp_min(0.0)
+        duration = t_move + gap / speed + float(task_value(ctx, "place_settle"))
+        success = _band(force, float(task_value(ctx, "place_force_min")), float(task_value(ctx, "place_force_max")), 1.0)
+        contact = target.clone()
+        contact[:, 2, 3] = target[:, 2, 3] - gap
+        q_t = solve_ik(ctx.robot, target, state.q, what=f"place target at line {stmt.line}",
+                       cache=ctx.cache, key=("ik", stmt.index, "target"))
+        q_c = solve_ik(ctx.robot, contact, q_t, what=f"place contact pose at line {stmt.line}",
+                       cache=ctx.cache, key=("ik", stmt.index, "contact"))
+        n = ctx.samples
+        s = torch.linspace(0.0, 1.0, n, dtype=ctx.dtype, device=ctx.device)[None, :, None]
+        half = n // 2
+        q = torch.cat((state.q[:, None] + s[:, :half] / s[:, half - 1:half] * (q_t - state.q)[:, None],
+                       q_t[:, None] + (s[:, half:] - s[:, half:half + 1]) / (1 - s[:, half:half + 1]).clamp_min(1e-9)
+                       * (q_c - q_t)[:, None]), 1)
+        wrench = torch.zeros(k, n, 6, dtype=ctx.dtype, device=ctx.device)
+        wrench[:, -1, 2] = force
+        return SkillOutput(q=q, tcp=ctx.robot.tcp_pose(q), wrench=wrench, duration=duration, success=success,
+                           end=RobotState(q_c, state.attachment, state.holding),
+                           terms={"contact_force": force, "place_gap": gap})

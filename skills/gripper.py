@@ -1,0 +1,40 @@
+"""Gripper skills: Grasp attaches the task's object to the flange for all later planning,
+Release detaches it. Both take a fixed time (``[task] gripper_time``, default 0.5 s)."""
+from __future__ import annotations
+
+from spidp.planner.robot import Attachment
+from spidp.signatures import default_table
+from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold
+
+_TABLE = default_table()
+OBJECTS = {"cup": Attachment.cup, "wine_glass": Attachment.wine_glass}
+
+
+def task_object(ctx: SkillContext) -> tuple[str, Attachment]:
+    """The object a grasp picks up: ``[task] object`` names a standard one (cup, wine_glass)."""
+    name = str(ctx.task.get("object", "cup"))
+    if name not in OBJECTS:
+        from spidp.diagnostics import ConfigError
+        raise ConfigError(f"unknown task object {name!r}", notes=[f"known objects: {', '.join(sorted(OBJECTS))}"])
+    return name, OBJECTS[name]().to(device=ctx.device, dtype=ctx.dtype)
+
+
+class Grasp(ShadowSkill):
+    names = ("Grasp",)
+    signatures = (_TABLE.lookup("Grasp"),)
+    bounds = {"width": ("rel", 0.0), "force": (5.0, 100.0)}
+    doc = "close the gripper and attach the task object"
+
+    def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
+        name, obj = task_object(ctx)
+        end = RobotState(state.q, obj, name)
+        return hold(state, ctx, float(ctx.task.get("gripper_time", 0.5)), end=end)
+
+
+class Release(ShadowSkill):
+    names = ("Release",)
+    signatures = (_TABLE.lookup("Release"),)
+    doc = "open the gripper and detach the held object"
+
+    def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
+        return hold(state, ctx, float(ctx.task.get("gripper_time", 0.5)), end=RobotState(state.q, None, None))

@@ -1,0 +1,167 @@
+"""Shadow skills for motions: URScript movej/movel/movep and the pseudocode MoveArm family.
+
+Semantics (documented in docs/skills.md):
+- movej: joint-space move; the target is a joint vector or a pose (solved by IK from the
+  current configuration). Duration follows UR's trapezoidal profile on the leading joint's
+  distance with ``v`` (rad/s) and ``a`` (rad/s^2); ``t > 0`` overrides it.
+- movel / movep: straight TCP line; duration from the TCP distance with ``v`` (m/s) and ``a``
+  (m/s^2). The predicted TCP samples lie on the line; the joint samples interpolate the start
+  and end configurations (an approximation of the controller's Cartesian interpolation).
+- A blend radius ``r > 0`` lets the robot pass the target without stopping: the saved time is
+  modelled as ``v/(2a) * (1 - exp(-r a / v^2))``, at most the deceleration phase.
+- MoveArm / Approach / Transfer / Depart: MoveArm moves in joint space and plans by default;
+  Approach, Depart and Transfer move linearly unless planned. A planned motion goes through
+  DGPMP2-ND with the scene, the held object and an optional demonstration; the gradient of the
+  planned path reaches the target pose through the planner.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from spidp.ikgrad import solve_ik
+from spidp.planner.lie import so3_exp, so3_log
+from spidp.profile import trapezoid_duration, trapezoid_fraction
+from spidp.signatures import default_table
+from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
+
+_TABLE = default_table()
+
+
+def _is_pose(value: Tensor) -> bool:
+    return value.dim() >= 2 and tuple(value.shape[-2:]) == (4, 4)
+
+
+def _blend_saving(r: Tensor, v: Tensor, a: Tensor) -> Tensor:
+    ramp = v / (2.0 * a.clamp_min(1e-6))
+    return ramp * (1.0 - torch.exp(-r.clamp_min(0.0) * a / (v * v).clamp_min(1e-9)))
+
+
+def _interp_pose(t0: Tensor, t1: Tensor, frac: Tensor) -> Tensor:
+    """Poses on the straight line from t0 to t1 (K,4,4) at fractions (K, N): linear position,
+    geodesic rotation."""
+    p = t0[:, None, :3, 3] + frac[..., None] * (t1[:, None, :3, 3] - t0[:, None, :3, 3])
+    delta = so3_log(t1[:, :3, :3] @ t0[:, :3, :3].transpose(-1, -2))          # (K, 3)
+    rot = so3_exp(frac[..., None] * delta[:, None, :]) @ t0[:, None, :3, :3]
+    out = t0[:, None].expand(-1, frac.shape[1], 4, 4).clone()
+    out[..., :3, :3] = rot
+    out[..., :3, 3] = p
+    return out
+
+
+class _Motion(ShadowSkill):
+    """Common machinery: resolve the target to joints, time the move, sample it, plan if asked."""
+
+    target_slot = "q"
+    joint_space = True       # duration from joint distance (rad) instead of TCP distance (m)
+    plans_by_default = False
+    bounds = {"a": (0.05, 3.0), "v": (0.01, 3.14), "t": (0.0, 10.0), "r": (0.0, 0.05)}
+
+    def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
+        robot = ctx.robot
+        target = args.get(self.target_slot)
+        if target is None:
+            # A target computed at run time (pose_trans(...), get_actual_tcp_pose()) cannot be predicted:
+            # the statement is kept in place with no motion and no time, and the report says so.
+            return self._stay(state, ctx)
+        k = state.q.shape[0]
+        if _is_pose(target):
+            pose = target.expand(k, 4, 4)
+            q1 = solve_ik(robot, pose, state.q, what=f"{stmt.name} target at line {stmt.line}",
+                          cache=ctx.cache, key=("ik", stmt.index, "target"))
+        else:
+            q1 = target.expand(k, robot.dof)
+        v, a = self._speed(args, ctx, k), self._accel(args, ctx, k)
+        if self._planned(stmt, args):
+            return self._planned_motion(stmt, state, q1, pose if _is_pose(target) else None, v, a, ctx)
+        tcp0 = robot.tcp_pose(state.q)
+        tcp1 = robot.tcp_pose(q1)
+        if self.joint_space:
+            dist = (q1 - state.q).abs().amax(-1)
+        else:
+            dist = (tcp1[:, :3, 3] - tcp0[:, :3, 3]).norm(dim=-1)
+        duration = self._duration(args, dist, v, a, k, ctx)
+        s = torch.linspace(0.0, 1.0, ctx.samples, dtype=state.q.dtype, device=state.q.device).expand(k, -1)
+        frac = trapezoid_fraction(s, v, a, dist)
+        q = state.q[:, None] + frac[..., None] * (q1 - state.q)[:, None]
+        tcp = robot.tcp_pose(q) if self.joint_space else _interp_pose(tcp0, tcp1, frac)
+        return SkillOutput(q=q, tcp=tcp, wrench=q.new_zeros(k, ctx.samples, 6), duration=duration,
+                           success=q.new_ones(k), end=RobotState(q1, state.attachment, state.holding))
+
+    # ------------------------------------------------------------------ pieces
+    def _speed(self, args, ctx, k) -> Tensor:
+        return ctx.tensor(args["v"]).expand(k) if "v" in args else ctx.tensor(0.25).expand(k)
+
+    def _accel(self, args, ctx, k) -> Tensor:
+        return ctx.tensor(args["a"]).expand(k) if "a" in args else ctx.tensor(1.2).expand(k)
+
+    def _duration(self, args, dist, v, a, k, ctx) -> Tensor:
+        duration = trapezoid_duration(dist, v, a)
+        if "r" in args:
+            duration = duration - _blend_saving(ctx.tensor(args["r"]).expand(k), v, a)
+        if "t" in args:
+            t = ctx.tensor(args["t"]).expand(k)
+            duration = torch.where(t > 0, t, duration)
+        return duration
+
+    def _planned(self, stmt: Statement, args) -> bool:
+        flag = stmt.options.get("planned", args.get("planned"))
+        if isinstance(flag, Tensor):
+            flag = bool(flag.flatten()[0])
+        return self.plans_by_default if flag is None else bool(flag)
+
+    def _stay(self, state: RobotState, ctx: SkillContext) -> SkillOutput:
+        from spidp.skill import hold
+        return hold(state, ctx, 0.0)
+
+    def _planned_motion(self, stmt, state, q1, pose, v, a, ctx) -> SkillOutput:
+        from spidp.planned import plan_motion
+        return plan_motion(stmt, state, q1, pose, v, a, ctx)
+
+
+class MoveJ(_Motion):
+    names = ("movej",)
+    signatures = (_TABLE.lookup("movej"),)
+    doc = "joint-space move with a trapezoidal profile on the leading joint"
+
+
+class MoveL(_Motion):
+    names = ("movel",)
+    signatures = (_TABLE.lookup("movel"),)
+    target_slot = "pose"
+    joint_space = False
+    bounds = {"a": (0.05, 3.0), "v": (0.005, 1.0), "t": (0.0, 10.0), "r": (0.0, 0.05)}
+    doc = "linear TCP move with a trapezoidal profile on the TCP distance"
+
+
+class MoveP(MoveL):
+    names = ("movep",)
+    signatures = (_TABLE.lookup("movep"),)
+    doc = "process move: linear TCP move at constant speed with blends"
+
+
+class MoveArm(_Motion):
+    names = ("MoveArm",)
+    signatures = (_TABLE.lookup("MoveArm"),)
+    target_slot = "target"
+    plans_by_default = True
+    doc = "move to a target in joint space (v in rad/s of the leading joint); planned by default"
+
+
+class Approach(MoveL):
+    names = ("Approach",)
+    signatures = (_TABLE.lookup("Approach"),)
+    target_slot = "target"
+    doc = "linear move towards an object"
+
+
+class Depart(Approach):
+    names = ("Depart",)
+    signatures = (_TABLE.lookup("Depart"),)
+    doc = "linear move away from an object"
+
+
+class Transfer(Approach):
+    names = ("Transfer",)
+    signatures = (_TABLE.lookup("Transfer"),)
+    doc = "carry an object to a target (plan it with planned=true for a collision-free path)"

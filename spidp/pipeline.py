@@ -1,0 +1,148 @@
+"""From a parsed program and its config to a ready shadow program (the CLI's main job).
+
+Where things come from:
+- free parameters and bounds: annotations and the ``[params.*]`` config tables;
+- planned motions: ``# spidp: plan movej[2] demo=path.csv`` annotations, the ``[plan]`` config
+  table (``"movej[2]" = { demo = "path.csv" }``), or a skill's own ``planned`` argument;
+- the scene (``[scene] file``), task data (the scene's ``[task]`` table, overridden key by key
+  by the config's ``[task]``), the start configuration (``[robot] start``, default the UR5 home
+  pose), objective weights (``[objective]``, overridden by ``--objective``) and optimizer
+  settings (``[optimizer]``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from . import ir, plugins
+from .annotations import parse_annotations
+from .config import Config
+from .diagnostics import ConfigError, InfeasibleError
+from .objectives import DEFAULT_WEIGHTS
+from .optimizer import OptimizerConfig
+from .params import Parameter, find_parameters
+from .planner.robot import Robot
+from .shadow import ShadowProgram
+from .skill import SkillContext
+
+UR5_HOME = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
+
+
+@dataclass
+class Job:
+    program: ir.Program
+    params: list[Parameter]
+    free: list[Parameter]
+    shadow: ShadowProgram
+    start_q: torch.Tensor
+    weights: dict[str, float]
+    objectives: dict[str, Any]
+    optimizer: OptimizerConfig
+    scene: Any = None
+    notes: list[str] = field(default_factory=list)
+
+
+def statement_refs(program: ir.Program) -> dict[str, int]:
+    """``"movej[2]"`` -> index in ``program.calls()`` of the 2nd movej call (1-based, source order)."""
+    counts: dict[str, int] = {}
+    refs = {}
+    for i, call in enumerate(program.calls()):
+        counts[call.name] = counts.get(call.name, 0) + 1
+        refs[f"{call.name}[{counts[call.name]}]"] = i
+    return refs
+
+
+def statement_options(program: ir.Program, config: Config | None, base: Path) -> dict[int, dict]:
+    """Per call index, the planning options given by annotations and the ``[plan]`` table."""
+    refs = statement_refs(program)
+    options: dict[int, dict] = {}
+
+    def add(ref: str, opts: dict, where: str, src_dir: Path) -> None:
+        if ref not in refs:
+            near = ", ".join(sorted(refs)[:12])
+            raise ConfigError(f"{where}: no statement {ref!r} to plan", notes=[f"statements: {near}"])
+        entry = {"planned": True}
+        if "demo" in opts:
+            entry["demo"] = str((src_dir / str(opts["demo"])).resolve())
+        if "waypoints" in opts:
+            entry["waypoints"] = int(opts["waypoints"])
+        options.setdefault(refs[ref], {}).update(entry)
+
+    src_dir = Path(program.source.name).resolve().parent
+    for note in parse_annotations(program):
+        if note.verb == "plan":
+            add(note.target, note.options, f"{program.source.name}:{note.line}", src_dir)
+    if config is not None:
+        cfg_dir = Path(config.path).resolve().parent if config.path else base
+        for ref, opts in config.section("plan").items():
+            if not isinstance(opts, dict):
+                raise ConfigError(f"[plan] {ref!r} must be a table like {{ demo = \"demo.csv\" }}", path=config.path)
+            add(ref, opts, config.path or "config", cfg_dir)
+    return options
+
+
+def _scene(config: Config | None, scene_path: str | None):
+    from .planner.scene import load_scene
+    from .planner.sdf import SDF
+
+    path = scene_path
+    if path is None and config is not None and config.section("scene").get("file"):
+        path = str(Path(config.path).resolve().parent / config.section("scene")["file"])
+    if path is None:
+        return None, None
+    scene = load_scene(path)
+    return scene, SDF.build(scene)
+
+
+def prepare(program: ir.Program, config: Config | None = None, scene_path: str | None = None,
+            weights: dict[str, float] | None = None, device: str = "cpu",
+            optimizer_overrides: dict[str, Any] | None = None) -> Job:
+    """Find the parameters, bind the skills and build the context for ``optimize``."""
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was given, but torch sees no CUDA device")
+    table = plugins.signature_table()
+    params = find_parameters(program, config, table)
+    free = [p for p in params if p.free]
+    scene, sdf = _scene(config, scene_path)
+    task = dict(scene.meta.get("task", {})) if scene is not None else {}
+    if config is not None:
+        task.update(config.section("task"))
+    robot = Robot.ur5().to(device=dev)
+    start = config.section("robot").get("start", UR5_HOME) if config is not None else UR5_HOME
+    start_q = torch.as_tensor(start, dtype=torch.float64, device=dev)
+    if start_q.shape != (robot.dof,):
+        raise ConfigError(f"[robot] start must list {robot.dof} joint values", path=config.path if config else None)
+    if sdf is not None:
+        sdf = sdf.to(device=dev)
+        centers, radii = robot.spheres(start_q)
+        clearance = sdf.query(centers)[0] - radii
+        worst = int(clearance.argmin())
+        if float(clearance[worst]) < 0:
+            raise InfeasibleError(f"the start configuration is in collision: a sphere on "
+                                  f"{robot.sphere_link_names[worst]} is {-float(clearance[worst]) * 1000:.1f} mm "
+                                  f"inside an obstacle of {scene.name}")
+    ctx = SkillContext(robot=robot, scene=scene, sdf=sdf, task=task, device=dev,
+                       generator=torch.Generator().manual_seed(0))
+    skills = {name: reg.skill for name, reg in plugins.skills().items()}
+    from spidp.skills.opaque import Opaque
+    shadow = ShadowProgram.build(program, params, skills, table, ctx, Opaque(),
+                                 statement_options(program, config, Path.cwd()))
+    objs = plugins.objectives()
+    w = dict(DEFAULT_WEIGHTS)
+    if config is not None:
+        w.update({k: float(v) for k, v in config.section("objective").items()})
+    w.update(weights or {})
+    unknown = sorted(set(w) - set(objs))
+    if unknown:
+        raise ConfigError(f"unknown objective {unknown[0]!r}", notes=[f"available objectives: {', '.join(sorted(objs))}"])
+    opt = dict(config.section("optimizer")) if config is not None else {}
+    opt.update(optimizer_overrides or {})
+    try:
+        optimizer = OptimizerConfig(**opt)
+    except TypeError as exc:
+        raise ConfigError(f"[optimizer]: {exc}", notes=["keys: iterations, lr, patience, starts, seed"]) from None
+    return Job(program, params, free, shadow, start_q, w, {n: o.function for n, o in objs.items()}, optimizer, scene)

@@ -1,0 +1,125 @@
+"""The optimizing part of ``spidp-transpile``: build the job, run SPI-DP, check, report.
+
+After optimization every planned motion of the best result is re-checked with the exact
+collision checker (independent of the SDF the planner used); a motion that is not
+collision-free makes the run fail with exit code 3, and the report (if asked for) is written
+with ``"status": "infeasible"`` so nothing is mistaken for a result.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+import torch
+
+from .diagnostics import ConfigError, InfeasibleError
+from .optimizer import OptimizationResult, optimize
+from .pipeline import Job, prepare
+from .source import encode_text, write_atomic
+
+
+def parse_weights(items: list[str]) -> dict[str, float]:
+    weights = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            weights[name.strip()] = float(value) if sep else 1.0
+        except ValueError:
+            raise ConfigError(f"--objective {item!r}: the weight must be a number (NAME=WEIGHT)") from None
+    return weights
+
+
+def optimize_program(program, config, args: argparse.Namespace, params) -> dict[str, list[float]]:
+    """Run SPI-DP and return the new value of every free parameter."""
+    overrides: dict[str, Any] = {}
+    for key in ("iterations", "starts", "seed", "lr"):
+        if getattr(args, key, None) is not None:
+            overrides[key] = getattr(args, key)
+    overrides["progress"] = not getattr(args, "no_progress", False) and sys.stderr.isatty()
+    job = prepare(program, config, getattr(args, "scene", None), parse_weights(args.objective),
+                  getattr(args, "device", "cpu"), overrides)
+    result = optimize(job.shadow, job.free, job.start_q, job.weights, job.objectives, job.optimizer)
+    checks = check_planned(job, result)
+    bad = [c for c in checks if not c["collision_free"]]
+    if getattr(args, "report", None):
+        write_report(args.report, job, result, checks, "infeasible" if bad else "ok")
+    print(summary(job, result, checks), file=sys.stderr)
+    if bad:
+        c = bad[0]
+        raise InfeasibleError(f"the planned motion {c['statement']} (line {c['line']}) is not collision-free "
+                              f"by the exact checker: {c['contact']}",
+                              notes=["no output was written" + (f"; partial report in {args.report}"
+                                                                if getattr(args, "report", None) else "")])
+    return result.values
+
+
+def _best_trajectory(job: Job, result: OptimizationResult):
+    values = {name: torch.as_tensor(v, dtype=torch.float64, device=job.start_q.device)[None]
+              for name, v in result.values.items()}
+    with torch.no_grad():
+        return job.shadow.forward(values, job.start_q[None])
+
+
+def check_planned(job: Job, result: OptimizationResult) -> list[dict]:
+    """Exact-checker verdict of every planned motion of the best result."""
+    if job.scene is None:
+        return []
+    from .planner.checker import check_trajectory
+
+    traj = _best_trajectory(job, result)
+    out = []
+    for b, seg in zip(traj.statements, traj.segments):
+        if seg.plan is None:
+            continue
+        res = check_trajectory(job.shadow.ctx.robot, job.scene, seg.q[0].cpu(), attachment=seg.end.attachment)
+        contact = res.first_contact
+        out.append({"statement": b.stmt.name, "line": b.stmt.line, "index": b.stmt.index,
+                    "collision_free": bool(res.collision_free), "min_distance_m": float(res.min_distance),
+                    "planner_iterations": seg.plan[0].iterations, "planner_stop": seg.plan[0].stop_reason,
+                    "contact": None if contact is None else f"{contact.link} touches {contact.obstacle}"})
+    return out
+
+
+def write_report(path: str, job: Job, result: OptimizationResult, checks: list[dict], status: str) -> None:
+    params = []
+    for p in job.params:
+        after = result.values.get(p.name)
+        params.append({"name": p.name, "kind": p.kind, "unit": p.unit, "free": p.free,
+                       "before": p.initial() if p.literals else p.value, "after": after if after is not None
+                       else (p.initial() if p.literals else p.value), "bounds": p.bounds})
+    report = {
+        "status": status,
+        "program": job.program.source.name,
+        "objective": {"weights": job.weights, "before": result.objective_before, "after": result.objective_after,
+                      "terms_before": result.terms_before, "terms_after": result.terms_after},
+        "predicted_cycle_time_s": {"before": result.cycle_time_before, "after": result.cycle_time_after},
+        "predicted_success": {"before": result.success_before, "after": result.success_after},
+        "planned_motions": checks,
+        "min_clearance_m": min((c["min_distance_m"] for c in checks), default=None),
+        "iterations": result.iterations, "best_start": result.best_start,
+        "stop_reason": result.stop_reason, "wall_s": result.wall_s,
+        "history": result.history, "parameters": params,
+    }
+    write_atomic(path, encode_text(json.dumps(report, indent=2) + "\n"))
+
+
+def summary(job: Job, result: OptimizationResult, checks: list[dict]) -> str:
+    rows = [("", "before", "after"),
+            ("objective", f"{result.objective_before:.4g}", f"{result.objective_after:.4g}"),
+            ("cycle time (s)", f"{result.cycle_time_before:.3f}", f"{result.cycle_time_after:.3f}"),
+            ("success", f"{result.success_before:.3f}", f"{result.success_after:.3f}")]
+    for name in result.terms_before:
+        rows.append((f"  {name}", f"{result.terms_before[name]:.4g}", f"{result.terms_after[name]:.4g}"))
+    for name, after in result.values.items():
+        before = result.initial[name]
+        fmt = lambda v: ", ".join(f"{x:.5g}" for x in v)  # noqa: E731
+        rows.append((name, fmt(before), fmt(after)))
+    for c in checks:
+        rows.append((f"clearance {c['statement']}@{c['line']} (m)", "", f"{c['min_distance_m']:.4f}"))
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = ["  ".join(cell.ljust(w[i]) for i, cell in enumerate(r)).rstrip() for r in rows]
+    lines.append(f"{result.iterations} iterations, stop: {result.stop_reason}, {result.wall_s:.1f} s, "
+                 f"best start {result.best_start}")
+    return "\n".join(lines)

@@ -1,0 +1,186 @@
+"""The shadow program: the executed statements of a program, each bound to its shadow skill.
+
+``ShadowProgram.build`` walks the program as the controller would run one cycle of it: the
+entry body in order, calls of user functions inlined, ``while`` bodies once, the first branch
+of an ``if``; ``def``/``thread``/``sec`` bodies run only where they are called, threads never
+(they run beside the program and cannot be predicted). Each executed call gets its skill from
+the registry (or the opaque step) and the sources of its arguments: a program parameter, a
+literal constant, or unknown (computed at run time). ``forward`` chains the skills from a start
+state and returns the whole predicted trajectory.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import torch
+from torch import Tensor
+
+from . import ir
+from .diagnostics import SpidpError
+from .params import Parameter
+from .planner.lie import vec_to_pose
+from .signatures import SignatureTable, bind
+from .skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
+
+MAX_CALL_DEPTH = 32
+
+
+@dataclass
+class BoundStatement:
+    stmt: Statement
+    skill: ShadowSkill
+    params: dict[str, Parameter]     # slot -> parameter
+    constants: dict[str, Any]        # slot -> literal Python value
+    opaque: bool
+
+
+@dataclass
+class ProgramTrajectory:
+    """The predicted trajectory of one program cycle, batched over K parameter sets."""
+
+    segments: list[SkillOutput]
+    statements: list[BoundStatement]
+    start: Tensor                                   # (K,) start time of each segment, stacked below
+    starts: Tensor = field(default=None)            # (K, S)
+    durations: Tensor = field(default=None)         # (K, S)
+
+    @property
+    def cycle_time(self) -> Tensor:
+        return self.durations.sum(-1)
+
+    @property
+    def success(self) -> Tensor:
+        """Probability that every statement succeeds (K,)."""
+        return torch.stack([s.success for s in self.segments], -1).prod(-1)
+
+    def times(self) -> list[Tensor]:
+        """Per segment, the time stamps (K, N) of its samples."""
+        out = []
+        for j, seg in enumerate(self.segments):
+            n = seg.q.shape[1]
+            s = torch.linspace(0.0, 1.0, n, dtype=seg.q.dtype, device=seg.q.device)
+            out.append(self.starts[:, j:j + 1] + s[None] * self.durations[:, j:j + 1])
+        return out
+
+
+def executed_calls(program: ir.Program) -> list[tuple[int, ir.Call]]:
+    """The statement calls of one program cycle, in execution order, with their index in
+    ``program.calls()``."""
+    index = {id(c): i for i, c in enumerate(program.calls())}
+    funcs: dict[str, ir.FuncDef] = {}
+    for node in program.walk():
+        if isinstance(node, ir.FuncDef) and node.kind in ("def", "sub"):
+            funcs.setdefault(node.name, node)
+    out: list[tuple[int, ir.Call]] = []
+
+    def run(body: list, depth: int) -> None:
+        for stmt in body:
+            if isinstance(stmt, ir.ExprStmt) and isinstance(stmt.expr, ir.Call):
+                call = stmt.expr
+                target = funcs.get(call.name)
+                if target is not None and depth < MAX_CALL_DEPTH:
+                    run(target.body, depth + 1)
+                else:
+                    out.append((index[id(call)], call))
+            elif isinstance(stmt, ir.While):
+                run(stmt.body, depth)
+            elif isinstance(stmt, ir.If) and stmt.branches:
+                run(stmt.branches[0].body, depth)
+
+    top_runs = any(isinstance(s, (ir.ExprStmt, ir.While, ir.If)) for s in program.body)
+    if top_runs:
+        run(program.body, 0)
+    else:
+        defs = [s for s in program.body if isinstance(s, ir.FuncDef) and s.kind in ("def", "sub")]
+        if defs:
+            run(defs[-1].body, 1)
+    return out
+
+
+def tensor_value(param: Parameter, flat: Tensor) -> Tensor:
+    """Turn a parameter's flat values (K, size) into what skills take: a pose (K, 4, 4), a vector
+    (K, n) or a scalar (K,)."""
+    if param.kind == "pose":
+        return vec_to_pose(flat)
+    if param.kind in ("scalar", "int") or param.size == 1:
+        return flat[:, 0]
+    return flat
+
+
+class ShadowProgram:
+    """A program's executed statements bound to shadow skills, ready for ``forward``."""
+
+    def __init__(self, program: ir.Program, params: list[Parameter], statements: list[BoundStatement],
+                 ctx: SkillContext) -> None:
+        self.program = program
+        self.params = params
+        self.statements = statements
+        self.ctx = ctx
+
+    @classmethod
+    def build(cls, program: ir.Program, params: list[Parameter], skills: Mapping[str, ShadowSkill],
+              table: SignatureTable, ctx: SkillContext, opaque: ShadowSkill,
+              options: Mapping[int, dict] | None = None) -> "ShadowProgram":
+        """Bind every executed call. ``options`` maps call indices to statement options
+        (``planned``, ``demo``) from annotations or the config."""
+        by_use = {use: p for p in params for use in p.uses}
+        bound = []
+        for index, call in executed_calls(program):
+            line = program.source.line_col(call.span.start)[0]
+            stmt = Statement(index, call.name, line, dict((options or {}).get(index, {})))
+            skill = skills.get(call.name)
+            sig = table.lookup(call.name)
+            if skill is None or sig is None:
+                bound.append(BoundStatement(stmt, opaque, {}, {}, True))
+                continue
+            slots = bind(sig, call, program.source)
+            ps, consts = {}, {}
+            for slot, arg in slots.items():
+                if (index, slot) in by_use:
+                    ps[slot] = by_use[(index, slot)]
+                else:
+                    try:
+                        consts[slot] = ir.literal_value(arg.value)
+                    except ValueError:
+                        pass
+            bound.append(BoundStatement(stmt, skill, ps, consts, False))
+        return cls(program, params, bound, ctx)
+
+    def arguments(self, b: BoundStatement, values: Mapping[str, Tensor]) -> dict[str, Any]:
+        args: dict[str, Any] = dict(b.constants)
+        for slot, p in b.params.items():
+            if p.name in values:
+                args[slot] = tensor_value(p, values[p.name])
+            elif p.value is not None and p.literals:
+                args[slot] = tensor_value(p, self.ctx.tensor(p.initial()).unsqueeze(0))
+            elif p.kind in ("bool", "string") and p.value is not None:
+                args[slot] = p.value
+            else:
+                args[slot] = None
+        for slot, value in list(args.items()):
+            if isinstance(value, list) and value and all(isinstance(v, (int, float)) for v in value):
+                t = self.ctx.tensor(value).unsqueeze(0)
+                args[slot] = vec_to_pose(t) if len(value) == 6 and self._is_pose_slot(b, slot) else t
+        return args
+
+    @staticmethod
+    def _is_pose_slot(b: BoundStatement, slot: str) -> bool:
+        return slot in ("pose", "target", "pose_to", "pose_via")
+
+    def forward(self, values: Mapping[str, Tensor], start_q: Tensor) -> ProgramTrajectory:
+        """Chain every statement from ``start_q`` (K, dof); ``values`` maps free parameter names
+        to their flat values (K, size)."""
+        state = RobotState(start_q)
+        segments = []
+        for b in self.statements:
+            try:
+                out = b.skill(b.stmt, self.arguments(b, values), state, self.ctx)
+            except SpidpError:
+                raise
+            segments.append(out)
+            state = out.end
+        durations = torch.stack([s.duration.expand(start_q.shape[0]) for s in segments], -1) if segments \
+            else start_q.new_zeros(start_q.shape[0], 0)
+        starts = torch.cumsum(durations, -1) - durations
+        return ProgramTrajectory(segments, self.statements, start_q.new_zeros(start_q.shape[0]), starts, durations)
