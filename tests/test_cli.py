@@ -178,10 +178,31 @@ def test_output_equal_to_input_is_refused(prog: Path) -> None:
     assert prog.read_bytes() == PROGRAM.encode()
 
 
-def test_optimizer_iterations_are_refused_for_now(prog: Path, tmp_path: Path) -> None:
+def test_iterations_without_free_parameters_change_nothing(prog: Path, tmp_path: Path) -> None:
     result = run_cli([str(prog), "--iterations", "5"])
-    assert result.exit_code == 2 and "optimizer is not available" in result.stderr
-    assert files(tmp_path) == {"prog.script"}
+    assert result.exit_code == 0, result.stderr
+    assert (tmp_path / "prog.optimized.script").read_bytes() == prog.read_bytes()
+
+
+def test_list_plugins_names_builtin_frontends_skills_and_objectives() -> None:
+    result = run_cli(["--list-plugins", "--json"])
+    assert result.exit_code == 0, result.stderr
+    rows = {r["plugin"]: r for r in json.loads(result.stdout)}
+    provided = {k: sum((r[k] for r in rows.values()), []) for k in ("frontends", "skills", "objectives")}
+    assert {"urscript", "skillcode"} <= set(provided["frontends"])
+    assert {"movej", "movel", "SpiralSearch", "Insert", "Place", "Grasp"} <= set(provided["skills"])
+    assert {"cycle_time", "success", "path_length"} <= set(provided["objectives"])
+    assert all(r["version"] for r in rows.values())
+    text = run_cli(["--list-plugins"])
+    assert text.exit_code == 0 and "spidp.skills.builtin" in text.stdout
+
+
+def test_unknown_objective_lists_the_available_ones(tmp_path: Path) -> None:
+    prog = tmp_path / "p.script"
+    prog.write_text("movel(p[0.3, -0.4, 0.3, 0, 3.1416, 0], a=1.2, v=0.25)  # spidp: free movel[1].v bounds=[0.1, 0.5]\n")
+    result = run_cli([str(prog), "--iterations", "2", "--objective", "speediness=1"])
+    assert result.exit_code == 2 and "unknown objective 'speediness'" in result.stderr
+    assert "cycle_time" in result.stderr and not (tmp_path / "p.optimized.script").exists()
 
 
 @pytest.mark.parametrize("args", [["--iterations", "-1"], ["--json"], ["--bogus"], []])
