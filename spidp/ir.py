@@ -229,11 +229,17 @@ class Program:
         return (n for n in self.walk() if isinstance(n, Call))
 
 
+_FIELDS: dict[type, tuple[str, ...]] = {}
+
+
 def walk(node: Node) -> Iterator[Node]:
     """Depth-first, pre-order traversal of a node and everything below it."""
     yield node
-    for f in fields(node):
-        value = getattr(node, f.name)
+    names = _FIELDS.get(type(node))
+    if names is None:
+        names = _FIELDS[type(node)] = tuple(f.name for f in fields(node) if f.name != "span")
+    for name in names:
+        value = getattr(node, name)
         if isinstance(value, Node):
             yield from walk(value)
         elif isinstance(value, list):

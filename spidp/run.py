@@ -20,6 +20,16 @@ from .pipeline import Job, prepare
 from .source import encode_text, write_atomic
 
 
+DECIMALS = 6  # optimized values are written with at most 6 decimals (1 um, 1 urad, 1 uN)
+
+
+def rounded(values: list[float], bounds) -> list[float]:
+    """Values rounded to ``DECIMALS`` and kept inside their bounds: the optimizer's digits past
+    a micrometre are noise, and a shorter literal is easier to review."""
+    lo, hi = bounds
+    return [min(max(round(v, DECIMALS), a), b) for v, a, b in zip(values, lo, hi)]
+
+
 def parse_weights(items: list[str]) -> dict[str, float]:
     weights = {}
     for item in items:
@@ -41,6 +51,7 @@ def optimize_program(program, config, args: argparse.Namespace, params) -> dict[
     job = prepare(program, config, getattr(args, "scene", None), parse_weights(args.objective),
                   getattr(args, "device", "cpu"), overrides)
     result = optimize(job.shadow, job.free, job.start_q, job.weights, job.objectives, job.optimizer)
+    result.values = {name: rounded(v, p.bounds) for p in job.free for name, v in [(p.name, result.values[p.name])]}
     checks = check_planned(job, result)
     bad = [c for c in checks if not c["collision_free"]]
     if getattr(args, "report", None):

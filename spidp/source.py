@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import bisect
 import os
+import re
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+_NEWLINE = re.compile("\n")
 ENCODING = "utf-8"
 ERRORS = "surrogateescape"
 
@@ -42,11 +44,7 @@ class SourceText:
     _line_starts: list[int] = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
-        starts = [0]
-        for i, ch in enumerate(self.text):
-            if ch == "\n":
-                starts.append(i + 1)
-        self._line_starts = starts
+        self._line_starts = [0] + [m.end() for m in _NEWLINE.finditer(self.text)]
 
     @classmethod
     def read(cls, path: str | os.PathLike[str]) -> "SourceText":
