@@ -1,0 +1,329 @@
+"""The built-in shadow skills: gradients against central finite differences, and known answers.
+
+Everything runs in float64 on K=2 batches with few samples, so torch.autograd.gradcheck (central
+differences) can compare the analytic gradient of the skill outputs with the numeric one.
+"""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from spidp.planner.lie import vec_to_pose
+from spidp.planner.robot import Attachment, Robot
+from spidp.planner.scene import load_scene
+from spidp.planner.sdf import SDF
+from spidp.profile import trapezoid_duration
+from spidp.skill import RobotState, SkillContext, Statement
+from spidp.skills.contact import TASK_DEFAULTS, Insert, Place, SpiralSearch
+from spidp.skills.gripper import Grasp, Release
+from spidp.skills.motion import MoveJ, MoveL
+from spidp.skills.opaque import Opaque, Sleep
+
+D = torch.float64
+HOME = [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
+ROBOT = Robot.ur5()
+
+
+def T(x, grad: bool = False) -> torch.Tensor:
+    return torch.tensor(x, dtype=D, requires_grad=grad)
+
+
+def ctx(**task) -> SkillContext:
+    return SkillContext(robot=ROBOT, samples=8, task=task)
+
+
+def start(grad: bool = False, offset=(0.0, 0.0)) -> torch.Tensor:
+    q = torch.tensor([HOME, HOME], dtype=D)
+    q[:, 0] += torch.tensor(offset, dtype=D)
+    return q.requires_grad_(grad)
+
+
+def scalar(out) -> torch.Tensor:
+    """The quantity whose gradient is checked: duration + success + sum of TCP positions."""
+    return out.duration.sum() + out.success.sum() + out.tcp[..., :3, 3].sum()
+
+
+def stmt(name: str) -> Statement:
+    return Statement(0, name, 1)
+
+
+def check(fn, *inputs, atol: float = 1e-5, rtol: float = 1e-3) -> None:
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=atol, rtol=rtol)
+
+
+def grads(value: torch.Tensor, *inputs) -> list[torch.Tensor]:
+    return list(torch.autograd.grad(value, inputs, retain_graph=True))
+
+
+# ---------------------------------------------------------------- trapezoid profile
+def test_trapezoid_known_answers():
+    # cruise branch: d >= v^2/a -> d/v + v/a
+    assert float(trapezoid_duration(T(1.0), T(0.5), T(1.0))) == pytest.approx(1.0 / 0.5 + 0.5 / 1.0)
+    assert float(trapezoid_duration(T(0.3), T(0.25), T(1.2))) == pytest.approx(0.3 / 0.25 + 0.25 / 1.2)
+    # short branch: never reaches v -> 2 sqrt(d/a)
+    assert float(trapezoid_duration(T(0.1), T(1.0), T(1.0))) == pytest.approx(2 * math.sqrt(0.1), abs=1e-9)
+    # the two branches meet with equal value at d = v^2/a
+    v, a = 0.6, 1.5
+    d = v * v / a
+    assert float(trapezoid_duration(T(d), T(v), T(a))) == pytest.approx(2 * math.sqrt(d / a), abs=1e-6)
+    assert float(trapezoid_duration(T(d * (1 - 1e-9)), T(v), T(a))) == pytest.approx(d / v + v / a, abs=1e-6)
+
+
+def test_trapezoid_gradient_matches_finite_differences_on_both_branches():
+    check(lambda d, v, a: trapezoid_duration(d, v, a), T([1.0, 0.1], True), T([0.5, 1.0], True), T([1.0, 1.0], True))
+
+
+# ---------------------------------------------------------------- movej / movel
+QT = [[0.3, -1.2, 1.3, -1.6, -1.5, 0.2], [0.2, -1.3, 1.4, -1.5, -1.6, 0.1]]
+
+
+def test_movej_gradients_match_finite_differences():
+    c = ctx()
+
+    def f(q0, qt, v, a, r):
+        return scalar(MoveJ()(stmt("movej"), {"q": qt, "v": v, "a": a, "r": r}, RobotState(q0), c))
+    check(f, start(True), T(QT, True), T([0.5, 0.8], True), T([1.0, 1.4], True), T([0.01, 0.02], True))
+
+
+def test_movej_duration_uses_the_leading_joint_and_t_overrides():
+    qt = T(QT)
+    out = MoveJ()(stmt("movej"), {"q": qt, "v": T([0.5, 0.5]), "a": T([1.4, 1.4])}, RobotState(start()), ctx())
+    lead = (qt - start()).abs().amax(-1)            # 0.3708 (joint 2) and 0.2 (joint 1)
+    assert lead.tolist() == pytest.approx([0.3708, 0.2708])
+    for i in range(2):
+        d = float(lead[i])
+        expect = d / 0.5 + 0.5 / 1.4 if d >= 0.5 ** 2 / 1.4 else 2 * math.sqrt(d / 1.4)
+        assert float(out.duration[i]) == pytest.approx(expect)
+    assert torch.allclose(out.end.q, qt)
+    assert torch.allclose(out.q[:, 0], start()) and torch.allclose(out.q[:, -1], qt)
+    t = T([2.5, 0.0], True)
+    out_t = MoveJ()(stmt("movej"), {"q": qt, "v": T([0.5, 0.5]), "a": T([1.4, 1.4]), "t": t},
+                    RobotState(start()), ctx())
+    assert float(out_t.duration[0].detach()) == pytest.approx(2.5)               # t > 0 wins
+    assert float(out_t.duration[1].detach()) == pytest.approx(float(out.duration[1]))  # t = 0: the profile
+    (g,) = grads(out_t.duration.sum(), t)
+    assert g.tolist() == pytest.approx([1.0, 0.0])
+
+
+def test_movej_blend_radius_saves_time():
+    base = {"q": T(QT), "v": T([0.5, 0.5]), "a": T([1.4, 1.4])}
+    plain = MoveJ()(stmt("movej"), base, RobotState(start()), ctx()).duration
+    blended = MoveJ()(stmt("movej"), {**base, "r": T([0.02, 0.05])}, RobotState(start()), ctx()).duration
+    saving = plain - blended
+    ramp = 0.5 / (2 * 1.4)
+    assert saving.tolist() == pytest.approx([ramp * (1 - math.exp(-r * 1.4 / 0.25)) for r in (0.02, 0.05)])
+
+
+def test_movel_joint_target_gradients_and_tcp_distance_duration():
+    c = ctx()
+
+    def f(q0, qt, v, a):
+        return scalar(MoveL()(stmt("movel"), {"pose": qt, "v": v, "a": a}, RobotState(q0), c))
+    check(f, start(True), T(QT, True), T([0.1, 0.3], True), T([1.2, 0.8], True))
+    out = MoveL()(stmt("movel"), {"pose": T(QT), "v": T([0.1, 0.3]), "a": T([1.2, 0.8])}, RobotState(start()), c)
+    dist = (ROBOT.tcp_pose(T(QT))[:, :3, 3] - ROBOT.tcp_pose(start())[:, :3, 3]).norm(dim=-1)
+    assert out.duration.tolist() == pytest.approx(trapezoid_duration(dist, T([0.1, 0.3]), T([1.2, 0.8])).tolist())
+    # the TCP samples lie on the straight line between the end points
+    p = out.tcp[..., :3, 3]
+    p0, p1 = p[:, :1], p[:, -1:]
+    cross = torch.linalg.cross(p - p0, (p1 - p0).expand_as(p), dim=-1)
+    assert float(cross.norm(dim=-1).max()) < 1e-9
+
+
+def test_movel_pose_target_gradients_match_finite_differences():
+    c = ctx()
+    tcp = ROBOT.tcp_pose(T(QT))
+    from spidp.planner.lie import so3_log
+    vec = torch.cat((tcp[:, :3, 3], so3_log(tcp[:, :3, :3])), -1).detach().requires_grad_(True)
+
+    def f(q0, pv, v, a):
+        return scalar(MoveL()(stmt("movel"), {"pose": vec_to_pose(pv), "v": v, "a": a}, RobotState(q0), c))
+    check(f, start(True), vec, T([0.1, 0.3], True), T([1.2, 0.8], True), atol=1e-4)
+    out = MoveL()(stmt("movel"), {"pose": vec_to_pose(vec.detach())}, RobotState(start()), c)
+    assert torch.allclose(ROBOT.tcp_pose(out.end.q), tcp, atol=1e-6)     # IK reached the pose
+
+
+def test_missing_target_stays_in_place():
+    out = MoveL()(stmt("movel"), {"pose": None, "v": T([0.1, 0.1])}, RobotState(start()), ctx())
+    assert out.duration.tolist() == [0.0, 0.0] and torch.equal(out.end.q, start())
+
+
+# ---------------------------------------------------------------- SpiralSearch
+def spiral(ext, force, pitch=0.001, speed=0.01, q0=None, c=None, skill=None):
+    """One SpiralSearch call; pass the same ``skill`` and ``c`` to keep the Monte-Carlo hole samples
+    (cached per skill instance and context) fixed across calls."""
+    c = c or ctx()
+    args = {"spiral_extents": ext, "contact_force": force, "pitch": pitch, "speed": speed}
+    return (skill or SpiralSearch())(stmt("SpiralSearch"), args, RobotState(q0 if q0 is not None else start()), c)
+
+
+def test_spiral_gradients_match_finite_differences():
+    c, skill = ctx(hole_sigma=0.002), SpiralSearch()
+
+    def f(q0, ext, force, pitch, speed):
+        return scalar(spiral(ext, force, pitch, speed, q0, c, skill))
+    check(f, start(True, (0.001, -0.002)), T([[0.004, 0.003], [0.006, 0.006]], True), T([12.0, 15.0], True),
+          T([0.0015, 0.001], True), T([0.01, 0.02], True), atol=1e-4)
+
+
+def test_spiral_every_argument_and_the_approach_pose_change_the_outputs():
+    c = ctx(hole_sigma=0.002)
+    q0, ext, force = start(True, (0.001, 0.0)), T([[0.004, 0.004]] * 2, True), T([7.0, 7.0], True)
+    pitch, speed = T([0.0018, 0.0018], True), T([0.005, 0.005], True)
+    out = spiral(ext, force, pitch, speed, q0, c)
+    for value in (out.duration.sum(), out.success.sum()):
+        for g in grads(value, q0, ext, force, pitch, speed):
+            assert float(g.abs().sum()) > 0
+
+
+def test_spiral_success_rises_with_extents_and_falls_with_a_large_pitch():
+    c = ctx(hole_sigma=0.002)
+    f = T([12.0, 12.0])
+    small, large = spiral(T([[0.001, 0.001], [0.002, 0.002]]), f, c=c), spiral(T([[0.004, 0.004], [0.008, 0.008]]), f, c=c)
+    assert float(small.success[0]) < float(small.success[1]) < float(large.success[0]) < float(large.success[1])
+    assert float(small.duration[0]) < float(small.duration[1]) < float(large.duration[0]) < float(large.duration[1])
+    assert float(large.success[1]) > 0.9
+    fine = spiral(T([[0.008, 0.008]] * 2), f, pitch=T([0.001, 0.0015]), c=c).success
+    coarse = spiral(T([[0.008, 0.008]] * 2), f, pitch=T([0.0025, 0.004]), c=c).success
+    assert float(fine[0]) > float(fine[1]) > float(coarse[0]) > float(coarse[1])
+    assert float(coarse[1]) < 0.01                        # pitch > 2 * capture clearance: the hole is passed over
+
+
+def test_spiral_force_window_and_full_pattern_time():
+    ext = T([[0.006, 0.006]] * 2)
+    low, ok, high = (spiral(ext, T([f, f])).success[0] for f in (2.0, 20.0, 60.0))
+    assert float(ok) > 0.9 and float(low) < 0.05 and float(high) < 0.05
+    # nothing found: the whole pattern pi R^2 / (pitch speed) is searched
+    out = spiral(ext, T([2.0, 2.0]), pitch=T([0.001, 0.001]), speed=T([0.01, 0.02]))
+    full = math.pi * 0.006 * 0.006 / (0.001 * 0.01)
+    assert out.duration.tolist() == pytest.approx([full, full / 2], rel=1e-2)
+    assert torch.equal(out.end.q, start())
+    assert out.wrench[..., 2].tolist() == [[2.0] * 8] * 2
+
+
+# ---------------------------------------------------------------- Insert
+def test_insert_gradients_match_finite_differences():
+    c = ctx()
+
+    def f(q0, depth, force, speed):
+        return scalar(Insert()(stmt("Insert"), {"depth": depth, "pushing_force": force, "speed": speed},
+                               RobotState(q0), c))
+    check(f, start(True), T([0.02, 0.01], True), T([9.0, 43.0], True), T([0.01, 0.028], True))
+
+
+def test_insert_success_is_a_band_in_force_and_duration_is_depth_over_speed():
+    forces = T([0.0, 8.0, 20.0, 30.0, 45.0, 70.0])
+    k = forces.numel()
+    q0 = torch.tensor([HOME] * k, dtype=D)
+    out = Insert()(stmt("Insert"), {"depth": T([0.02] * k), "pushing_force": forces, "speed": T([0.01] * k)},
+                   RobotState(q0), ctx())
+    s = out.success.tolist()
+    assert s[0] < 0.01 and s[-1] < 0.01 and s[2] > 0.99 and s[3] > 0.99
+    assert s[1] == pytest.approx(0.5, abs=0.02) and s[4] == pytest.approx(0.5, abs=0.02)   # band edges
+    assert out.duration.tolist() == pytest.approx([0.02 / 0.01 + 0.1] * k)
+    # the TCP moves by depth along its own z axis
+    tcp0, tcp1 = ROBOT.tcp_pose(q0), ROBOT.tcp_pose(out.end.q)
+    assert torch.allclose(tcp1[:, :3, 3] - tcp0[:, :3, 3], 0.02 * tcp0[:, :3, 2], atol=1e-6)
+    fast = Insert()(stmt("Insert"), {"depth": T([0.02] * 2), "pushing_force": T([20.0] * 2), "speed": T([0.02, 0.04])},
+                    RobotState(start()), ctx()).success
+    assert float(fast[0]) > 0.99 and float(fast[1]) < 0.01          # over insert_speed_max
+
+
+# ---------------------------------------------------------------- Place
+def place(zs, force=(10.0, 10.0), speed=(0.05, 0.05), c=None, state=None):
+    vec = torch.stack([torch.cat((T([0.45, -0.1, z]), T([0.0, math.pi - 1e-3, 0.0]))) for z in zs])
+    return Place()(stmt("Place"), {"target": vec_to_pose(vec), "force": T(list(force)), "speed": T(list(speed))},
+                   state or RobotState(start()), c or ctx())
+
+
+def test_place_without_sdf_gradients_and_height_above_support_z():
+    c = ctx(support_z=0.05)
+
+    def f(q0, vec, force, speed):
+        return scalar(Place()(stmt("Place"), {"target": vec_to_pose(vec), "force": force, "speed": speed},
+                              RobotState(q0), c))
+    vec = T([[0.45, -0.1, 0.2, 0.0, math.pi - 1e-3, 0.0], [0.40, -0.15, 0.25, 0.0, math.pi - 1e-3, 0.0]], True)
+    check(f, start(True), vec, T([10.0, 3.0], True), T([0.05, 0.02], True), atol=1e-4)
+    out = place([0.15, 0.25], c=c)
+    assert out.terms["place_gap"].tolist() == pytest.approx([0.10, 0.20], abs=1e-6)
+    # duration = move to the target (trapezoid at 0.25 m/s, 1.2 m/s^2) + gap / speed + settle
+    tcp0 = ROBOT.tcp_pose(start())[:, :3, 3]
+    travel = (T([[0.45, -0.1, 0.15], [0.45, -0.1, 0.25]]) - tcp0).norm(dim=-1)
+    t_move = trapezoid_duration(travel, T([0.25, 0.25]), T([1.2, 1.2]))
+    expect = t_move + T([0.10, 0.20]) / 0.05 + TASK_DEFAULTS["place_settle"]
+    assert out.duration.tolist() == pytest.approx(expect.tolist(), abs=1e-4)
+    assert float(out.duration[1] - out.duration[0]) > 0.10 / 0.05 - float(t_move[0] - t_move[1]) - 1e-6
+    # the contact end pose lies on the support
+    assert ROBOT.tcp_pose(out.end.q)[:, 2, 3].tolist() == pytest.approx([0.05, 0.05], abs=1e-5)
+
+
+def test_place_force_band():
+    out = place([0.2, 0.2], force=(1.0, 10.0))
+    assert float(out.success[0]) < 0.5 < 0.99 < float(out.success[1])
+    assert float(place([0.2, 0.2], force=(40.0, 24.0)).success[0]) < 0.01
+
+
+@pytest.fixture(scope="module")
+def support_sdf(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scene")
+    (d / "scene.toml").write_text(
+        'name = "support"\n[grid]\nresolution = 0.02\nbounds = [[0.1, -0.5, -0.1], [0.8, 0.3, 0.4]]\n'
+        '[[obstacle]]\nname = "table"\ntype = "box"\nsize = [0.5, 0.5, 0.1]\nposition = [0.45, -0.1, 0.0]\n')
+    scene = load_scene(d / "scene.toml")
+    return scene, SDF.build(scene, cache_dir=d)
+
+
+def test_place_with_sdf_measures_the_gap_to_the_support_box(support_sdf):
+    scene, sdf = support_sdf
+    c = SkillContext(robot=ROBOT, scene=scene, sdf=sdf, samples=8)
+    out = place([0.15, 0.25], c=c)                         # box top at z = 0.05
+    assert out.terms["place_gap"].tolist() == pytest.approx([0.10, 0.20], abs=2e-3)
+    assert float(out.duration[1] - out.duration[0]) > 0.10 / 0.05 * 0.9
+
+    def f(q0, vec, speed):
+        return scalar(Place()(stmt("Place"), {"target": vec_to_pose(vec), "force": T([10.0, 10.0]), "speed": speed},
+                              RobotState(q0), c))
+    vec = T([[0.45, -0.1, 0.21, 0.0, math.pi - 1e-3, 0.0], [0.40, -0.15, 0.25, 0.0, math.pi - 1e-3, 0.0]], True)
+    check(f, start(True), vec, T([0.05, 0.02], True), atol=1e-4)
+    # a held cup hangs below the TCP: the gap is measured from its lowest sphere
+    cup = Attachment.cup()
+    held = place([0.25, 0.25], c=c, state=RobotState(start(), cup, "cup"))
+    lowest = float((0.25 - cup.centers[:, 2] - cup.radii).min())     # TCP z points down
+    assert float(held.terms["place_gap"][0]) == pytest.approx(lowest - 0.05, abs=3e-3)
+    assert float(held.terms["place_gap"][0]) < 0.20 - 0.09
+    no_sdf = place([0.25, 0.25], c=ctx(support_z=0.05), state=RobotState(start(), cup, "cup"))
+    assert float(no_sdf.terms["place_gap"][0]) == pytest.approx(float(held.terms["place_gap"][0]), abs=3e-3)
+
+
+# ---------------------------------------------------------------- gripper, sleep, opaque
+def test_grasp_attaches_and_release_detaches():
+    c = ctx(gripper_time=0.3)
+    out = Grasp()(stmt("Grasp"), {"width": T([0.05, 0.05]), "force": T([20.0, 20.0])}, RobotState(start()), c)
+    assert isinstance(out.end.attachment, Attachment) and out.end.holding == "cup"
+    assert out.duration.tolist() == [0.3, 0.3] and out.success.tolist() == [1.0, 1.0]
+    assert torch.equal(out.end.q, start())
+    glass = Grasp()(stmt("Grasp"), {"width": T([0.05, 0.05])}, RobotState(start()), ctx(object="wine_glass"))
+    assert glass.end.holding == "wine_glass" and glass.duration.tolist() == [0.5, 0.5]
+    rel = Release()(stmt("Release"), {}, out.end, c)
+    assert rel.end.attachment is None and rel.end.holding is None and rel.duration.tolist() == [0.3, 0.3]
+    from spidp.diagnostics import ConfigError
+    with pytest.raises(ConfigError):
+        Grasp()(stmt("Grasp"), {"width": T([0.05, 0.05])}, RobotState(start()), ctx(object="anvil"))
+
+
+def test_sleep_duration_and_gradient_and_opaque_step():
+    t = T([0.7, 1.5], True)
+    out = Sleep()(stmt("sleep"), {"t": t}, RobotState(start()), ctx())
+    assert out.duration.tolist() == [0.7, 1.5]
+    (g,) = grads(scalar(out), t)
+    assert g.tolist() == [1.0, 1.0]
+    assert torch.equal(out.end.q, start()) and out.q.shape == (2, 2, 6)
+    op = Opaque()(stmt("textmsg"), {}, RobotState(start()), ctx())
+    assert op.duration.tolist() == [0.0, 0.0]
+
+
+def test_task_defaults_are_the_documented_ones():
+    assert TASK_DEFAULTS["capture_clearance"] == 0.001 and TASK_DEFAULTS["insert_force_max"] == 45.0
+    assert set(TASK_DEFAULTS) >= {"hole_sigma", "place_force_min", "place_force_max", "monte_carlo_samples"}
