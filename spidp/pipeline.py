@@ -84,6 +84,29 @@ def statement_options(program: ir.Program, config: Config | None, base: Path) ->
     return options
 
 
+def default_bounds(program: ir.Program, free: list[Parameter], skills: dict) -> None:
+    """Give a free parameter without bounds the default bounds its skill declares for the slot
+    (``ShadowSkill.bounds``: ``(lo, hi)`` absolute, or ``("rel", delta)`` around the value)."""
+    calls = list(program.calls())
+    for p in free:
+        if p.bounds is not None:
+            continue
+        for index, slot in p.uses:
+            skill = skills.get(calls[index].name)
+            spec = getattr(skill, "bounds", {}).get(slot) if skill is not None else None
+            if spec is None:
+                continue
+            init = p.initial()
+            if spec[0] == "rel":
+                if spec[1] <= 0:
+                    continue
+                p.bounds = ([v - spec[1] for v in init], [v + spec[1] for v in init])
+            else:
+                p.bounds = ([float(spec[0])] * len(init), [float(spec[1])] * len(init))
+            p.reason += f"; bounds from the {calls[index].name} skill"
+            break
+
+
 def _scene(config: Config | None, scene_path: str | None):
     from .planner.scene import load_scene
     from .planner.sdf import SDF
@@ -107,6 +130,8 @@ def prepare(program: ir.Program, config: Config | None = None, scene_path: str |
     table = plugins.signature_table()
     params = find_parameters(program, config, table)
     free = [p for p in params if p.free]
+    skills = {name: reg.skill for name, reg in plugins.skills().items()}
+    default_bounds(program, free, skills)
     scene, sdf = _scene(config, scene_path)
     task = dict(scene.meta.get("task", {})) if scene is not None else {}
     if config is not None:
@@ -127,7 +152,6 @@ def prepare(program: ir.Program, config: Config | None = None, scene_path: str |
                                   f"inside an obstacle of {scene.name}")
     ctx = SkillContext(robot=robot, scene=scene, sdf=sdf, task=task, device=dev,
                        generator=torch.Generator().manual_seed(0))
-    skills = {name: reg.skill for name, reg in plugins.skills().items()}
     from spidp.skills.opaque import Opaque
     shadow = ShadowProgram.build(program, params, skills, table, ctx, Opaque(),
                                  statement_options(program, config, Path.cwd()))

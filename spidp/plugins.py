@@ -196,8 +196,7 @@ def plugin_listing(pm: pluggy.PluginManager | None = None) -> list[dict]:
     versions = {pm.get_name(plugin): (dist.project_name, dist.version)
                 for plugin, dist in pm.list_plugin_distinfo()}
     rows: dict[str, dict] = {}
-    for plugin in pm.get_plugins():
-        name = pm.get_name(plugin)
+    for name, _plugin in pm.list_name_plugin():
         dist, version = versions.get(name, ("spidp", __version__))
         rows[name] = {"plugin": name, "distribution": dist, "version": version,
                       "frontends": [], "skills": [], "objectives": []}
