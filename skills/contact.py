@@ -74,11 +74,11 @@ class SpiralSearch(ShadowSkill):
               "speed": (0.001, 0.05)}
     doc = "Archimedean spiral search under hole-position uncertainty"
 
-    def hole_samples(self, ctx: SkillContext, centre: Tensor) -> Tensor:
+    def hole_samples(self, ctx: SkillContext, centre: Tensor, index: int = 0) -> Tensor:
         """(M, 3) hole positions: the declared hole nearest the initial search centre (``[[task.hole]]``
         entries with a ``position``; default: the search centre itself) plus Gaussian in-plane
         noise and a uniform offset of up to +-position_uncertainty along uncertainty_axis."""
-        key = ("hole_samples", id(self))
+        key = ("hole_samples", index)
         if key not in ctx.cache:
             m = int(task_value(ctx, "monte_carlo_samples"))
             gen = ctx.generator or torch.Generator().manual_seed(0)
@@ -103,7 +103,7 @@ class SpiralSearch(ShadowSkill):
         force = _scalar(args, "contact_force", ctx, k)
         pitch = ctx.tensor(args.get("pitch", 0.001)).reshape(-1).expand(k)
         speed = ctx.tensor(args.get("speed", 0.01)).reshape(-1).expand(k)
-        holes = self.hole_samples(ctx, centre)                           # (M, 3)
+        holes = self.hole_samples(ctx, centre, stmt.index)                           # (M, 3)
         d = holes[None] - centre[:, None]                                # (K, M, 3)
         local = (rot.transpose(-1, -2)[:, None] @ d[..., None]).squeeze(-1)
         rho_e = torch.sqrt((local[..., 0] / ex[:, None]) ** 2 + (local[..., 1] / ey[:, None]) ** 2 + 1e-12)

@@ -16,7 +16,10 @@ def task_object(ctx: SkillContext) -> tuple[str, Attachment]:
     if name not in OBJECTS:
         from spidp.diagnostics import ConfigError
         raise ConfigError(f"unknown task object {name!r}", notes=[f"known objects: {', '.join(sorted(OBJECTS))}"])
-    return name, OBJECTS[name]().to(device=ctx.device, dtype=ctx.dtype)
+    key = ("object", name)
+    if key not in ctx.cache:  # fitting the object's spheres is costly; do it once per run
+        ctx.cache[key] = OBJECTS[name]().to(device=ctx.device, dtype=ctx.dtype)
+    return name, ctx.cache[key]
 
 
 class Grasp(ShadowSkill):

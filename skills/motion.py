@@ -89,11 +89,18 @@ class _Motion(ShadowSkill):
                            success=q.new_ones(k), end=RobotState(q1, state.attachment, state.holding))
 
     # ------------------------------------------------------------------ pieces
+    def _slot_value(self, args, name: str, ctx, k) -> Tensor:
+        """The argument, or the signature's default (movej: v=1.05, a=1.4; movel: 0.25, 1.2)."""
+        value = args.get(name)
+        if value is None:
+            value = self.signatures[0].slot(name).default
+        return ctx.tensor(value).reshape(-1).expand(k)
+
     def _speed(self, args, ctx, k) -> Tensor:
-        return ctx.tensor(args["v"]).expand(k) if "v" in args else ctx.tensor(0.25).expand(k)
+        return self._slot_value(args, "v", ctx, k)
 
     def _accel(self, args, ctx, k) -> Tensor:
-        return ctx.tensor(args["a"]).expand(k) if "a" in args else ctx.tensor(1.2).expand(k)
+        return self._slot_value(args, "a", ctx, k)
 
     def _duration(self, args, dist, v, a, k, ctx) -> Tensor:
         duration = trapezoid_duration(dist, v, a)

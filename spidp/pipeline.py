@@ -11,6 +11,7 @@ Where things come from:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -136,7 +137,8 @@ def prepare(program: ir.Program, config: Config | None = None, scene_path: str |
     task = dict(scene.meta.get("task", {})) if scene is not None else {}
     if config is not None:
         task.update(config.section("task"))
-    robot = Robot.ur5().to(device=dev)
+    # The elbow is limited to +-pi, as UR recommends: IK then stays on the usual elbow branches.
+    robot = Robot.ur5(elbow_limit=math.pi).to(device=dev)
     start = config.section("robot").get("start", UR5_HOME) if config is not None else UR5_HOME
     start_q = torch.as_tensor(start, dtype=torch.float64, device=dev)
     if start_q.shape != (robot.dof,):
