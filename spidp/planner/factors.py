@@ -22,26 +22,34 @@ __all__ = [
 ]
 
 
-def gp_matrices(dt: float, qc: Tensor) -> tuple[Tensor, Tensor]:
+def gp_matrices(dt: float | Tensor, qc: Tensor) -> tuple[Tensor, Tensor]:
     """Transition ``Phi`` and inverse process covariance ``Q^-1`` of the constant-velocity GP.
 
     ``Phi = [[I, dt I], [0, I]]``, ``Q = [[dt^3/3 Qc, dt^2/2 Qc], [dt^2/2 Qc, dt Qc]]`` for a diagonal
-    ``Qc`` (vector of dof entries). ``Q^-1`` has the closed form used below (per joint 2x2 blocks).
+    ``Qc`` (vector of dof entries); ``Q^-1`` in closed form. ``dt`` may be a tensor (...,) of
+    per-problem steps, giving (..., n, n).
     """
-    d = qc.shape[-1]
+    dt = torch.as_tensor(dt, dtype=qc.dtype, device=qc.device)[..., None, None]
     eye = torch.diag_embed(torch.ones_like(qc))
     zero = torch.zeros_like(eye)
-    phi = torch.cat((torch.cat((eye, dt * eye), -1), torch.cat((zero, eye), -1)), -2)
     inv_qc = torch.diag_embed(1.0 / qc)
+    phi = torch.cat((torch.cat((eye + 0 * dt, dt * eye), -1), torch.cat((zero + 0 * dt, eye + 0 * dt), -1)), -2)
     qinv = torch.cat((torch.cat((12.0 / dt**3 * inv_qc, -6.0 / dt**2 * inv_qc), -1),
                       torch.cat((-6.0 / dt**2 * inv_qc, 4.0 / dt * inv_qc), -1)), -2)
-    assert phi.shape[-1] == 2 * d
     return phi, qinv
 
 
+def _vecmat(x: Tensor, m: Tensor) -> Tensor:
+    """Row vectors times matrices with batch broadcasting: x (..., n), m (..., n, k) -> (..., k)."""
+    return (x[..., None, :] @ m).squeeze(-2)
+
+
 def gp_prior_error(theta: Tensor, phi: Tensor) -> Tensor:
-    """``h_t = Phi x_t - x_{t+1}``, (B, T, n) -> (B, T-1, n); Jacobians are ``Phi`` and ``-I``."""
-    return theta[:, :-1] @ phi.mT - theta[:, 1:]
+    """``h_t = Phi x_t - x_{t+1}``, (B, T, n) -> (B, T-1, n); Jacobians are ``Phi`` and ``-I``.
+
+    ``phi`` is (n, n) or per problem (B, 1, n, n).
+    """
+    return _vecmat(theta[:, :-1], phi.mT) - theta[:, 1:]
 
 
 def so3_right_jacobian_inv(phi: Tensor) -> Tensor:
@@ -119,15 +127,22 @@ class NormalEquations:
     gdiag: Tensor | float = 0.0    # (B, T, n)
     gp: tuple[Tensor, Tensor, Tensor] | None = None
     costs: dict[str, Tensor] = field(default_factory=dict)
+    keep_residuals: bool = False   # tests: also keep sqrt(W) h per factor (dense reference)
+    residuals: list[Tensor] = field(default_factory=list)
 
     def _cost(self, name: str, h: Tensor, w: Tensor) -> None:
+        if self.keep_residuals:
+            self.residuals.append((w.expand_as(h).sqrt() * h).flatten(1))
         c = 0.5 * (w * h * h).flatten(1).sum(1)
         self.costs[name] = self.costs[name] + c if name in self.costs else c
 
     def add_gp(self, h: Tensor, phi: Tensor, qinv: Tensor) -> None:
         """GP prior between neighbours: d(h_t)/dx_t = Phi, d(h_t)/dx_{t+1} = -I, weight Q^-1."""
-        qh = h @ qinv  # (B, T-1, n); Q^-1 is symmetric
+        qh = _vecmat(h, qinv)  # (B, T-1, n); Q^-1 is symmetric
         self.gp = (h, phi, qinv)
+        if self.keep_residuals:  # Q^-1 = U^T U with U upper (Cholesky of the reversed order)
+            u = torch.linalg.cholesky(qinv).mT
+            self.residuals.append(_vecmat(h, u.mT).flatten(1))
         self.costs["gp"] = 0.5 * (qh * h).flatten(1).sum(1)
 
     def add_q_factor(self, name: str, h: Tensor, jac: Tensor, w: Tensor, at: int | None = None) -> None:
@@ -160,8 +175,8 @@ class NormalEquations:
             dd = dd + F.pad(pqp.expand(b, t - 1, n, n), (0, 0, 0, 0, 0, 1)) \
                 + F.pad(qinv.expand(b, t - 1, n, n), (0, 0, 0, 0, 1, 0))
             l = l - (qinv @ phi).expand(b, t - 1, n, n)
-            qh = h @ qinv
-            g = g + F.pad(qh @ phi, (0, 0, 0, 1)) - F.pad(qh, (0, 0, 1, 0))
+            qh = _vecmat(h, qinv)
+            g = g + F.pad(_vecmat(qh, phi), (0, 0, 0, 1)) - F.pad(qh, (0, 0, 1, 0))
         if isinstance(self.dq, Tensor):
             dd = dd + F.pad(self.dq, (0, d, 0, d))
             g = g + F.pad(self.gq, (0, d))
