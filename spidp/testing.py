@@ -5,7 +5,7 @@ expected file kept next to it. When a change to the output is intended, run the 
 ``--update-golden`` (see ``tests/conftest.py``), which rewrites the expected files instead and
 lists the ones that changed; review that diff like any other change.
 
-Typical use::
+Typical use (a program through the CLI; for one shadow skill see ``assert_skill_golden``)::
 
     from spidp.testing import assert_golden, run_cli
 
@@ -108,3 +108,49 @@ def emit_with_values(program_path: str | os.PathLike[str], values: Mapping[str, 
     program = frontend_for(program_path, frontend).parse(source.text, str(program_path))
     params = find_parameters(program, load_config(config_path) if config_path else None)
     return emit(program, values, params)
+
+
+# ---------------------------------------------------------------- golden tests of a shadow skill
+UR5_HOME = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
+
+
+def pose(x: float, y: float, z: float, rx: float, ry: float, rz: float):
+    """A URScript-style pose ``p[x, y, z, rx, ry, rz]`` as the (1, 4, 4) tensor skills take."""
+    import torch
+
+    from .planner.lie import vec_to_pose
+    return vec_to_pose(torch.tensor([[x, y, z, rx, ry, rz]], dtype=torch.float64))
+
+
+def skill_record(skill, args: Mapping[str, Any], start_q: Sequence[float] = UR5_HOME,
+                 task: Mapping[str, Any] | None = None, samples: int = 8, decimals: int = 6) -> bytes:
+    """Run ``skill`` once on the shipped UR5 and return a stable JSON record of its prediction:
+    duration, success, end configuration and the TCP positions of ``samples`` steps, rounded to
+    ``decimals``. Numbers in ``args`` become float64 tensors; pass poses with :func:`pose`."""
+    import json
+
+    import torch
+
+    from .planner.robot import Robot
+    from .skill import RobotState, SkillContext, Statement
+
+    ctx = SkillContext(robot=Robot.ur5(), task=dict(task or {}), samples=samples,
+                       generator=torch.Generator().manual_seed(0))
+    tensors = {k: (v if isinstance(v, torch.Tensor) or isinstance(v, (str, bool))
+                   else torch.as_tensor(v, dtype=torch.float64)) for k, v in args.items()}
+    state = RobotState(torch.as_tensor([list(start_q)], dtype=torch.float64))
+    name = skill.names[0] if skill.names else "statement"
+    with torch.no_grad():
+        out = skill(Statement(0, name, 1), tensors, state, ctx)
+    r = lambda t: [round(float(v), decimals) + 0.0 for v in t.reshape(-1)]  # noqa: E731  (+0.0: no -0.0)
+    record = {"skill": name, "duration_s": r(out.duration)[0], "success": r(out.success)[0],
+              "end_q": r(out.end.q[0]), "tcp_xyz": [r(p) for p in out.tcp[0, :, :3, 3]],
+              "attached": getattr(out.end.attachment, "name", None)}
+    return (json.dumps(record, indent=1) + "\n").encode()
+
+
+def assert_skill_golden(path: str | os.PathLike[str], skill, args: Mapping[str, Any], update: bool,
+                        **kwargs: Any) -> bool:
+    """Compare :func:`skill_record` with the JSON file ``path`` (rewritten with ``update``)."""
+    p = Path(path)
+    return assert_golden(p.parent, skill_record(skill, args, **kwargs), update, name=p.name)
