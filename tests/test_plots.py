@@ -1,0 +1,174 @@
+"""--plot DIR (spidp.plots.write_plots) and --viz FILE.html (spidp.viz.write_viz)."""
+from __future__ import annotations
+
+import base64
+import dataclasses
+import io
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from spidp.config import load_config
+from spidp.frontends import skillcode
+from spidp.optimizer import optimize
+from spidp.pipeline import prepare
+from spidp.planner.scene import Obstacle, Scene, make_pose, rotvec_to_matrix
+from spidp.plots import DPI, PLANNED_HIGHLIGHT, before_after, skill_colours, write_plots
+from spidp.viz import Z_UP_TO_Y_UP, obstacle_mesh, write_viz
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "peg_in_hole.spi"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+# The example goes home -> approach_pose in one planned MoveArm. The inverse kinematics of
+# approach_pose seeded at home currently lands on a branch whose goal is in collision, so the
+# example fails as shipped (see the report of this change); going through a joint target above
+# the hole first keeps the example's statements, free parameters and scene.
+ABOVE = "above = joints(2.9843, -1.8391, 2.2779, -2.0096, -1.5708, 1.4135)"
+
+
+@pytest.fixture(scope="module")
+def run():
+    text = EXAMPLE.read_text()
+    text = text.replace("depth = 0.02", "depth = 0.02\n" + ABOVE)
+    text = text.replace("MoveArm(approach_pose, planned=true)", "MoveArm(above, planned=true)\nMoveArm(approach_pose)")
+    program = skillcode.parse(text, str(EXAMPLE))
+    config = load_config(ROOT / "examples" / "peg_in_hole.toml")
+    job = prepare(program, config, optimizer_overrides={"iterations": 2, "progress": False})
+    result = optimize(job.shadow, job.free, job.start_q, job.weights, job.objectives, job.optimizer)
+    return job, result
+
+
+def _read_png(path: Path) -> np.ndarray:
+    import matplotlib.image
+    data = path.read_bytes()
+    assert data[:8] == PNG_SIGNATURE
+    return matplotlib.image.imread(io.BytesIO(data), format="png")
+
+
+def _has_colour(img: np.ndarray, hex_colour: str, tol: float = 0.06) -> int:
+    rgb = np.array([int(hex_colour[i:i + 2], 16) / 255 for i in (1, 3, 5)])
+    return int((np.abs(img[..., :3] - rgb).max(-1) < tol).sum())
+
+
+def test_write_plots_writes_two_valid_pngs(run, tmp_path):
+    job, result = run
+    out = tmp_path / "plots" / "nested"           # created on demand
+    paths = write_plots(out, job, result)
+    assert [p.name for p in paths] == ["convergence.png", "tcp_path.png"]
+    assert all(p.parent == out for p in paths)
+    conv, tcp = (_read_png(p) for p in paths)
+    assert conv.shape == (round(4.2 * DPI), round(11.0 * DPI), 4)
+    assert tcp.shape == (round(5.6 * DPI), round(12.0 * DPI), 4)
+    # the curves are drawn: the after bars/steps in their green, the MoveArm path in its skill colour,
+    # the planned motions under their highlight
+    assert _has_colour(conv, "#2a9d2a") > 500
+    assert _has_colour(conv, "#9a9a9a") > 500
+    names = [b.stmt.name for b in job.shadow.statements]
+    assert _has_colour(tcp, skill_colours(names)["MoveArm"]) > 200
+    alpha, rgb = PLANNED_HIGHLIGHT["alpha"], [int(PLANNED_HIGHLIGHT["color"][i:i + 2], 16) / 255 for i in (1, 3, 5)]
+    blended = "#" + "".join(f"{round(255 * (1 - alpha * (1 - c))):02x}" for c in rgb)   # over white
+    assert _has_colour(tcp, blended) > 200
+    # atomic writes leave no temporary files, and a second run replaces the figures
+    assert sorted(p.name for p in out.iterdir()) == ["convergence.png", "tcp_path.png"]
+    assert write_plots(out, job, result) == paths
+    assert sorted(p.name for p in out.iterdir()) == ["convergence.png", "tcp_path.png"]
+
+
+def test_before_and_after_paths_follow_the_parameters(run):
+    job, result = run
+    (before, _), (after, traj) = before_after(job, result)
+    assert [s.name for s in before] == [b.stmt.name for b in job.shadow.statements]
+    assert [s.planned for s in after] == [seg.plan is not None for seg in traj.segments]
+    assert any(s.planned for s in after)
+    start = job.shadow.ctx.robot.tcp_pose(job.start_q[None])[0, :3, 3].numpy()
+    np.testing.assert_allclose(before[0].xyz[0], start, atol=1e-9)
+    np.testing.assert_allclose(after[0].xyz[0], start, atol=1e-9)
+    # the move to approach_pose ends on the pose given: the initial one before, the optimized one after
+    i = next(k for k, b in enumerate(job.shadow.statements)
+             if any(p.name == "approach_pose" for p in b.params.values()))
+    # (a planned motion ends within a fraction of a millimetre of its goal)
+    x0, x1 = (np.array(r["approach_pose"][:3]) for r in (result.initial, result.values))
+    assert np.linalg.norm(x1 - x0) > 1e-3
+    np.testing.assert_allclose(before[i].xyz[-1], x0, atol=5e-4)
+    np.testing.assert_allclose(after[i].xyz[-1], x1, atol=5e-4)
+
+
+def _page(path: Path):
+    text = path.read_text(encoding="utf-8")
+    data = json.loads(re.search(r'<script type="application/json" id="spidp-data">(.*?)</script>', text, re.S).group(1))
+    glb = base64.b64decode(re.search(r'base64_data="([A-Za-z0-9+/=]+)"', text).group(1))
+    return text, data, trimesh.load(io.BytesIO(glb), file_type="glb")
+
+
+def test_write_viz_is_a_self_contained_page_with_scene_robot_and_paths(run, tmp_path):
+    job, result = run
+    path = write_viz(tmp_path / "view.html", job, result)
+    assert path == tmp_path / "view.html"
+    text, data, glb = _page(path)
+    assert text.lstrip().lower().startswith("<!doctype html>")
+    assert "THREE" in text and "GLTFLoader" in text                  # three.js is inlined
+    assert not re.search(r"<script[^>]+src=", text)                    # nothing is fetched
+    assert not re.search(r"""(?:src|href)\s*=\s*["']?(?:https?:)?//""", text)
+    assert not re.search(r"""(?:import|fetch|load)\(\s*["']https?://""", text)
+    for o in job.scene.obstacles:
+        assert f'<span class="spidp-obstacle">{o.name}</span>' in text
+        assert o.name in glb.geometry
+    assert [o["name"] for o in data["obstacles"]] == [o.name for o in job.scene.obstacles]
+    for name in ("robot_start", "robot_end", "tcp_before", "tcp_after"):
+        assert name in glb.geometry
+    before, after = (np.array(data["paths"][k]["points"]) for k in ("tcp_before", "tcp_after"))
+    n = sum(len(s.xyz) for s in before_after(job, result)[0][0])
+    assert before.shape == (n, 3) and after.shape == (n, 3)
+    assert np.abs(before - after).max() > 1e-4
+    assert [s["planned"] for s in data["paths"]["tcp_after"]["segments"]].count(True) >= 1
+    # the exported geometry is in the viewer's y-up frame: the engine block's bounds, mapped back
+    block = obstacle_mesh(job.scene.obstacle("engine_block"))
+    back = trimesh.transform_points(glb.geometry["engine_block"].vertices, np.linalg.inv(Z_UP_TO_Y_UP))
+    np.testing.assert_allclose(back.min(0), block.bounds[0], atol=1e-5)
+    np.testing.assert_allclose(back.max(0), block.bounds[1], atol=1e-5)
+    # the robot at start: its collision spheres surround the sphere centres of the start configuration
+    centers, radii = job.shadow.ctx.robot.spheres(job.start_q)
+    lo = (centers - radii[:, None]).min(0).values.numpy()
+    hi = (centers + radii[:, None]).max(0).values.numpy()
+    start = trimesh.transform_points(glb.geometry["robot_start"].vertices, np.linalg.inv(Z_UP_TO_Y_UP))
+    np.testing.assert_allclose(start.min(0), lo, atol=2e-3)
+    np.testing.assert_allclose(start.max(0), hi, atol=2e-3)
+
+
+def test_every_obstacle_kind_becomes_a_mesh_in_the_view(run, tmp_path):
+    job, result = run
+    block = job.scene.obstacle("engine_block")
+    rot = rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2]))
+    obstacles = [
+        Obstacle("crate", "box", make_pose((0.5, 0.0, 0.1), rot), (0.2, 0.4, 0.2)),
+        Obstacle("ball", "sphere", make_pose((0.0, 0.5, 0.3)), (0.05,), movable=True),
+        Obstacle("post", "cylinder", make_pose((-0.4, 0.4, 0.25)), (0.03, 0.5)),
+        Obstacle("floor", "plane", make_pose((0.0, 0.0, -0.06))),
+        dataclasses.replace(block, name="block_copy"),
+    ]
+    meshes = {o.name: obstacle_mesh(o) for o in obstacles}
+    np.testing.assert_allclose(meshes["crate"].bounds, [[0.3, -0.1, 0.0], [0.7, 0.1, 0.2]], atol=1e-9)
+    np.testing.assert_allclose(meshes["ball"].bounds, [[-0.05, 0.45, 0.25], [0.05, 0.55, 0.35]], atol=1e-3)
+    np.testing.assert_allclose(meshes["post"].bounds, [[-0.43, 0.37, 0.0], [-0.37, 0.43, 0.5]], atol=1e-9)
+    assert meshes["floor"].bounds[1][2] == pytest.approx(-0.06)  # the top face is the plane
+    assert meshes["block_copy"].volume == pytest.approx(block.mesh.volume)
+    job2 = dataclasses.replace(job, scene=Scene("all_kinds", obstacles))
+    text, data, glb = _page(write_viz(tmp_path / "sub" / "kinds.html", job2, result))
+    for o in obstacles:
+        assert f'<span class="spidp-obstacle">{o.name}</span> ({o.kind})' in text
+        assert o.name in glb.geometry
+    assert {o["name"]: o["movable"] for o in data["obstacles"]}["ball"] is True
+
+
+def test_skill_colours_are_stable_and_distinct():
+    a = skill_colours(["movej", "movel", "movej", "Grasp"])
+    assert list(a) == ["movej", "movel", "Grasp"]
+    assert len(set(a.values())) == 3
+    assert skill_colours(["movej", "movel", "Grasp"]) == a
+    assert all(re.fullmatch(r"#[0-9a-f]{6}", c) for c in a.values())
