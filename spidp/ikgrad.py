@@ -11,7 +11,8 @@ Random restarts are tried only when the seeded solve fails.
 """
 from __future__ import annotations
 
-from typing import Any, MutableMapping
+import math
+from typing import Any, Callable, MutableMapping
 
 import torch
 from torch import Tensor
@@ -25,21 +26,52 @@ def _solve(robot, pose: Tensor, seed: Tensor, random_seeds: int, tol: float) -> 
                                     generator=torch.Generator().manual_seed(0))
 
 
+RESTARTS = 24
+
+
+def _restarts(robot, pose: Tensor, seed: Tensor, tol: float, valid: Callable[[Tensor], Tensor] | None):
+    """Solve from ``RESTARTS`` seeds (the given one turned about joint 1 in steps, plus uniform
+    random ones) and keep, per problem, the converged (and ``valid``) solution nearest ``seed``."""
+    gen = torch.Generator().manual_seed(0)
+    n = RESTARTS
+    seeds = seed.expand(n, *seed.shape).clone()
+    turns = torch.linspace(-math.pi, math.pi, n // 2 + 1, dtype=seed.dtype)[:-1].to(seed.device)
+    seeds[: n // 2, ..., 0] = seeds[: n // 2, ..., 0] + turns.view(-1, *([1] * (seed.dim() - 1)))
+    lo, hi = robot.lower.to(seed), robot.upper.to(seed)
+    u = torch.rand(n - n // 2, *seed.shape, generator=gen, dtype=torch.float64).to(seed)
+    seeds[n // 2:] = lo + u * (hi - lo)
+    q, ok = robot.inverse_kinematics(pose.expand(n, *pose.shape), seeds, tol=tol, max_iters=100)
+    if valid is not None:
+        ok = ok & valid(q)
+    dist = (q - seed).abs().sum(-1) + torch.where(ok, 0.0, math.inf)
+    best = dist.argmin(0)
+    pick = torch.gather(q, 0, best[None, ..., None].expand(1, *q.shape[1:])).squeeze(0)
+    return pick, torch.gather(ok, 0, best[None]).squeeze(0)
+
+
 def solve_ik(robot, pose: Tensor, seed: Tensor, what: str = "target pose", tol: float = 1e-12,
-             cache: MutableMapping[Any, Tensor] | None = None, key: Any = None) -> Tensor:
+             cache: MutableMapping[Any, Tensor] | None = None, key: Any = None,
+             valid: Callable[[Tensor], Tensor] | None = None) -> Tensor:
     """Joint configuration (K, dof) reaching ``pose`` (K, 4, 4), nearest to ``seed`` (K, dof).
 
-    Raises ``InfeasibleError`` when the pose cannot be reached, naming ``what`` and the
-    residual position error."""
+    ``valid(q) -> bool (...)`` (e.g. collision-free) rejects solutions; then other IK branches
+    are searched. Raises ``InfeasibleError`` when no (valid) solution is found, naming ``what``
+    and the residual position error."""
     with torch.no_grad():
         p, s = pose.detach(), seed.detach()
         if cache is not None and key in cache and cache[key].shape == s.shape:
             s = cache[key]
         q_star, ok = _solve(robot, p, s, 0, tol)
+        if valid is not None:
+            ok = ok & valid(q_star)
         if not bool(ok.all()):
-            q_retry, ok_retry = _solve(robot, p, seed.detach(), 8, tol)
+            q_retry, ok_retry = _restarts(robot, p, seed.detach(), tol, valid)
             q_star = torch.where(ok[..., None], q_star, q_retry)
             ok = ok | ok_retry
+        if not bool(ok.all()) and valid is not None:
+            reachable = bool(_restarts(robot, p, seed.detach(), tol, None)[1].all())
+            if reachable:
+                raise InfeasibleError(f"{what}: every inverse-kinematics solution found is in collision")
         if not bool(ok.all()):
             err = (robot.tcp_pose(q_star)[..., :3, 3] - p[..., :3, 3]).norm(dim=-1).max()
             raise InfeasibleError(f"{what} is out of reach of {robot.name}: inverse kinematics left "
