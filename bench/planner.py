@@ -5,7 +5,10 @@ of them have a colliding straight-line initialization (exact checker); problems 
 until that holds. Success = the plan is collision-free by the exact checker and the TCP ends within
 1 mm / 0.01 rad of the goal. Prints a per-scene table and a final JSON line.
 
-    .venv/bin/python bench/planner.py [--quick] [--per-scene N]
+    .venv/bin/python bench/planner.py [--quick] [--per-scene N] [--unrolled-per-scene N]
+
+Drawn problems are cached in bench/data/planner_problems.pt (per scene and size; seeded per
+scene), so only the first run pays for drawing with the exact checker.
 """
 from __future__ import annotations
 
@@ -14,12 +17,16 @@ import json
 import math
 import resource
 import statistics
+import sys
 import time
 from pathlib import Path
 
-import torch
+# bench/spidp.py would shadow the spidp package when this script runs as bench/planner.py.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-from spidp.planner.checker import check_trajectory
+import torch  # noqa: E402
+
+from spidp.planner.checker import check_trajectory  # noqa: E402
 from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, plan
 from spidp.planner.lie import so3_log
 from spidp.planner.robot import Robot
@@ -92,23 +99,45 @@ def fwd_bwd(robot, problems, cfg):
     return res
 
 
+def load_or_draw(robot, name, scene, sdf, per_scene, gen, cache: Path | None):
+    """The scene's problem pairs, from the cache file when it holds this scene and size."""
+    data = torch.load(cache) if cache is not None and cache.exists() else {}
+    key = f"{name}/{per_scene}"
+    if key in data:
+        pairs, n_coll = data[key]
+        return [(a.clone(), b.clone()) for a, b in pairs], n_coll
+    pairs, n_coll = draw_problems(robot, scene, sdf, per_scene, gen)
+    if cache is not None:
+        data[key] = (pairs, n_coll)
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(data, cache)
+    return pairs, n_coll
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 problems per scene, for a smoke run")
     ap.add_argument("--per-scene", type=int, default=20)
+    ap.add_argument("--unrolled-per-scene", type=int, default=5,
+                    help="time the unrolled fwd+bwd on only the first N problems of each scene (slowest mode)")
+    ap.add_argument("--cache", type=Path, default=ROOT / "bench" / "data" / "planner_problems.pt",
+                    help="drawn problems are kept here (seeded; delete the file to redraw)")
+    ap.add_argument("--no-cache", action="store_true")
     args = ap.parse_args()
     per_scene = 3 if args.quick else args.per_scene
+    cache = None if args.no_cache else args.cache
     torch.set_default_dtype(torch.float64)
     robot = Robot.ur5()
     cfg = PlannerConfig()
-    gen = torch.Generator().manual_seed(1234)
+    t_start = time.perf_counter()
     rows, all_fwd, all_fb = [], [], {"implicit": [], "unrolled": []}
     iters_all, success_all, problems_all = [], [], []
-    for name in SCENES:
+    for k_scene, name in enumerate(SCENES):
+        gen = torch.Generator().manual_seed(1234 + k_scene)
         scene = load_scene(ROOT / "examples" / "scenes" / f"{name}.toml")
         sdf = SDF.build(scene)
         try:
-            pairs, n_coll = draw_problems(robot, scene, sdf, per_scene, gen)
+            pairs, n_coll = load_or_draw(robot, name, scene, sdf, per_scene, gen, cache)
         except RuntimeError as exc:
             raise SystemExit(f"{name}: {exc}") from None
         probs = [PlanProblem(a, goal_q=b, sdf=sdf, n_waypoints=32) for a, b in pairs]
@@ -123,29 +152,34 @@ def main() -> None:
             fwd.append(ms)
         for mode in ("implicit", "unrolled"):
             mcfg = PlannerConfig(grad_mode=mode)
-            for p in probs:
+            subset = probs if mode == "implicit" else probs[:args.unrolled_per_scene]
+            for p in subset:
                 all_fb[mode].append(timed(lambda: fwd_bwd(robot, [p], mcfg))[0])
         rows.append((name, len(probs), n_coll, sum(succ), statistics.median(iters), statistics.median(fwd)))
         all_fwd += fwd
         iters_all += iters
         success_all += succ
     batch = problems_all[:16]
-    b16 = {m: timed(lambda: fwd_bwd(robot, batch, PlannerConfig(grad_mode=m)), repeat=2)[0]
+    b16 = {m: timed(lambda: fwd_bwd(robot, batch, PlannerConfig(grad_mode=m)), repeat=3)[0]
            for m in ("implicit", "unrolled")}
     print(f"{'scene':16s} {'n':>3s} {'line-coll':>9s} {'success':>8s} {'med iters':>9s} {'med fwd ms':>10s}")
     for name, n, nc, s, it, ms in rows:
         print(f"{name:16s} {n:3d} {nc:9d} {s:5d}/{n:<2d} {it:9.0f} {ms:10.1f}")
-    print(f"batch of {len(batch)} fwd+bwd: implicit {b16['implicit']:.0f} ms, unrolled {b16['unrolled']:.0f} ms")
+    print(f"batch of {len(batch)} fwd+bwd (best of 3): implicit {b16['implicit']:.0f} ms, "
+          f"unrolled {b16['unrolled']:.0f} ms")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({
         "n_problems": len(success_all),
         "success_rate": round(sum(success_all) / len(success_all), 4),
         "median_forward_ms": round(statistics.median(all_fwd), 2),
         "median_fwd_bwd_ms": {m: round(statistics.median(v), 2) for m, v in all_fb.items()},
+        "n_fwd_bwd_timed": {m: len(v) for m, v in all_fb.items()},
         "batch16_fwd_bwd_ms": {m: round(v, 1) for m, v in b16.items()},
+        "batch_size": len(batch),
         "median_iterations": statistics.median(iters_all),
         "peak_rss_mb": round(peak, 1),
         "torch_threads_while_planning": cfg.cpu_threads,
+        "wall_s": round(time.perf_counter() - t_start, 1),
     }))
 
 

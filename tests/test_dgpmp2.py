@@ -16,7 +16,7 @@ torch.set_default_dtype(torch.float64)
 START = torch.tensor([0.0, -1.5, 1.5, -1.5, -1.5, 0.0])
 GOAL = torch.tensor([1.5, -1.2, 1.2, -1.5, -1.5, 0.0])
 # Tight schedule for known answers and gradients: full Gauss-Newton steps, no decay.
-TIGHT = PlannerConfig(r0=0.5, decay=1.0, step_tol=1e-9, rel_tol=0.0, j_max=100, patience=200)
+TIGHT = PlannerConfig(r0=0.5, decay=1.0, step_tol=1e-9, rel_tol=0.0, j_max=100, patience=200, free_window=None)
 
 
 @pytest.fixture(scope="module")
@@ -43,10 +43,11 @@ def test_free_space_is_the_gp_mean_line(robot):
     assert res.converged and res.iterations <= 2 and res.goal_error["joint"] < 1e-6
 
 
-def test_plan_goes_around_a_wall(robot, wall):
+@pytest.mark.parametrize("cfg", [PlannerConfig(), PlannerConfig.paper()], ids=["default", "paper"])
+def test_plan_goes_around_a_wall(robot, wall, cfg):
     scene, sdf = wall
     assert not check_trajectory(robot, scene, torch.stack([START, GOAL])).collision_free
-    res = plan(robot, [PlanProblem(START, goal_q=GOAL, sdf=sdf)])[0]
+    res = plan(robot, [PlanProblem(START, goal_q=GOAL, sdf=sdf)], cfg)[0]
     exact = check_trajectory(robot, scene, res.q)
     assert exact.collision_free and exact.min_distance > 0, exact.min_distance
     assert res.collision_free and res.goal_error["joint"] < 1e-3
@@ -131,7 +132,8 @@ def test_gradients_match_finite_differences_pose_goal_and_wall(robot, wall, mode
     """
     from spidp.planner.lie import pose_to_vec, vec_to_pose
     _, sdf = wall
-    cfg = PlannerConfig(r0=0.5, decay=1.0, step_tol=1e-10, rel_tol=0.0, j_max=100, patience=200, grad_mode=mode)
+    cfg = PlannerConfig(r0=0.5, decay=1.0, step_tol=1e-10, rel_tol=0.0, j_max=100, patience=200, free_window=None,
+                        grad_mode=mode)
     w = torch.randn(12, 6, generator=torch.Generator().manual_seed(2))
     p0 = pose_to_vec(robot.tcp_pose(GOAL))
 
@@ -172,3 +174,76 @@ def test_bad_problems_are_config_errors(robot):
         plan(robot, [PlanProblem(START[:3], goal_q=GOAL)])
     with pytest.raises(ConfigError, match="grad_mode"):
         plan(robot, [PlanProblem(START, goal_q=GOAL)], PlannerConfig(grad_mode="magic"))
+
+
+def _tcp_path_distance(robot, q, demo_poses):
+    """Mean TCP distance (m) between the waypoints and the demonstration resampled to them."""
+    from spidp.planner.demo import resample_poses
+    ref = resample_poses(demo_poses, q.shape[0])[:, :3, 3]
+    return (robot.tcp_pose(q)[:, :3, 3] - ref).norm(dim=-1).mean().item()
+
+
+def test_demonstration_prior_pulls_the_path_toward_the_demo(robot):
+    """Free space: without a demo the plan is the joint-space line; a demo that detours through a
+    raised via configuration pulls the TCP path most of the way toward it, goal still exact."""
+    via = 0.5 * (START + GOAL) + torch.tensor([0.0, -0.5, 0.3, 0.0, 0.0, 0.0])
+    s = torch.linspace(0, 1, 10)[:, None]
+    demo_q = torch.cat((START + s * (via - START), via + s[1:] * (GOAL - via)))
+    demo = robot.tcp_pose(demo_q)                                     # (19, 4, 4) TCP poses
+    cfg = PlannerConfig(r0=1.0, decay=1.0, step_tol=1e-8, rel_tol=0.0, j_max=60, patience=200, free_window=None)
+    plain = plan(robot, [PlanProblem(START, goal_q=GOAL, n_waypoints=16)], cfg)[0]
+    pulled = plan(robot, [PlanProblem(START, goal_q=GOAL, n_waypoints=16, demo=demo)], cfg)[0]
+    far, near = _tcp_path_distance(robot, plain.q, demo), _tcp_path_distance(robot, pulled.q, demo)
+    assert far > 0.05, far                      # the demo really is off the straight line
+    assert near < 0.5 * far, (near, far)
+    assert pulled.errors["demo"] > 0 and "demo" not in plain.errors
+    assert pulled.goal_error["joint"] < 1e-3 and pulled.converged
+    # the (M, 6) [x, y, z, rx, ry, rz] form of the same demo gives the same plan
+    from spidp.planner.lie import pose_to_vec
+    again = plan(robot, [PlanProblem(START, goal_q=GOAL, n_waypoints=16, demo=pose_to_vec(demo))], cfg)[0]
+    assert torch.allclose(again.q, pulled.q, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def movable(tmp_path_factory):
+    """Movable obstacles on the TCP's straight-line path between START and GOAL: a 10 cm box
+    (flat faces) and an 8 cm ball (curved), each alone in its scene."""
+    center = (-0.3416, -0.4753, 0.4153)
+    out = {}
+    for kind, size in (("box", (0.1, 0.1, 0.1)), ("sphere", (0.08,))):
+        scene = Scene(kind, [Obstacle("obj", kind, make_pose(center), size=size, movable=True)],
+                      bounds=((-1.2, -1.2, -0.3), (1.2, 1.2, 1.2)), resolution=0.02)
+        out[kind] = scene, SDF.build(scene, cache_dir=tmp_path_factory.mktemp("sdf_" + kind))
+    return out, torch.tensor(center)
+
+
+@pytest.mark.parametrize("mode,kind,tol", [("unrolled", "box", 0.02), ("implicit", "box", 0.1),
+                                           ("unrolled", "sphere", 0.02), ("implicit", "sphere", 0.3)])
+def test_gradient_wrt_movable_obstacle_pose_matches_finite_differences(robot, movable, mode, kind, tol):
+    """d(loss of the plan)/d(obstacle position) through obstacle_poses, against central differences.
+
+    Unrolled is the exact derivative of the iterations (2 % of the largest entry). Implicit uses the
+    Gauss-Newton matrix as the optimality Jacobian, dropping the curvature of the active hinges:
+    small for the flat box (10 %), but the ball's distance field is curved (1/radius), measured
+    23 % off on its largest entry; tested at 30 % so the approximation stays what docs/planner.md says.
+    """
+    scenes, center = movable
+    scene, sdf = scenes[kind]
+    assert not check_trajectory(robot, scene, torch.stack([START, GOAL])).collision_free
+    cfg = PlannerConfig(r0=0.5, decay=1.0, step_tol=1e-10, rel_tol=0.0, j_max=100, patience=200, free_window=None,
+                        grad_mode=mode)
+    w = torch.randn(12, 6, generator=torch.Generator().manual_seed(3))
+
+    def run(xyz):
+        pose = torch.cat((torch.cat((torch.eye(3), xyz[:, None]), 1), torch.tensor([[0.0, 0, 0, 1]])))
+        return plan(robot, [PlanProblem(START, goal_q=GOAL, sdf=sdf, n_waypoints=12,
+                                        obstacle_poses={"obj": pose})], cfg)[0]
+
+    x = center.clone().requires_grad_(True)
+    res = run(x)
+    assert res.final_step < 1e-8 and res.min_clearance < cfg.epsilon, (res.stop_reason, res.min_clearance)
+    (grad,) = torch.autograd.grad((w * res.q).sum(), x)
+    with torch.no_grad():
+        fd = _fd(lambda c: (w * run(c).q).sum(), center, 1e-5)
+    assert fd.abs().max() > 1e-2, fd            # the obstacle really shapes the plan
+    assert ((grad - fd).abs() <= tol * fd.abs().max()).all(), (grad, fd)

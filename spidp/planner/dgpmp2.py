@@ -45,8 +45,10 @@ class PlanProblem:
 class PlannerConfig:
     """Factor weights (as standard deviations), step schedule and stopping rules.
 
-    Defaults follow the paper where it gives values (r0 = 0.3, patience 25, 5 % relative
-    decrease); ``decay`` multiplies r once per collision-free iteration. The paper's "factor 0.1"
+    Defaults follow the paper where it gives values (patience 25, 5 % relative decrease over 25
+    iterations) except two, measured on the 60-problem benchmark (docs/planner.md): ``r0 = 1.0``
+    (the paper: 0.3) and the extra ``free_window = 5`` stop; ``PlannerConfig.paper()`` gives the
+    paper's rules. ``decay`` multiplies r once per collision-free iteration. The paper's "factor 0.1"
     is read as a 10 % decrease (decay = 0.9): multiplying by 0.1 would freeze the trajectory two
     iterations after it first becomes collision-free, before the smoothness terms have acted.
     """
@@ -60,7 +62,7 @@ class PlannerConfig:
     sigma_demo: float = 0.05        # demonstration prior (m, rad)
     epsilon: float = 0.03           # safety distance of the collision hinge (m)
     velocity_limits: bool = True
-    r0: float = 0.3
+    r0: float = 1.0                 # paper: 0.3 (needs ~3x the iterations, same success)
     schedule_margin: float = 0.0    # r is held while some sphere's SDF clearance is below this (m).
     # The paper holds r while the hinge error (clearance < epsilon) is positive; spheres near the
     # mounting surface (e.g. the shoulder over the table) sit in the epsilon band in every
@@ -68,11 +70,16 @@ class PlannerConfig:
     decay: float = 0.9
     r_min: float = 0.0
     patience: int = 25
+    rel_window: int | None = None   # iterations over which the rel_tol decrease is measured (None: patience)
+    free_window: int | None = 5     # also stop when collision-free (SDF clearance > 0) and the total
+    # error fell less than rel_tol over this many iterations (None: off, the paper's rules only)
     rel_tol: float = 0.05
     j_max: int = 100
     step_tol: float = 1e-4          # stop: full GN step max |dtheta| < step_tol ("converged"), or
                                     # max |r dtheta| < step_tol without collision error
-    check_every: int = 5            # stopping is checked (one host sync) every k iterations
+    check_every: int | None = None  # stopping is checked (one host sync) every k iterations; None:
+    # every iteration on CPU (a "sync" there costs nothing, and stopped problems would otherwise
+    # run up to k-1 wasted iterations), every 5 on an accelerator
     damping: float = 1e-6
     damping_mode: str = "identity"  # or "diag"
     grad_mode: str = "implicit"     # or "unrolled"
@@ -81,6 +88,11 @@ class PlannerConfig:
     cpu_threads: int | None = 1     # intra-op threads while planning on CPU (None: leave as is).
     # The solver's ops are tiny; measured here, thread wake-ups made one 12x12 cholesky_ex
     # take 2-14 ms with 2 threads against 2 us with one.
+
+    @classmethod
+    def paper(cls, **changes) -> "PlannerConfig":
+        """The paper's step schedule and stopping rules: r0 = 0.3, no ``free_window`` stop."""
+        return cls(**{"r0": 0.3, "free_window": None, **changes})
 
 
 @dataclass
@@ -118,6 +130,8 @@ class _Batch:
     attachment: object | None
     moving: Tensor         # (S,) 1 for spheres some joint moves; base-fixed ones are left out
     init: Tensor           # (B, T, n)
+    sphere_layout: tuple[Tensor, Tensor, Tensor] = ()  # (frame index, local centre, radius) per sphere
+    joint_mask: Tensor | None = None  # (S, dof) 1 where joint j moves sphere s
     inputs: list[Tensor] = field(default_factory=list)   # tensors that require grad
 
 
@@ -133,6 +147,8 @@ def plan(robot, problems: list, config: PlannerConfig | None = None) -> list[Pla
         _validate(robot, p, i)
         groups.setdefault((p.n_waypoints, id(p.attachment)), []).append(i)
     results: list[PlanResult | None] = [None] * len(problems)
+    ref = problems[0].start
+    robot = _robot_like(robot, ref.device, ref.dtype if ref.dtype.is_floating_point else torch.float64)
     with _cpu_threads(config.cpu_threads if problems[0].start.device.type == "cpu" else None):
         for idx in groups.values():
             batch = _prepare(robot, [problems[i] for i in idx], idx, config)
@@ -156,6 +172,14 @@ def _cpu_threads(n: int | None):
 
 
 # ------------------------------------------------------------------------------------- setup
+def _robot_like(robot, device, dtype):
+    """``robot`` on device/dtype; the same object when it already is (Robot.to always copies)."""
+    ref = robot.tcp_offset
+    if ref.device == torch.device(device) and ref.dtype == dtype:
+        return robot
+    return robot.to(device=device, dtype=dtype)
+
+
 def _validate(robot, p, i: int) -> None:
     where = f"planning problem {i}"
     if p.start.shape[-1:] != (robot.dof,) or p.start.ndim != 1:
@@ -179,7 +203,7 @@ def _prepare(robot, probs: list, idx: list[int], cfg: PlannerConfig) -> _Batch:
     ref = probs[0].start
     dtype = ref.dtype if ref.dtype.is_floating_point else torch.float64
     dev = ref.device
-    robot = robot.to(device=dev, dtype=dtype)
+    robot = _robot_like(robot, dev, dtype)
     b, t, d = len(probs), probs[0].n_waypoints, robot.dof
     start = torch.stack([p.start.to(dtype) for p in probs])
     eye4 = torch.eye(4, dtype=dtype, device=dev)
@@ -210,7 +234,10 @@ def _prepare(robot, probs: list, idx: list[int], cfg: PlannerConfig) -> _Batch:
     inputs += [v for p in probs if p.obstacle_poses for v in p.obstacle_poses.values() if v.requires_grad]
     batch = _Batch(idx, t, start, goal_q, has_pose.new_tensor([p.goal_q is not None for p in probs]), goal_pose,
                    has_pose, demo, has_demo, phi[:, None], qinv[:, None], list(sdf_groups.values()), has_sdf,
-                   probs[0].attachment, _moving_spheres(robot, probs[0].attachment, start), init, inputs)
+                   probs[0].attachment, _moving_spheres(robot, probs[0].attachment, start), init, inputs=inputs)
+    idx_s, local_s, radii_s = robot._all_spheres(batch.attachment, start)
+    batch.sphere_layout = (idx_s, local_s, radii_s)
+    batch.joint_mask = (torch.arange(robot.dof, device=dev)[None, :] <= idx_s[:, None]).to(dtype)
     _check_endpoints(robot, batch, cfg)
     return batch
 
@@ -288,6 +315,20 @@ def _query(sdf, points: Tensor, poses: dict | None, cfg: PlannerConfig) -> tuple
 
 
 # ------------------------------------------------------------------------------------- factors
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    return torch.linalg.cross(*torch.broadcast_tensors(a, b), dim=-1)
+
+
+def _axes_origins(robot, frames: Tensor) -> tuple[Tensor, Tensor]:
+    """Joint axes z_j and origins o_j in the base frame (..., dof, 3) from ``robot.fk`` frames."""
+    return robot._axes_origins(frames)
+
+
+def _sphere_centers(robot, batch: "_Batch", frames: Tensor) -> tuple[Tensor, Tensor]:
+    idx, local, radii = batch.sphere_layout
+    return robot._place(frames, idx, local), radii
+
+
 def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
                keep_residuals: bool = False) -> tuple[NormalEquations, Tensor, Tensor]:
     """All factors at ``theta``; returns the normal equations, collision error (B,) and clearance (B,)."""
@@ -317,24 +358,38 @@ def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
     ne.add_diag_factor("limits", h, jd, torch.full_like(h, 1.0 / cfg.sigma_limit**2))
     coll = theta.new_zeros(b)
     clearance = theta.new_full((b,), math.inf)
+    frames = None
     if batch.sdf_groups:
-        centers, radii, cjac = robot.sphere_jacobian(q, batch.attachment)
+        frames = robot.fk(q)                                              # (B, T, dof+1, 4, 4)
+        z, o = _axes_origins(robot, frames)                               # (B, T, dof, 3)
+        centers, radii = _sphere_centers(robot, batch, frames)            # (B, T, S, 3), (S,)
         dist = torch.full(centers.shape[:-1], 1e3, dtype=theta.dtype, device=theta.device)
         grad = torch.zeros_like(centers)
         for sdf, poses, members in batch.sdf_groups:
+            if len(members) == b:
+                dist, grad = _query(sdf, centers, poses, cfg)
+                continue
             m = torch.tensor(members, device=theta.device)
             dd, gg = _query(sdf, centers[m], poses, cfg)
             dist = dist.index_copy(0, m, dd)
             grad = grad.index_copy(0, m, gg)
-        hc, jc = collision_error(dist, grad, radii, cjac, cfg.epsilon)
-        hc = hc * batch.moving
+        hc = (cfg.epsilon + radii - dist).clamp_min(0.0) * batch.moving   # collision_error's hinge
+        # -grad^T dc/dq with dc/dq_j = z_j x (c - o_j):  g.(z_j x (c - o_j)) = z_j.(c x g) - g.(z_j x o_j),
+        # two small matmuls instead of the (S, 3, dof) sphere Jacobian.
+        jc = (grad @ _cross(z, o).mT - _cross(centers, grad) @ z.mT) * batch.joint_mask
+        jc = jc * (hc > 0).to(jc.dtype)[..., None]
         w = (batch.has_sdf / cfg.sigma_obs**2)[:, None, None] * batch.moving
         ne.add_q_factor("collision", hc, jc, w.expand_as(hc))
         coll = (hc * batch.has_sdf[:, None, None]).flatten(1).sum(1)
         gap = torch.where(batch.moving > 0, dist - radii, math.inf)
         clearance = torch.where(batch.has_sdf > 0, gap.flatten(1).amin(1), clearance)
     if bool(batch.has_demo.any()):
-        pose, jac = robot.tcp_jacobian(q)
+        if frames is None:
+            pose, jac = robot.tcp_jacobian(q)
+        else:  # reuse the frames of the collision factor
+            pose = frames[..., -1, :, :]
+            z, o = _axes_origins(robot, frames)
+            jac = torch.cat((_cross(z, pose[..., None, :3, 3] - o), z), -1).mT
         e, je = pose_error(pose, jac, batch.demo)
         w = (batch.has_demo / cfg.sigma_demo**2)[:, None, None].expand(b, t, 6)
         ne.add_q_factor("demo", e, je, w)
@@ -343,7 +398,7 @@ def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
 
 # ------------------------------------------------------------------------------------- solver
 def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
-    robot = robot.to(device=batch.start.device, dtype=batch.start.dtype)
+    robot = _robot_like(robot, batch.start.device, batch.start.dtype)
     theta = batch.init
     if cfg.grad_mode == "implicit":
         theta = theta.detach()
@@ -354,8 +409,10 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
     reason = torch.zeros(b, dtype=torch.long, device=theta.device)  # 0 j_max, 1 conv, 2 coll stall, 3 rel
     best_coll = theta.new_full((b,), math.inf)
     since_coll = torch.zeros(b, dtype=torch.long, device=theta.device)
-    hist = theta.new_full((cfg.patience + 1, b), math.inf)
+    window = cfg.rel_window or cfg.patience
+    hist = theta.new_full((max(window, cfg.free_window or 0) + 1, b), math.inf)
     last_step = theta.new_zeros(b)
+    check_every = cfg.check_every or (1 if theta.device.type == "cpu" else 5)
     with torch.set_grad_enabled(cfg.grad_mode == "unrolled" and torch.is_grad_enabled()):
         for j in range(cfg.j_max):
             ne, coll, clear = _linearize(robot, batch, theta, cfg)
@@ -379,17 +436,21 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
                 best_coll = torch.minimum(best_coll, coll)
                 since_coll = torch.where(improved, 0, since_coll + 1)
                 hist = torch.cat((hist[1:], cost[None]))
-                old = hist[0]
+                old = hist[-1 - window]
                 stationary = full < cfg.step_tol
                 converged = stationary | (~touching & (rate * full < cfg.step_tol))
                 stall = (coll > 0) & (since_coll >= cfg.patience)
                 slow = torch.isfinite(old) & ((old - cost) < cfg.rel_tol * old)
+                if cfg.free_window:
+                    old_f = hist[-1 - cfg.free_window]
+                    slow = slow | ((clear.detach() > 0) & torch.isfinite(old_f)
+                                   & ((old_f - cost) < cfg.rel_tol * old_f))
                 stop = active & (converged | stall | slow)
                 reason = torch.where(stop, torch.where(stationary, 4, torch.where(converged, 1, torch.where(stall, 2, 3))),
                                      reason)
                 active = active & ~stop
                 r = torch.where(touching, r, (r * cfg.decay).clamp_min(cfg.r_min))
-            if (j + 1) % cfg.check_every == 0 and not bool(active.any()):
+            if (j + 1) % check_every == 0 and not bool(active.any()):
                 break
     if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():
         theta = _attach_implicit(robot, batch, theta.detach(), cfg)
