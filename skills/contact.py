@@ -98,7 +98,12 @@ class SpiralSearch(ShadowSkill):
         tcp = ctx.robot.tcp_pose(state.q)                                # (K, 4, 4)
         centre, rot = tcp[:, :3, 3], tcp[:, :3, :3]
         ext = ctx.tensor(args["spiral_extents"])
-        ext = ext.reshape(k if ext.dim() > 1 else 1, -1).expand(k, -1)
+        if ext.dim() >= 2:                     # (K or 1, 1 or 2): per start, one value or [ex, ey]
+            ext = ext.reshape(ext.shape[0], -1).expand(k, -1)
+        elif ext.numel() in (1, k):            # a scalar, or one scalar per start (a scalar parameter)
+            ext = ext.reshape(-1, 1).expand(k, 1)
+        else:                                  # one [ex, ey] for every start
+            ext = ext.reshape(1, -1).expand(k, -1)
         ex, ey = ext[:, 0], ext[:, -1]
         force = _scalar(args, "contact_force", ctx, k)
         pitch = ctx.tensor(args.get("pitch", 0.001)).reshape(-1).expand(k)

@@ -9,10 +9,17 @@ Semantics (documented in docs/skills.md):
   and end configurations (an approximation of the controller's Cartesian interpolation).
 - A blend radius ``r > 0`` lets the robot pass the target without stopping: the saved time is
   modelled as ``v/(2a) * (1 - exp(-r a / v^2))``, at most the deceleration phase.
-- MoveArm / Approach / Transfer / Depart: MoveArm moves in joint space and plans by default;
-  Approach, Depart and Transfer move linearly unless planned. A planned motion goes through
-  DGPMP2-ND with the scene, the held object and an optional demonstration; the gradient of the
-  planned path reaches the target pose through the planner.
+- MoveArm / Approach / Transfer / Depart: MoveArm moves in joint space (``v`` in rad/s and
+  ``a`` in rad/s^2 of the leading joint, movej's defaults 1.05 / 1.4) and plans by default;
+  Approach, Depart and Transfer move the tool linearly (m/s, m/s^2) unless planned.
+  ``offset = d`` stops d back from the target along the target's tool z axis (above it, for a
+  tool pointing down); ``Depart(offset=d)`` without a target moves d back along the tool z axis
+  from the current pose. ``blend`` is the blend radius (URScript ``r``). A planned motion goes
+  through DGPMP2-ND with the scene, the held object and an optional demonstration (the
+  ``demonstration`` argument: a CSV file of TCP poses, or joint configurations; the
+  ``waypoints`` argument sets the number of planner waypoints; annotation/``[plan]`` options
+  win). A demonstration makes the motion planned unless ``planned=false`` is given. The
+  gradient of the planned path reaches the target pose through the planner.
 """
 from __future__ import annotations
 
@@ -37,6 +44,13 @@ def _blend_saving(r: Tensor, v: Tensor, a: Tensor) -> Tensor:
     return ramp * (1.0 - torch.exp(-r.clamp_min(0.0) * a / (v * v).clamp_min(1e-9)))
 
 
+def back_off(pose: Tensor, d: Tensor) -> Tensor:
+    """The poses (K, 4, 4) moved by d (K,) back along their own tool z axis: ``pose @ trans(0, 0, -d)``."""
+    out = pose.clone()
+    out[:, :3, 3] = pose[:, :3, 3] - d[:, None] * pose[:, :3, 2]
+    return out
+
+
 def _interp_pose(t0: Tensor, t1: Tensor, frac: Tensor) -> Tensor:
     """Poses on the straight line from t0 to t1 (K,4,4) at fractions (K, N): linear position,
     geodesic rotation."""
@@ -59,21 +73,33 @@ class _Motion(ShadowSkill):
 
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         robot = ctx.robot
-        target = args.get(self.target_slot)
+        k = state.q.shape[0]
+        offset = args.get("offset")
+        if self.target_slot not in args and self._target_optional() and offset is not None:
+            # Depart(offset=d) without a target: back along the tool z axis from where the robot is.
+            target = robot.tcp_pose(state.q)
+        else:
+            target = args.get(self.target_slot)
         if target is None:
             # A target computed at run time (pose_trans(...), get_actual_tcp_pose()) cannot be predicted:
             # the statement is kept in place with no motion and no time, and the report says so.
             return self._stay(state, ctx)
-        k = state.q.shape[0]
+        pose, seed = None, state.q
         if _is_pose(target):
             pose = target.expand(k, 4, 4)
-            q1 = solve_ik(robot, pose, state.q, what=f"{stmt.name} target at line {stmt.line}",
+        elif offset is not None:
+            seed = target.expand(k, robot.dof)
+            pose = robot.tcp_pose(seed)       # a joint target backed off along its tool z: solve by IK
+        if pose is not None and offset is not None:
+            pose = back_off(pose, ctx.tensor(offset).reshape(-1).expand(k))
+        if pose is not None:
+            q1 = solve_ik(robot, pose, seed, what=f"{stmt.name} target at line {stmt.line}",
                           cache=ctx.cache, key=("ik", stmt.index, "target"))
         else:
             q1 = target.expand(k, robot.dof)
         v, a = self._speed(args, ctx, k), self._accel(args, ctx, k)
         if self._planned(stmt, args):
-            return self._planned_motion(stmt, state, q1, pose if _is_pose(target) else None, v, a, ctx)
+            return self._planned_motion(stmt, state, q1, pose, v, a, ctx, args)
         tcp0 = robot.tcp_pose(state.q)
         tcp1 = robot.tcp_pose(q1)
         if self.joint_space:
@@ -87,6 +113,10 @@ class _Motion(ShadowSkill):
         tcp = robot.tcp_pose(q) if self.joint_space else _interp_pose(tcp0, tcp1, frac)
         return SkillOutput(q=q, tcp=tcp, wrench=q.new_zeros(k, ctx.samples, 6), duration=duration,
                            success=q.new_ones(k), end=RobotState(q1, state.attachment, state.holding))
+
+    def _target_optional(self) -> bool:
+        slot = self.signatures[0].slot(self.target_slot)
+        return slot is not None and slot.default is None
 
     # ------------------------------------------------------------------ pieces
     def _slot_value(self, args, name: str, ctx, k) -> Tensor:
@@ -104,8 +134,9 @@ class _Motion(ShadowSkill):
 
     def _duration(self, args, dist, v, a, k, ctx) -> Tensor:
         duration = trapezoid_duration(dist, v, a)
-        if "r" in args:
-            duration = duration - _blend_saving(ctx.tensor(args["r"]).expand(k), v, a)
+        r = args.get("r", args.get("blend"))      # URScript r; the MoveArm family calls it blend
+        if r is not None:
+            duration = duration - _blend_saving(ctx.tensor(r).reshape(-1).expand(k), v, a)
         if "t" in args:
             t = ctx.tensor(args["t"]).expand(k)
             duration = torch.where(t > 0, t, duration)
@@ -115,15 +146,19 @@ class _Motion(ShadowSkill):
         flag = stmt.options.get("planned", args.get("planned"))
         if isinstance(flag, Tensor):
             flag = bool(flag.flatten()[0])
+        if flag is None and args.get("demonstration") is not None:
+            return True                       # a demonstration is only used by the planner
         return self.plans_by_default if flag is None else bool(flag)
 
     def _stay(self, state: RobotState, ctx: SkillContext) -> SkillOutput:
         from spidp.skill import hold
         return hold(state, ctx, 0.0)
 
-    def _planned_motion(self, stmt, state, q1, pose, v, a, ctx) -> SkillOutput:
+    def _planned_motion(self, stmt, state, q1, pose, v, a, ctx, args=None) -> SkillOutput:
         from spidp.planned import plan_motion
-        return plan_motion(stmt, state, q1, pose, v, a, ctx)
+        args = args or {}
+        return plan_motion(stmt, state, q1, pose, v, a, ctx, demo=args.get("demonstration"),
+                           waypoints=args.get("waypoints"), tool_space=not self.joint_space)
 
 
 class MoveJ(_Motion):
@@ -152,6 +187,7 @@ class MoveArm(_Motion):
     signatures = (_TABLE.lookup("MoveArm"),)
     target_slot = "target"
     plans_by_default = True
+    bounds = {"a": (0.05, 3.0), "v": (0.01, 3.14), "blend": (0.0, 0.05), "offset": ("rel", 0.0)}
     doc = "move to a target in joint space (v in rad/s of the leading joint); planned by default"
 
 
@@ -159,13 +195,14 @@ class Approach(MoveL):
     names = ("Approach",)
     signatures = (_TABLE.lookup("Approach"),)
     target_slot = "target"
-    doc = "linear move towards an object"
+    bounds = {"a": (0.05, 3.0), "v": (0.005, 1.0), "blend": (0.0, 0.05), "offset": ("rel", 0.0)}
+    doc = "linear move towards an object, stopping offset back from it along the tool z axis"
 
 
 class Depart(Approach):
     names = ("Depart",)
     signatures = (_TABLE.lookup("Depart"),)
-    doc = "linear move away from an object"
+    doc = "linear move away from an object; without a target, offset back along the tool z axis"
 
 
 class Transfer(Approach):

@@ -3,9 +3,19 @@
 One call plans the K multi-start variants of a statement as one batch. The previous outer
 iteration's plan (cached per statement and start index) warm-starts the next one, as in the
 paper. The duration of a planned motion follows the trapezoidal profile on the leading joint's
-path length, so a shorter planned path is a faster motion.
+path length (joint-space motions: movej, MoveArm; ``v`` in rad/s) or on the TCP path length
+(tool-space motions planned on request: movel, Approach, Transfer, Depart; ``v`` in m/s), so a
+shorter planned path is a faster motion.
+
+The demonstration and the number of waypoints come from the statement's options (annotations,
+the ``[plan]`` table), else from the skill's own arguments (``demonstration=``, ``waypoints=``):
+a demonstration is a CSV file of TCP poses (``spidp.planner.demo.load_demo_csv``; a relative
+path is taken from the working directory) or joint configurations (M, dof), turned into TCP
+poses by forward kinematics.
 """
 from __future__ import annotations
+
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -18,26 +28,47 @@ from .skill import RobotState, SkillContext, SkillOutput, Statement
 DEFAULT_WAYPOINTS = 32
 
 
-def _demo(stmt: Statement, ctx: SkillContext) -> Tensor | None:
-    path = stmt.options.get("demo")
-    if not path:
+def _demo(stmt: Statement, ctx: SkillContext, arg: Any = None) -> Tensor | None:
+    path = stmt.options.get("demo") or (arg if isinstance(arg, str) else None)
+    if path:
+        key = ("demo", str(path))
+        if key not in ctx.cache:
+            ctx.cache[key] = load_demo_csv(path, dtype=ctx.dtype)[0].to(ctx.device)
+        return ctx.cache[key]
+    if arg is None or isinstance(arg, (str, bool)):
         return None
-    key = ("demo", str(path))
-    if key not in ctx.cache:
-        ctx.cache[key] = load_demo_csv(path, dtype=ctx.dtype)[0].to(ctx.device)
-    return ctx.cache[key]
+    q = ctx.tensor(arg)
+    if q.numel() == 0 or q.numel() % ctx.robot.dof:
+        from .diagnostics import ConfigError
+        raise ConfigError(f"{stmt.name} at line {stmt.line}: a demonstration must be a CSV file or a list of "
+                          f"{ctx.robot.dof}-joint configurations, got {q.numel()} numbers")
+    return ctx.robot.tcp_pose(q.reshape(-1, ctx.robot.dof))
+
+
+def _waypoints(stmt: Statement, arg: Any) -> int:
+    n = stmt.options.get("waypoints")
+    if n is None and arg is not None:
+        n = arg.flatten()[0].item() if isinstance(arg, Tensor) else arg
+    return int(n) if n is not None else DEFAULT_WAYPOINTS
 
 
 def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor | None,
-                v: Tensor, a: Tensor, ctx: SkillContext) -> SkillOutput:
-    """Plan from ``state.q`` to the target (a pose, else ``q_goal``) for each of the K variants."""
+                v: Tensor, a: Tensor, ctx: SkillContext, demo: Any = None, waypoints: Any = None,
+                tool_space: bool = False) -> SkillOutput:
+    """Plan from ``state.q`` to the target (a pose, else ``q_goal``) for each of the K variants.
+
+    ``demo`` and ``waypoints`` are the skill's own arguments (the statement's options win);
+    ``tool_space`` times the path by its TCP length with ``v``/``a`` in m/s, m/s^2."""
     robot = ctx.robot
     k = state.q.shape[0]
-    n = int(stmt.options.get("waypoints", DEFAULT_WAYPOINTS))
+    n = _waypoints(stmt, waypoints)
     config = ctx.planner_config or PlannerConfig()
-    demo = _demo(stmt, ctx)
+    demo = _demo(stmt, ctx, demo)
     with torch.no_grad():
-        straight = (q_goal - state.q).abs().amax(-1)
+        if tool_space:
+            straight = (robot.tcp_pose(q_goal)[:, :3, 3] - robot.tcp_pose(state.q)[:, :3, 3]).norm(dim=-1)
+        else:
+            straight = (q_goal - state.q).abs().amax(-1)
         est = trapezoid_duration(straight, v, a).clamp_min(0.2)
     problems = []
     for i in range(k):
@@ -55,7 +86,11 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
     for i, res in enumerate(results):
         ctx.cache[("plan", stmt.index, i)] = torch.cat((res.q, res.qd), -1).detach()
     q = torch.stack([r.q for r in results])                               # (K, n, dof)
-    path_len = (q[:, 1:] - q[:, :-1]).abs().sum(1).amax(-1)
+    if tool_space:
+        p = robot.tcp_pose(q)[..., :3, 3]
+        path_len = (p[:, 1:] - p[:, :-1]).norm(dim=-1).sum(1)
+    else:
+        path_len = (q[:, 1:] - q[:, :-1]).abs().sum(1).amax(-1)
     duration = trapezoid_duration(path_len, v, a)
     terms = {}
     if ctx.sdf is not None:

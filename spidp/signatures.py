@@ -202,22 +202,27 @@ URSCRIPT_SIGNATURES: tuple[Signature, ...] = (
 
 
 # ---------------------------------------------------------------- skill pseudocode
-def _motion_skill(name: str, doc: str, target: object = REQUIRED) -> Signature:
+def _motion_skill(name: str, doc: str, target: object = REQUIRED, joint_space: bool = False) -> Signature:
+    """The MoveArm family. MoveArm moves in joint space: its ``v``/``a`` are the leading joint's
+    speed and acceleration (rad/s, rad/s^2, movej's defaults); the others move the tool (m/s)."""
+    v, a = ((1.05, "rad/s"), (1.4, "rad/s^2")) if joint_space else ((0.25, "m/s"), (1.2, "m/s^2"))
     return _sig(name, Slot("target", "pose_or_joints", None, target, True, "target"),
-                Slot("v", "scalar", "m/s", 0.25, True, "speed", aliases=("speed",)),
-                Slot("a", "scalar", "m/s^2", 1.2, True, "acceleration"),
+                Slot("v", "scalar", v[1], v[0], True, "speed", aliases=("speed",)),
+                Slot("a", "scalar", a[1], a[0], True, "acceleration"),
                 Slot("planned", "bool", None, False, False, "plan a collision-free motion"),
-                Slot("offset", "scalar", "m", 0.0, True, "distance above the target"),
-                Slot("blend", "scalar", "m", 0.0, True, "blend radius"),
-                Slot("demonstration", "vector", None, None, False, "demonstrated trajectory (reference)"),
+                Slot("offset", "scalar", "m", 0.0, True,
+                     "stop this far back from the target along the tool z axis"),
+                Slot("blend", "scalar", "m", 0.0, True, "blend radius (as URScript r)"),
+                Slot("demonstration", "vector", None, None, False,
+                     "demonstration for the planner: a CSV file of TCP poses, or joint configurations"),
                 Slot("waypoints", "int", None, None, False, "number of planner waypoints"), doc=doc)
 
 
 SKILL_SIGNATURES: tuple[Signature, ...] = (
-    _motion_skill("MoveArm", "move to a target"),
+    _motion_skill("MoveArm", "move to a target in joint space", joint_space=True),
     _motion_skill("Approach", "move towards an object"),
     _motion_skill("Transfer", "carry an object"),
-    _motion_skill("Depart", "move away from an object (default: straight up by offset)", target=None),
+    _motion_skill("Depart", "move away: to the target, or without one back by offset along the tool z axis", target=None),
     _sig("SpiralSearch", Slot("spiral_extents", "vector", "m", REQUIRED, True, "extent of the search spiral"),
          Slot("contact_force", "scalar", "N", REQUIRED, True, "pressing force"),
          Slot("pitch", "scalar", "m", 0.001, True, "distance between spiral turns"),

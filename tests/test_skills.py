@@ -18,7 +18,7 @@ from spidp.profile import trapezoid_duration
 from spidp.skill import RobotState, SkillContext, Statement
 from spidp.skills.contact import TASK_DEFAULTS, Insert, Place, SpiralSearch
 from spidp.skills.gripper import Grasp, Release
-from spidp.skills.motion import MoveJ, MoveL
+from spidp.skills.motion import Approach, Depart, MoveArm, MoveJ, MoveL, Transfer
 from spidp.skills.opaque import Opaque, Sleep
 
 D = torch.float64
@@ -150,6 +150,111 @@ def test_missing_target_stays_in_place():
     assert out.duration.tolist() == [0.0, 0.0] and torch.equal(out.end.q, start())
 
 
+# ---------------------------------------------------------------- MoveArm family: offset, Depart, blend, planning
+def tcp_vec(q) -> torch.Tensor:
+    from spidp.planner.lie import so3_log
+    tcp = ROBOT.tcp_pose(T(q))
+    return torch.cat((tcp[:, :3, 3], so3_log(tcp[:, :3, :3])), -1)
+
+
+def test_approach_offset_stops_back_along_the_target_tool_z_axis():
+    c = ctx()
+    target = vec_to_pose(tcp_vec(QT))
+    d = T([0.05, 0.1])
+    out = Approach()(stmt("Approach"), {"target": target, "offset": d}, RobotState(start()), c)
+    end = ROBOT.tcp_pose(out.end.q)
+    want = target[:, :3, 3] - d[:, None] * target[:, :3, 2]
+    assert torch.allclose(end[:, :3, 3], want, atol=1e-6)
+    assert torch.allclose(end[:, :3, :3], target[:, :3, :3], atol=1e-6)          # same orientation
+    plain = Approach()(stmt("Approach"), {"target": target}, RobotState(start()), c)
+    assert torch.allclose(ROBOT.tcp_pose(plain.end.q)[:, :3, 3], target[:, :3, 3], atol=1e-6)
+    # a joint target is backed off the same way (MoveArm, not planned)
+    arm = MoveArm()(stmt("MoveArm"), {"target": T(QT), "offset": d, "planned": False}, RobotState(start()), c)
+    assert torch.allclose(ROBOT.tcp_pose(arm.end.q)[:, :3, 3], want, atol=1e-6)
+
+    def f(q0, vec, off):
+        return scalar(Approach()(stmt("Approach"), {"target": vec_to_pose(vec), "offset": off}, RobotState(q0), c))
+    check(f, start(True), tcp_vec(QT).requires_grad_(True), T([0.05, 0.1], True), atol=1e-4)
+
+
+def test_depart_with_offset_and_no_target_moves_back_along_the_tool_z_axis():
+    c = ctx()
+    d = T([0.08, 0.03], True)
+    out = Depart()(stmt("Depart"), {"offset": d}, RobotState(start()), c)
+    tcp0 = ROBOT.tcp_pose(start())
+    end = ROBOT.tcp_pose(out.end.q)
+    assert torch.allclose(end[:, :3, 3], tcp0[:, :3, 3] - d.detach()[:, None] * tcp0[:, :3, 2], atol=1e-6)
+    assert torch.allclose(end[:, :3, :3], tcp0[:, :3, :3], atol=1e-6)
+    expect = trapezoid_duration(d.detach(), T([0.25, 0.25]), T([1.2, 1.2]))     # linear, movel defaults
+    assert out.duration.detach().tolist() == pytest.approx(expect.tolist(), abs=1e-6)
+    (g,) = grads(out.duration.sum(), d)
+    assert float(g.min()) > 0                                                    # farther back: longer
+    # with a target, Depart goes there (backed off by offset, like Approach); with neither, it stays
+    target = vec_to_pose(tcp_vec(QT))
+    to = Depart()(stmt("Depart"), {"target": target, "offset": T([0.02, 0.02])}, RobotState(start()), c)
+    assert torch.allclose(ROBOT.tcp_pose(to.end.q)[:, :3, 3], target[:, :3, 3] - 0.02 * target[:, :3, 2], atol=1e-6)
+    still = Depart()(stmt("Depart"), {}, RobotState(start()), c)
+    assert still.duration.tolist() == [0.0, 0.0] and torch.equal(still.end.q, start())
+
+
+def test_blend_of_the_move_arm_family_saves_time_like_urscript_r():
+    c = ctx()
+    target = vec_to_pose(tcp_vec(QT))
+    base = {"target": target, "v": T([0.25, 0.25]), "a": T([1.2, 1.2])}
+    plain = Transfer()(stmt("Transfer"), base, RobotState(start()), c).duration
+    blended = Transfer()(stmt("Transfer"), {**base, "blend": T([0.01, 0.03])}, RobotState(start()), c).duration
+    as_r = MoveL()(stmt("movel"), {"pose": target, "v": T([0.25, 0.25]), "a": T([1.2, 1.2]), "r": T([0.01, 0.03])},
+                   RobotState(start()), c).duration
+    ramp = 0.25 / (2 * 1.2)
+    assert (plain - blended).tolist() == pytest.approx([ramp * (1 - math.exp(-r * 1.2 / 0.0625)) for r in (0.01, 0.03)])
+    assert blended.tolist() == pytest.approx(as_r.tolist())
+
+
+def test_move_arm_speed_is_a_joint_speed_with_movej_defaults():
+    sig = MoveArm.signatures[0]
+    assert (sig.slot("v").unit, sig.slot("v").default, sig.slot("a").unit, sig.slot("a").default) == \
+        ("rad/s", 1.05, "rad/s^2", 1.4)
+    assert Approach.signatures[0].slot("v").unit == "m/s" and Depart.signatures[0].slot("v").default == 0.25
+    out = MoveArm()(stmt("MoveArm"), {"target": T(QT), "planned": False}, RobotState(start()), ctx())
+    lead = (T(QT) - start()).abs().amax(-1)
+    assert out.duration.tolist() == pytest.approx(trapezoid_duration(lead, T([1.05] * 2), T([1.4] * 2)).tolist())
+
+
+def test_demonstration_and_waypoints_arguments_reach_the_planner(tmp_path, monkeypatch):
+    import spidp.planned as planned
+    seen = []
+    real = planned.plan
+
+    def spy(robot, problems, config):
+        seen.append(problems)
+        return real(robot, problems, config)
+    monkeypatch.setattr(planned, "plan", spy)
+    demo = tmp_path / "demo.csv"
+    demo.write_text("x,y,z,rx,ry,rz\n0.4,-0.1,0.4,0,3.14,0\n0.45,-0.1,0.35,0,3.14,0\n")
+    c = ctx()
+    target = vec_to_pose(tcp_vec(QT))
+    args = {"target": target, "demonstration": str(demo), "waypoints": T([8.0, 8.0]), "v": T([0.25, 0.25])}
+    out = Approach()(stmt("Approach"), args, RobotState(start()), c)       # a demonstration implies planning
+    assert out.plan is not None and out.q.shape == (2, 8, 6)
+    problem = seen[-1][0]
+    assert problem.n_waypoints == 8 and problem.demo.shape == (2, 4, 4)
+    assert torch.allclose(problem.demo[:, :3, 3], T([[0.4, -0.1, 0.4], [0.45, -0.1, 0.35]]))
+    # tool-space motions time the planned path by its TCP length, in m/s
+    p = ROBOT.tcp_pose(out.q)[..., :3, 3]
+    length = (p[:, 1:] - p[:, :-1]).norm(dim=-1).sum(1)
+    assert out.duration.tolist() == pytest.approx(trapezoid_duration(length, T([0.25] * 2), T([1.2] * 2)).tolist())
+    # planned=false wins over the demonstration; annotation/[plan] options win over the arguments
+    n_calls = len(seen)
+    assert Approach()(stmt("Approach"), {**args, "planned": False}, RobotState(start()), c).plan is None
+    assert len(seen) == n_calls
+    opts = Statement(1, "Approach", 1, {"planned": True, "waypoints": 6})
+    assert Approach()(opts, args, RobotState(start()), c).q.shape == (2, 6, 6)
+    # a demonstration given as joint configurations becomes TCP poses by forward kinematics
+    MoveArm()(Statement(2, "MoveArm", 1), {"target": T(QT), "demonstration": T([HOME, QT[0]]), "waypoints": 8},
+              RobotState(start()), c)
+    assert torch.allclose(seen[-1][0].demo, ROBOT.tcp_pose(T([HOME, QT[0]])))
+
+
 # ---------------------------------------------------------------- SpiralSearch
 def spiral(ext, force, pitch=0.001, speed=0.01, q0=None, c=None, skill=None):
     """One SpiralSearch call; pass the same ``skill`` and ``c`` to keep the Monte-Carlo hole samples
@@ -189,6 +294,16 @@ def test_spiral_success_rises_with_extents_and_falls_with_a_large_pitch():
     coarse = spiral(T([[0.008, 0.008]] * 2), f, pitch=T([0.0025, 0.004]), c=c).success
     assert float(fine[0]) > float(fine[1]) > float(coarse[0]) > float(coarse[1])
     assert float(coarse[1]) < 0.01                        # pitch > 2 * capture clearance: the hole is passed over
+
+
+def test_spiral_scalar_extents_per_start_are_circular():
+    c, skill = ctx(hole_sigma=0.002), SpiralSearch()
+    per_start = spiral(T([0.003, 0.008]), T([12.0, 12.0]), c=c, skill=skill)       # a scalar parameter: (K,)
+    as_lists = spiral(T([[0.003, 0.003], [0.008, 0.008]]), T([12.0, 12.0]), c=c, skill=skill)
+    assert per_start.success.tolist() == pytest.approx(as_lists.success.tolist())
+    assert per_start.duration.tolist() == pytest.approx(as_lists.duration.tolist())
+    one = spiral(T([[0.003, 0.008]]), T([12.0, 12.0]), c=c, skill=skill)           # one [ex, ey] for all starts
+    assert one.success[0].item() == pytest.approx(one.success[1].item())
 
 
 def test_spiral_force_window_and_full_pattern_time():
