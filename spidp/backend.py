@@ -8,6 +8,7 @@ marker comments, so that running the transpiler on its own output replaces the b
 """
 from __future__ import annotations
 
+import bisect
 import math
 import re
 from dataclasses import dataclass
@@ -118,6 +119,9 @@ def _known_names(by_name: Mapping[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------- generated blocks
+MARKER_CHARS = r"[A-Za-z0-9_.:\[\]-]+"   # plan:movej[2]
+
+
 def begin_marker(marker: str, comment: str = "#") -> str:
     return f"{comment} >>> spidp:{marker} (generated; do not edit)"
 
@@ -134,8 +138,8 @@ def replace_block(text: str, marker: str, body: str, *, before: int | None = Non
     inserted before the line containing offset ``before`` (indented like that line), or
     appended at the end. The file's newline style (LF or CRLF) is used for every new line.
     """
-    if not re.fullmatch(r"[A-Za-z0-9_.:-]+", marker):
-        raise ValueError(f"bad block marker {marker!r}: use letters, digits and _.:-")
+    if not re.fullmatch(MARKER_CHARS, marker):
+        raise ValueError(f"bad block marker {marker!r}: use letters, digits and _.:-[]")
     newline = _newline_style(text)
     begins = _marker_lines(text, begin_marker(marker, comment))
     ends = _marker_lines(text, end_marker(marker, comment))
@@ -183,3 +187,55 @@ def _render_block(marker: str, body: str, indent: str, newline: str, comment: st
 def _block_error(text: str, message: str, offset: int) -> SpidpError:
     source = SourceText(text)
     return SpidpError(message, source=source, span=Span(offset, offset))
+
+
+def generated_spans(text: str, comment: str = "#") -> list[tuple[int, int]]:
+    """(start, end) offsets of every closed generated block in ``text``, marker lines included.
+
+    A block runs from its begin marker line (any marker name, any text after the name, so a
+    block edited by hand still counts) to the first end marker with the same name; an unclosed
+    begin marker spans nothing (``replace_block`` reports it). Everything inside is spidp's own
+    output: the parameter finder and the shadow program ignore it, so a re-run sees the
+    program as it was before the block was added."""
+    c = re.escape(comment)
+    begin = re.compile(r"^[ \t]*" + c + r" >>> spidp:(" + MARKER_CHARS + r")", re.M)
+    spans = []
+    pos = 0
+    while True:
+        m = begin.search(text, pos)
+        if m is None:
+            return spans
+        end = re.compile(r"^[ \t]*" + c + r" <<< spidp:" + re.escape(m.group(1)) + r"[ \t]*(?=\r?$)", re.M)
+        e = end.search(text, m.end())
+        if e is None:
+            pos = m.end()
+            continue
+        spans.append((m.start(), e.end()))
+        pos = e.end()
+
+
+class GeneratedRegions:
+    """Membership test for offsets inside generated blocks (``generated_spans``)."""
+
+    def __init__(self, text: str, comment: str = "#") -> None:
+        self.spans = generated_spans(text, comment)
+        self._starts = [s for s, _ in self.spans]
+
+    def __bool__(self) -> bool:
+        return bool(self.spans)
+
+    def contains(self, offset: int) -> bool:
+        i = bisect.bisect_right(self._starts, offset) - 1
+        return i >= 0 and offset < self.spans[i][1]
+
+
+def generated_regions(program: ir.Program) -> GeneratedRegions:
+    """The generated blocks of a parsed program (cached on the program object)."""
+    cached = getattr(program, "_spidp_generated", None)
+    if cached is None or cached[0] is not program.source.text:
+        cached = (program.source.text, GeneratedRegions(program.source.text))
+        try:
+            object.__setattr__(program, "_spidp_generated", cached)
+        except (AttributeError, TypeError):
+            return cached[1]
+    return cached[1]

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from . import __version__
-from .backend import emit
+from .backend import splice, value_edits
 from .diagnostics import ConfigError, SpidpError
 from .plugins import frontend_for
 from .source import SourceText, encode_text, write_atomic
@@ -114,10 +114,11 @@ def _run(args: argparse.Namespace) -> int:
         print(_params_json(loaded) if args.json else _params_table(loaded))
         return 0
     values: dict[str, Any] = {}
+    blocks: list[tuple[str, str, int]] = []
     if args.iterations != 0 and any(p.free for p in loaded.params):
         from .run import optimize_program
-        values = optimize_program(loaded.program, loaded.config, args, loaded.params)
-    text = emit(loaded.program, values, loaded.params)
+        values, blocks = optimize_program(loaded.program, loaded.config, args, loaded.params)
+    text = write_result(loaded.program, values, loaded.params, blocks)
     if args.diff:
         sys.stdout.write(_diff(loaded.source.text, text, str(prog), str(out or prog)))
     if out is not None:
@@ -126,6 +127,22 @@ def _run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise SpidpError(f"cannot write {out}: {exc.strerror or exc}", path=str(out)) from exc
     return 0
+
+
+def write_result(program: Any, values: dict[str, Any], params: list[Any],
+                 blocks: Sequence[tuple[str, str, int]] = ()) -> str:
+    """The program's text with the new values spliced in, then the generated via-point blocks
+    (``(marker, body, offset in the original text)``) inserted or replaced."""
+    edits = value_edits(params, values)
+    text = splice(program.source.text, edits)
+    if not blocks:
+        return text
+    from .viapoints import insert_blocks
+
+    def moved(offset: int) -> int:
+        return offset + sum(len(e.text) - (e.span.end - e.span.start) for e in edits if e.span.end <= offset)
+
+    return insert_blocks(text, [(name, body, moved(offset)) for name, body, offset in blocks])
 
 
 def _output_path(prog: Path, args: argparse.Namespace) -> Path | None:

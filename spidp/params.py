@@ -13,6 +13,7 @@ from typing import Iterator, Union
 
 from . import ir
 from .annotations import annotation_settings
+from .backend import generated_regions
 from .config import Config, apply_settings
 from .signatures import Signature, SignatureTable, Slot, bind, default_table
 from .source import Span
@@ -89,10 +90,13 @@ class _Scanner:
         self.consumed: set[int] = set()
 
     def run(self) -> list[Parameter]:
-        scoped = list(_calls_with_scope(self.program, self.assigns))
+        generated = generated_regions(self.program)
+        scoped = [(call, scope) for call, scope in _calls_with_scope(self.program, self.assigns, generated)]
         counts: dict[str, int] = {}
         for i, call in enumerate(self.program.calls()):
             self.call_index[id(call)] = i
+            if generated and generated.contains(call.span.start):
+                continue  # spidp's own via-point block: not part of the program's parameters
             counts[call.name] = counts.get(call.name, 0) + 1
             self.call_label[id(call)] = f"{call.name}[{counts[call.name]}]"
         deferred = []
@@ -254,13 +258,16 @@ def _slot_param_kind(slot: Slot) -> str:
     return slot.kind
 
 
-def _calls_with_scope(program: ir.Program, assigns: dict[str, list[ir.Assign]]
+def _calls_with_scope(program: ir.Program, assigns: dict[str, list[ir.Assign]], generated=None
                       ) -> Iterator[tuple[ir.Call, frozenset[str]]]:
     """Every call with the parameter names of its enclosing functions, in the order of
-    ``Program.calls()``; fills ``assigns`` with every binding of every variable on the way."""
+    ``Program.calls()``; fills ``assigns`` with every binding of every variable on the way.
+    Statements inside ``generated`` blocks (``backend.GeneratedRegions``) are skipped."""
     stack: list[tuple[ir.Node, frozenset[str]]] = [(s, frozenset()) for s in reversed(program.body)]
     while stack:
         node, scope = stack.pop()
+        if generated and generated.contains(node.span.start):
+            continue
         if isinstance(node, ir.FuncDef):
             scope = scope | {p.name for p in node.params}
         elif isinstance(node, ir.Assign):

@@ -20,6 +20,7 @@ import torch
 
 from . import ir, plugins
 from .annotations import parse_annotations
+from .backend import generated_regions
 from .config import Config
 from .diagnostics import ConfigError, InfeasibleError
 from .objectives import DEFAULT_WEIGHTS
@@ -47,13 +48,23 @@ class Job:
 
 
 def statement_refs(program: ir.Program) -> dict[str, int]:
-    """``"movej[2]"`` -> index in ``program.calls()`` of the 2nd movej call (1-based, source order)."""
+    """``"movej[2]"`` -> index in ``program.calls()`` of the 2nd movej call (1-based, source
+    order). Calls inside spidp's generated blocks are not counted, so a re-run on spidp's own
+    output names every statement as the first run did."""
+    generated = generated_regions(program)
     counts: dict[str, int] = {}
     refs = {}
     for i, call in enumerate(program.calls()):
+        if generated and generated.contains(call.span.start):
+            continue
         counts[call.name] = counts.get(call.name, 0) + 1
         refs[f"{call.name}[{counts[call.name]}]"] = i
     return refs
+
+
+def statement_labels(program: ir.Program) -> dict[int, str]:
+    """The inverse of ``statement_refs``: call index -> ``"movej[2]"``."""
+    return {i: ref for ref, i in statement_refs(program).items()}
 
 
 def statement_options(program: ir.Program, config: Config | None, base: Path) -> dict[int, dict]:

@@ -3,7 +3,8 @@
 After optimization every planned motion of the best result is re-checked with the exact
 collision checker (independent of the SDF the planner used); a motion that is not
 collision-free makes the run fail with exit code 3, and the report (if asked for) is written
-with ``"status": "infeasible"`` so nothing is mistaken for a result.
+with ``"status": "infeasible"`` so nothing is mistaken for a result. A collision-free planned
+motion gets a generated via-point block in the output (``planned_blocks``, ``spidp.viapoints``).
 """
 from __future__ import annotations
 
@@ -41,8 +42,11 @@ def parse_weights(items: list[str]) -> dict[str, float]:
     return weights
 
 
-def optimize_program(program, config, args: argparse.Namespace, params) -> dict[str, list[float]]:
-    """Run SPI-DP and return the new value of every free parameter."""
+def optimize_program(program, config, args: argparse.Namespace, params
+                     ) -> tuple[dict[str, list[float]], list[tuple[str, str, int]]]:
+    """Run SPI-DP; return the new value of every free parameter and the generated via-point
+    blocks of the planned motions (``(marker, body, offset of the statement)``, see
+    ``spidp.viapoints``)."""
     overrides: dict[str, Any] = {}
     for key in ("iterations", "starts", "seed", "lr"):
         if getattr(args, key, None) is not None:
@@ -52,8 +56,10 @@ def optimize_program(program, config, args: argparse.Namespace, params) -> dict[
                   getattr(args, "device", "cpu"), overrides)
     result = optimize(job.shadow, job.free, job.start_q, job.weights, job.objectives, job.optimizer)
     result.values = {name: rounded(v, p.bounds) for p in job.free for name, v in [(p.name, result.values[p.name])]}
-    checks = check_planned(job, result)
+    traj = _best_trajectory(job, result)
+    checks = check_planned(job, result, traj)
     bad = [c for c in checks if not c["collision_free"]]
+    blocks = [] if bad else planned_blocks(job, result, traj, checks)
     if getattr(args, "report", None):
         write_report(args.report, job, result, checks, "infeasible" if bad else "ok")
     print(summary(job, result, checks), file=sys.stderr)
@@ -63,7 +69,7 @@ def optimize_program(program, config, args: argparse.Namespace, params) -> dict[
                               f"by the exact checker: {c['contact']}",
                               notes=["no output was written" + (f"; partial report in {args.report}"
                                                                 if getattr(args, "report", None) else "")])
-    return result.values
+    return result.values, blocks
 
 
 def _best_trajectory(job: Job, result: OptimizationResult):
@@ -73,13 +79,13 @@ def _best_trajectory(job: Job, result: OptimizationResult):
         return job.shadow.forward(values, job.start_q[None])
 
 
-def check_planned(job: Job, result: OptimizationResult) -> list[dict]:
+def check_planned(job: Job, result: OptimizationResult, traj=None) -> list[dict]:
     """Exact-checker verdict of every planned motion of the best result."""
     if job.scene is None:
         return []
     from .planner.checker import check_trajectory
 
-    traj = _best_trajectory(job, result)
+    traj = _best_trajectory(job, result) if traj is None else traj
     out = []
     for b, seg in zip(traj.statements, traj.segments):
         if seg.plan is None:
@@ -91,6 +97,58 @@ def check_planned(job: Job, result: OptimizationResult) -> list[dict]:
                     "planner_iterations": seg.plan[0].iterations, "planner_stop": seg.plan[0].stop_reason,
                     "contact": None if contact is None else f"{contact.link} touches {contact.obstacle}"})
     return out
+
+
+UR_DEFAULT_A, UR_DEFAULT_V = 1.4, 1.05  # movej defaults of URScript (rad/s^2, rad/s)
+
+
+def _scalar(value, default: float) -> float:
+    if value is None:
+        return default
+    if isinstance(value, torch.Tensor):
+        return float(value.flatten()[0]) if value.numel() else default
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return default
+
+
+def planned_blocks(job: Job, result: OptimizationResult, traj, checks: list[dict]
+                   ) -> list[tuple[str, str, int]]:
+    """One generated via-point block per planned statement of the best result (its first
+    execution where a statement runs more than once); adds the via-point figures to ``checks``."""
+    if job.scene is None:
+        return []  # no scene: nothing to check the via-points against, the program stays as it is
+    from .pipeline import statement_labels
+    from .viapoints import body_for, marker, via_points
+
+    labels = statement_labels(job.program)
+    calls = list(job.program.calls())
+    values = {name: torch.as_tensor(v, dtype=torch.float64, device=job.start_q.device)[None]
+              for name, v in result.values.items()}
+    blocks, seen = [], set()
+    by_index = {c["index"]: c for c in checks}
+    for b, seg in zip(traj.statements, traj.segments):
+        if seg.plan is None or b.stmt.index in seen or b.stmt.index not in labels:
+            continue
+        seen.add(b.stmt.index)
+        include_goal = job.program.language == "urscript" and not getattr(b.skill, "joint_space", True)
+        vp = via_points(job.shadow.ctx.robot, job.scene, seg.q[0].cpu(), attachment=seg.end.attachment,
+                        include_goal=include_goal)
+        args = job.shadow.arguments(b, values)
+        a = round(_scalar(args.get("a"), UR_DEFAULT_A), DECIMALS)
+        v = round(_scalar(args.get("v"), UR_DEFAULT_V), DECIMALS)
+        label = labels[b.stmt.index]
+        blocks.append((marker(label), body_for(job.program.language, vp, a, v), calls[b.stmt.index].span.start))
+        check = by_index.get(b.stmt.index)
+        if check is not None:
+            check["via_points"] = {"block": marker(label), "count": int(len(vp.q)),
+                                   "planned_waypoints": vp.n_planned, "kept": vp.kept,
+                                   "blend_radii_m": [round(float(r), DECIMALS) for r in vp.radii],
+                                   "blended_min_distance_m": vp.min_distance,
+                                   "blended_collision_free": vp.collision_free,
+                                   "halvings": vp.halvings}
+    return blocks
 
 
 def write_report(path: str, job: Job, result: OptimizationResult, checks: list[dict], status: str) -> None:
@@ -129,6 +187,10 @@ def summary(job: Job, result: OptimizationResult, checks: list[dict]) -> str:
         rows.append((name, fmt(before), fmt(after)))
     for c in checks:
         rows.append((f"clearance {c['statement']}@{c['line']} (m)", "", f"{c['min_distance_m']:.4f}"))
+        vp = c.get("via_points")
+        if vp is not None:
+            rows.append((f"  via-points ({vp['planned_waypoints']} planned)", "", f"{vp['count']}, "
+                         f"blended clearance {vp['blended_min_distance_m']:.4f}"))
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     lines = ["  ".join(cell.ljust(w[i]) for i, cell in enumerate(r)).rstrip() for r in rows]
     lines.append(f"{result.iterations} iterations, stop: {result.stop_reason}, {result.wall_s:.1f} s, "

@@ -11,12 +11,13 @@ state and returns the whole predicted trajectory.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Collection, Mapping
 
 import torch
 from torch import Tensor
 
 from . import ir
+from .backend import generated_regions
 from .diagnostics import SpidpError
 from .params import Parameter
 from .planner.lie import vec_to_pose
@@ -64,21 +65,42 @@ class ProgramTrajectory:
         return out
 
 
-def executed_calls(program: ir.Program) -> list[tuple[int, ir.Call]]:
+def executed_calls(program: ir.Program, mapped: frozenset[str] = frozenset(),
+                   known: Collection[str] | None = None) -> list[tuple[int, ir.Call]]:
     """The statement calls of one program cycle, in execution order, with their index in
-    ``program.calls()``."""
+    ``program.calls()``.
+
+    ``mapped`` names functions that stand for a skill (config mappings of user functions):
+    they are executed as one statement, never inlined, even where the program defines them.
+    An assignment whose value is a call of a known skill (``known``, default the registered
+    skills) or of a mapped function (``found = spiral_search(...)``) is an executed statement
+    too. Calls inside spidp's generated blocks (``backend.generated_spans``) are skipped."""
     index = {id(c): i for i, c in enumerate(program.calls())}
+    if known is None:
+        from .plugins import skills as registered
+        known = set(registered())
+    generated = generated_regions(program)
     funcs: dict[str, ir.FuncDef] = {}
     for node in program.walk():
         if isinstance(node, ir.FuncDef) and node.kind in ("def", "sub"):
             funcs.setdefault(node.name, node)
     out: list[tuple[int, ir.Call]] = []
 
+    def statement_call(stmt) -> ir.Call | None:
+        if isinstance(stmt, ir.ExprStmt) and isinstance(stmt.expr, ir.Call):
+            return stmt.expr
+        if isinstance(stmt, ir.Assign) and isinstance(stmt.value, ir.Call) \
+                and (stmt.value.name in mapped or stmt.value.name in known):
+            return stmt.value
+        return None
+
     def run(body: list, depth: int) -> None:
         for stmt in body:
-            if isinstance(stmt, ir.ExprStmt) and isinstance(stmt.expr, ir.Call):
-                call = stmt.expr
-                target = funcs.get(call.name)
+            if generated and generated.contains(stmt.span.start):
+                continue
+            call = statement_call(stmt)
+            if call is not None:
+                target = None if call.name in mapped else funcs.get(call.name)
                 if target is not None and depth < MAX_CALL_DEPTH:
                     run(target.body, depth + 1)
                 else:
@@ -88,7 +110,8 @@ def executed_calls(program: ir.Program) -> list[tuple[int, ir.Call]]:
             elif isinstance(stmt, ir.If) and stmt.branches:
                 run(stmt.branches[0].body, depth)
 
-    top_runs = any(isinstance(s, (ir.ExprStmt, ir.While, ir.If)) for s in program.body)
+    top_runs = any(isinstance(s, (ir.ExprStmt, ir.While, ir.If)) or statement_call(s) is not None
+                   for s in program.body if not (generated and generated.contains(s.span.start)))
     if top_runs:
         run(program.body, 0)
     else:
@@ -121,12 +144,14 @@ class ShadowProgram:
     @classmethod
     def build(cls, program: ir.Program, params: list[Parameter], skills: Mapping[str, ShadowSkill],
               table: SignatureTable, ctx: SkillContext, opaque: ShadowSkill,
-              options: Mapping[int, dict] | None = None) -> "ShadowProgram":
+              options: Mapping[int, dict] | None = None,
+              mapped: frozenset[str] = frozenset()) -> "ShadowProgram":
         """Bind every executed call. ``options`` maps call indices to statement options
-        (``planned``, ``demo``) from annotations or the config."""
+        (``planned``, ``demo``) from annotations or the config; ``mapped`` names user functions
+        that stand for a skill (not inlined, see ``executed_calls``)."""
         by_use = {use: p for p in params for use in p.uses}
         bound = []
-        for index, call in executed_calls(program):
+        for index, call in executed_calls(program, frozenset(mapped), known=set(skills)):
             line = program.source.line_col(call.span.start)[0]
             stmt = Statement(index, call.name, line, dict((options or {}).get(index, {})))
             skill = skills.get(call.name)

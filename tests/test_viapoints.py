@@ -1,0 +1,215 @@
+"""Via-points of planned motions: thinning and blend radii checked by the exact checker, the
+generated block (inserted once, replaced on a re-run, CRLF kept) and the parts of spidp that
+must not see the block's calls (parameter finder, statement refs, executed calls)."""
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from spidp import plugins, viapoints
+from spidp.backend import begin_marker, end_marker, generated_spans
+from spidp.frontends import urscript
+from spidp.params import scan_parameters
+from spidp.pipeline import statement_refs
+from spidp.planner.checker import check_trajectory
+from spidp.planner.robot import Robot
+from spidp.planner.scene import Obstacle, Scene, make_pose
+from spidp.shadow import executed_calls
+
+QA = np.array([2.4208, -1.231, 2.0539, -2.3937, -1.5708, 0.85])
+QB = np.array([3.435, -1.231, 2.0539, -2.3937, -1.5708, 1.8642])
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return Robot.ur5(elbow_limit=math.pi)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A wall-like block (the engine block's box) on a table, between QA and QB."""
+    return Scene("wall", [Obstacle("block", "box", make_pose((0.45, 0.0, 0.06)), (0.30, 0.18, 0.12)),
+                          Obstacle("table", "box", make_pose((0.675, 0.0, -0.025)), (0.85, 1.2, 0.05))])
+
+
+def detour(n: int = 32, lift: float = 0.3) -> np.ndarray:
+    """A planned-like path from QA to QB that lifts the arm over the block."""
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    q = QA + s * (QB - QA)
+    bump = np.sin(np.pi * s[:, 0])
+    q[:, 1] -= lift * bump
+    q[:, 2] -= 0.5 * lift * bump
+    return q
+
+
+def parse_vias(body: str) -> tuple[np.ndarray, np.ndarray]:
+    rows, radii = [], []
+    for line in body.splitlines():
+        m = re.fullmatch(r"movej\(\[([^\]]*)\], a=([-\d.]+), v=([-\d.]+), r=([-\d.]+)\)", line)
+        assert m, line
+        rows.append([float(x) for x in m.group(1).split(",")])
+        assert all(len(x.strip().split(".")[1]) == 6 for x in m.group(1).split(","))
+        radii.append(float(m.group(4)))
+    return np.array(rows), np.array(radii)
+
+
+def test_the_straight_move_collides_and_the_detour_does_not(robot, scene) -> None:
+    assert not check_trajectory(robot, scene, torch.tensor(np.stack([QA, QB]))).collision_free
+    assert check_trajectory(robot, scene, torch.tensor(detour())).collision_free
+
+
+def test_thinning_keeps_ends_and_emitted_vias_are_collision_free(robot, scene) -> None:
+    q = detour()
+    vp = viapoints.via_points(robot, scene, q)
+    assert vp.kept[0] == 0 and vp.kept[-1] == len(q) - 1
+    assert 1 <= len(vp.q) < len(q) - 2          # a detour needs a via-point, far fewer than planned
+    assert vp.collision_free and vp.min_distance > viapoints.MARGIN
+    body = viapoints.urscript_body(vp, a=1.2, v=0.8)
+    vias, radii = parse_vias(body)
+    # the emitted numbers (6 decimals), joint-interpolated from start to goal: exact checker clear
+    path = np.concatenate([QA[None], vias, QB[None]])
+    res = check_trajectory(robot, scene, torch.tensor(path), margin=viapoints.MARGIN)
+    assert res.collision_free, res.first_contact
+    # every thinned segment was removable only because it stays clear
+    for i in range(len(path) - 1):
+        assert check_trajectory(robot, scene, torch.tensor(path[i:i + 2])).min_distance > viapoints.MARGIN
+    assert np.allclose(radii, np.round(vp.radii, 6))
+
+
+def test_blend_radii_respect_chords_clearance_and_the_blended_path_is_clear(robot, scene) -> None:
+    vp = viapoints.via_points(robot, scene, detour())
+    points = np.concatenate([QA[None], vp.q, QB[None]])
+    tcp = viapoints._tcp_positions(robot, points)
+    chords = np.linalg.norm(tcp[1:] - tcp[:-1], axis=-1)
+    assert (vp.radii > 0).any()
+    assert np.all(vp.radii <= 0.5 * chords[:-1] + 1e-12) and np.all(vp.radii <= 0.5 * chords[1:] + 1e-12)
+    assert np.all(vp.radii <= vp.clearance - viapoints.MARGIN + 1e-12)
+    assert np.all(vp.radii <= viapoints.R_MAX)
+    path, owner = viapoints.blended_path(points, vp.radii, chords)
+    assert (owner >= 0).any()                   # the blend is really sampled
+    assert check_trajectory(robot, scene, torch.tensor(path), margin=viapoints.MARGIN).collision_free
+    # the blend stays near the corner: its TCP is within r of the via-point's TCP (plus the
+    # curvature of the joint-space segment; 2 r bounds it here)
+    for k, r in enumerate(vp.radii):
+        on = viapoints._tcp_positions(robot, path[owner == k])
+        assert np.linalg.norm(on - tcp[k + 1], axis=-1).max() <= 2 * r + 1e-9
+
+
+def test_small_clearance_gives_no_blend(robot, scene) -> None:
+    vp = viapoints.via_points(robot, scene, detour())
+    points = np.concatenate([QA[None], vp.q, QB[None]])
+    tight = float(vp.clearance.min()) - 0.0005   # clearance - margin < R_MIN
+    radii, clearance, *_ = viapoints.choose_blends(robot, scene, points, margin=tight)
+    assert np.all(radii == 0.0)
+
+
+def test_goal_is_a_via_point_for_a_linear_statement(robot, scene) -> None:
+    vp = viapoints.via_points(robot, scene, detour(), include_goal=True)
+    assert np.allclose(vp.q[-1], QB) and vp.radii[-1] == 0.0
+
+
+PROGRAM = ("def prog():\n"
+           "  movej([3.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0], a=1.4, v=1.05)\n"
+           "  movej([2.4208, -1.231, 2.0539, -2.3937, -1.5708, 0.85], a=1.2, v=0.8)\n"
+           "  movej([3.435, -1.231, 2.0539, -2.3937, -1.5708, 1.8642], a=1.2, v=0.8)\n"
+           "end\n")
+
+
+def _block(robot, scene, v: float = 0.8) -> str:
+    return viapoints.urscript_body(viapoints.via_points(robot, scene, detour()), 1.2, v)
+
+
+def test_block_inserted_once_and_replaced_on_a_rerun(robot, scene) -> None:
+    at = PROGRAM.index("movej([3.435")
+    body = _block(robot, scene)
+    once = viapoints.insert_blocks(PROGRAM, [(viapoints.marker("movej[3]"), body, at)])
+    assert once.count(begin_marker("plan:movej[3]")) == 1 and once.count(end_marker("plan:movej[3]")) == 1
+    lines = once.splitlines()
+    i = lines.index("  " + begin_marker("plan:movej[3]"))
+    assert lines[i + 1].startswith("  movej([") and lines[-2].startswith("  movej([3.435")
+    assert once.index(begin_marker("plan:movej[3]")) < once.index("movej([3.435")
+    # a re-run: the statement moved down by the block; the block is replaced, not added
+    at2 = once.index("movej([3.435")
+    assert viapoints.insert_blocks(once, [(viapoints.marker("movej[3]"), body, at2)]) == once
+    other = viapoints.urscript_body(viapoints.via_points(robot, scene, detour(lift=0.4)), 1.2, 0.9)
+    assert other != body
+    third = viapoints.insert_blocks(once, [(viapoints.marker("movej[3]"), other, at2)])
+    assert third.count(begin_marker("plan:movej[3]")) == 1
+    assert third == viapoints.insert_blocks(PROGRAM, [(viapoints.marker("movej[3]"), other, at)])
+
+
+def test_hand_edited_block_is_still_replaced_and_ignored(robot, scene) -> None:
+    at = PROGRAM.index("movej([3.435")
+    body = _block(robot, scene)
+    once = viapoints.insert_blocks(PROGRAM, [(viapoints.marker("movej[3]"), body, at)])
+    edited = once.replace(body.splitlines()[0], "movej([1, 2, 3, 4, 5, 6], a=9, v=9, r=0.5)\n  movej([0, 0, 0, 0, 0, 0])")
+    program = urscript.parse(edited, "edited.script")
+    assert [p.name for p in scan_parameters(program)] == [p.name for p in scan_parameters(urscript.parse(PROGRAM, "p"))]
+    again = viapoints.insert_blocks(edited, [(viapoints.marker("movej[3]"), body, edited.index("movej([3.435"))])
+    assert again == once
+
+
+def test_crlf_files_keep_crlf(robot, scene) -> None:
+    crlf = PROGRAM.replace("\n", "\r\n")
+    body = _block(robot, scene)
+    out = viapoints.insert_blocks(crlf, [(viapoints.marker("movej[3]"), body, crlf.index("movej([3.435"))])
+    assert out.count("\n") == out.count("\r\n") == crlf.count("\r\n") + len(body.splitlines()) + 2
+    again = viapoints.insert_blocks(out, [(viapoints.marker("movej[3]"), body, out.index("movej([3.435"))])
+    assert again == out
+
+
+def test_parameters_refs_and_executed_calls_ignore_the_block(robot, scene) -> None:
+    plain = urscript.parse(PROGRAM, "p.script")
+    at = PROGRAM.index("movej([3.435")
+    text = viapoints.insert_blocks(PROGRAM, [(viapoints.marker("movej[3]"), _block(robot, scene), at)])
+    out = urscript.parse(text, "o.script")
+    assert len(generated_spans(text)) == 1
+    assert len(list(out.calls())) > len(list(plain.calls()))
+    names = lambda prog: [(p.name, p.value) for p in scan_parameters(prog)]  # noqa: E731
+    assert names(out) == names(plain)
+    assert sorted(statement_refs(out)) == sorted(statement_refs(plain)) == ["movej[1]", "movej[2]", "movej[3]"]
+    calls = list(out.calls())
+    assert statement_refs(out)["movej[3]"] == [i for i, c in enumerate(calls)
+                                               if out.source.snippet(c.span).startswith("movej([3.435")][0]
+    executed = [out.source.snippet(c.span)[:12] for _, c in executed_calls(out)]
+    assert executed == [plain.source.snippet(c.span)[:12] for _, c in executed_calls(plain)]
+    assert len(executed) == 3
+
+
+def test_skillcode_block_holds_via_comments(robot, scene) -> None:
+    vp = viapoints.via_points(robot, scene, detour())
+    body = viapoints.skillcode_body(vp)
+    assert all(re.fullmatch(r"# via joints\((-?\d+\.\d{6}, ){5}-?\d+\.\d{6}\) r=\d+\.\d{6}", line)
+               for line in body.splitlines())
+    src = "MoveArm(joints(0.1, 0.2, 0.3, 0.4, 0.5, 0.6))\n"
+    out = viapoints.insert_blocks(src, [("plan:MoveArm[1]", body, 0)])
+    program = plugins.frontend_for("x.spi").parse(out, "x.spi")
+    assert [p.name for p in scan_parameters(program)] == \
+        [p.name for p in scan_parameters(plugins.frontend_for("x.spi").parse(src, "x.spi"))]
+
+
+def test_assignment_of_a_skill_call_runs_and_mapped_functions_are_not_inlined() -> None:
+    text = ("def prog():\n"
+            "  def spiral_search(r, p, s, d):\n"
+            "    movel(p[0, 0, 0.1, 0, 0, 0], a=0.5, v=0.1)\n"
+            "    return True\n"
+            "  end\n"
+            "  movej([0, -1.57, 1.57, -1.57, -1.57, 0], a=1.4, v=1.05)\n"
+            "  found = spiral_search(0.004, 0.0008, 0.15, 0.003)\n"
+            "  x = movej([0, -1.5, 1.5, -1.5, -1.5, 0])\n"
+            "  y = sqrt(2)\n"
+            "end\n")
+    program = urscript.parse(text, "m.script")
+    names = [c.name for _, c in executed_calls(program)]
+    assert names == ["movej", "movej"]   # the assigned movej runs; an unmapped user function is not a skill
+    mapped = [c.name for _, c in executed_calls(program, mapped=frozenset({"spiral_search"}))]
+    assert mapped == ["movej", "spiral_search", "movej"]
+    inline = ("def prog():\n  def helper():\n    movel(p[0, 0, 0.1, 0, 0, 0])\n  end\n"
+              "  helper()\nend\n")
+    p2 = urscript.parse(inline, "i.script")
+    assert [c.name for _, c in executed_calls(p2)] == ["movel"]
+    assert [c.name for _, c in executed_calls(p2, mapped=frozenset({"helper"}))] == ["helper"]
