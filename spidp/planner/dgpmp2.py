@@ -376,7 +376,10 @@ def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
         hc = (cfg.epsilon + radii - dist).clamp_min(0.0) * batch.moving   # collision_error's hinge
         # -grad^T dc/dq with dc/dq_j = z_j x (c - o_j):  g.(z_j x (c - o_j)) = z_j.(c x g) - g.(z_j x o_j),
         # two small matmuls instead of the (S, 3, dof) sphere Jacobian.
-        jc = (grad @ _cross(z, o).mT - _cross(centers, grad) @ z.mT) * batch.joint_mask
+        # (elementwise products summed over xyz: autograd's backward of the equivalent matmuls
+        # met strided gradients and ran ~100x slower in the unrolled mode)
+        zo, cg = _cross(z, o)[..., None, :, :], _cross(centers, grad)[..., :, None, :]
+        jc = ((grad[..., :, None, :] * zo).sum(-1) - (cg * z[..., None, :, :]).sum(-1)) * batch.joint_mask
         jc = jc * (hc > 0).to(jc.dtype)[..., None]
         w = (batch.has_sdf / cfg.sigma_obs**2)[:, None, None] * batch.moving
         ne.add_q_factor("collision", hc, jc, w.expand_as(hc))
@@ -413,9 +416,15 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
     hist = theta.new_full((max(window, cfg.free_window or 0) + 1, b), math.inf)
     last_step = theta.new_zeros(b)
     check_every = cfg.check_every or (1 if theta.device.type == "cpu" else 5)
-    with torch.set_grad_enabled(cfg.grad_mode == "unrolled" and torch.is_grad_enabled()):
+    grad_iters = cfg.grad_mode == "unrolled" and torch.is_grad_enabled()
+    # Without autograd through the iterations, stopped problems leave the batch at the next check
+    # (their state is written to the outputs), so a batch runs at the cost of its live problems.
+    out = [theta, iters, reason, last_step]
+    live = torch.arange(b, device=theta.device)
+    sub = batch
+    with torch.set_grad_enabled(grad_iters):
         for j in range(cfg.j_max):
-            ne, coll, clear = _linearize(robot, batch, theta, cfg)
+            ne, coll, clear = _linearize(robot, sub, theta, cfg)
             dd, ll, g = ne.assemble()
             with torch.no_grad():
                 fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
@@ -450,11 +459,41 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
                                      reason)
                 active = active & ~stop
                 r = torch.where(touching, r, (r * cfg.decay).clamp_min(cfg.r_min))
-            if (j + 1) % check_every == 0 and not bool(active.any()):
-                break
+            if (j + 1) % check_every == 0:
+                n_live = int(active.sum())
+                if n_live == 0:
+                    break
+                if not grad_iters and n_live < active.shape[0]:
+                    out = _scatter(out, live, (theta, iters, reason, last_step))
+                    keep = active.nonzero().flatten()
+                    theta, r, active, iters, reason, best_coll, since_coll, last_step = (
+                        x[keep] for x in (theta, r, active, iters, reason, best_coll, since_coll, last_step))
+                    hist = hist[:, keep]
+                    live = live[keep]
+                    sub = _subset(sub, keep.tolist())
+    theta, iters, reason, last_step = _scatter(out, live, (theta, iters, reason, last_step))
     if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():
         theta = _attach_implicit(robot, batch, theta.detach(), cfg)
     return _results(robot, batch, theta, cfg, iters, reason, last_step)
+
+
+def _scatter(out: list, live: Tensor, vals: tuple) -> list:
+    """Write the live problems' rows of each state tensor into the full-batch outputs."""
+    if live.numel() == out[0].shape[0]:
+        return list(vals)
+    return [o.index_copy(0, live, v) for o, v in zip(out, vals)]
+
+
+def _subset(batch: _Batch, keep: list[int]) -> _Batch:
+    """The problems ``keep`` (positions in ``batch``) as a batch of their own."""
+    k = torch.tensor(keep, device=batch.start.device)
+    pos = {old: new for new, old in enumerate(keep)}
+    groups = [(sdf, poses, [pos[m] for m in members if m in pos]) for sdf, poses, members in batch.sdf_groups]
+    return _Batch([batch.idx[i] for i in keep], batch.t, batch.start[k], batch.goal_q[k], batch.has_goal_q[k],
+                  batch.goal_pose[k], batch.has_pose[k], batch.demo[k], batch.has_demo[k], batch.phi[k],
+                  batch.qinv[k], [g for g in groups if g[2]], batch.has_sdf[k], batch.attachment, batch.moving,
+                  batch.init[k], sphere_layout=batch.sphere_layout, joint_mask=batch.joint_mask,
+                  inputs=batch.inputs)
 
 
 def _attach_implicit(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig) -> Tensor:

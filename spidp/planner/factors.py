@@ -100,6 +100,26 @@ def limit_error(x: Tensor, lower: Tensor, upper: Tensor) -> tuple[Tensor, Tensor
     return h, (h != 0).to(x.dtype)
 
 
+class _DenseGrad(torch.autograd.Function):
+    """Identity whose backward makes the incoming gradient contiguous.
+
+    The gradients reaching the normal-equation blocks are strided slices (of the padded, stacked
+    system); CPU batched matmul backward on such strides measured ~100x slower than on dense ones.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> Tensor:  # type: ignore[override]
+        return g.contiguous()
+
+
+def _dense_grad(x: Tensor) -> Tensor:
+    return _DenseGrad.apply(x) if x.requires_grad else x
+
+
 def _pad_time(x: Tensor, t: int, at: int | None) -> Tensor:
     """Place a single-waypoint term (B, 1, ...) at waypoint ``at`` (0 or -1) of T; None: as is."""
     if at is None:
@@ -151,8 +171,8 @@ class NormalEquations:
         h (B, T', m), jac (B, T', m, dof), w broadcastable to h (inverse variances, 0 masks out).
         """
         wj = w[..., None] * jac
-        self.dq = self.dq + _pad_time(jac.mT @ wj, self.t, at)
-        self.gq = self.gq + _pad_time((wj.mT @ h[..., None]).squeeze(-1), self.t, at)
+        self.dq = self.dq + _pad_time(_dense_grad(jac.mT @ wj), self.t, at)
+        self.gq = self.gq + _pad_time(_dense_grad((wj.mT @ h[..., None]).squeeze(-1)), self.t, at)
         self._cost(name, h, w)
 
     def add_diag_factor(self, name: str, h: Tensor, jdiag: Tensor, w: Tensor, at: int | None = None) -> None:
