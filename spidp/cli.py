@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate in normalized units")
     parser.add_argument("--device", default="cpu", help="torch device for the shadow program (cpu or cuda)")
     parser.add_argument("--report", metavar="FILE.json", help="write a JSON report of the optimization")
+    parser.add_argument("--plot", metavar="DIR", help="write PNG plots (convergence, TCP path) into DIR")
+    parser.add_argument("--viz", metavar="FILE.html",
+                        help="write a 3D view (scene, robot, TCP paths before and after) that opens in a browser")
     parser.add_argument("--list-plugins", action="store_true",
                         help="list the loaded plugins with their frontends, skills and objectives")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -9,6 +9,7 @@ motion gets a generated via-point block in the output (``planned_blocks``, ``spi
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import json
 import sys
 from typing import Any
@@ -63,6 +64,14 @@ def optimize_program(program, config, args: argparse.Namespace, params
     if getattr(args, "report", None):
         write_report(args.report, job, result, checks, "infeasible" if bad else "ok")
     print(summary(job, result, checks), file=sys.stderr)
+    if getattr(args, "plot", None):
+        from .plots import write_plots
+        out_dir = Path(args.plot)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        write_plots(out_dir, job, result)
+    if getattr(args, "viz", None):
+        from .viz import write_viz
+        write_viz(Path(args.viz), job, result)
     if bad:
         c = bad[0]
         raise InfeasibleError(f"the planned motion {c['statement']} (line {c['line']}) is not collision-free "
