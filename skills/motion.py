@@ -26,7 +26,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from spidp.ikgrad import solve_ik
+from spidp.ikgrad import collision_free, solve_ik
 from spidp.planner.lie import so3_exp, so3_log
 from spidp.profile import trapezoid_duration, trapezoid_fraction
 from spidp.signatures import default_table
@@ -94,7 +94,8 @@ class _Motion(ShadowSkill):
             pose = back_off(pose, ctx.tensor(offset).reshape(-1).expand(k))
         if pose is not None:
             q1 = solve_ik(robot, pose, seed, what=f"{stmt.name} target at line {stmt.line}",
-                          cache=ctx.cache, key=("ik", stmt.index, "target"))
+                          cache=ctx.cache, key=("ik", stmt.index, "target"),
+                          valid=collision_free(ctx, state.attachment))
         else:
             q1 = target.expand(k, robot.dof)
         v, a = self._speed(args, ctx, k), self._accel(args, ctx, k)

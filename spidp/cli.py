@@ -191,8 +191,9 @@ def _load(prog: Path, args: argparse.Namespace) -> _Loaded:
         raise SpidpError(f"cannot read: {exc.strerror or exc}", path=str(prog)) from exc
     program = frontend.parse(source.text, str(prog))
     config = load_config(args.config) if args.config else None
-    from .plugins import signature_table
-    return _Loaded(source, program, list(find_parameters(program, config, signature_table())), config)
+    from .pipeline import skill_tables
+    table = skill_tables(program, config)[0]
+    return _Loaded(source, program, list(find_parameters(program, config, table)), config)
 
 
 # ---------------------------------------------------------------- output formats

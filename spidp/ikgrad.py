@@ -84,3 +84,16 @@ def solve_ik(robot, pose: Tensor, seed: Tensor, what: str = "target pose", tol: 
     e = torch.cat((pose[..., :3, 3] - tcp[..., :3, 3], rotation_error(tcp[..., :3, :3], pose[..., :3, :3])), -1)
     step = torch.linalg.lstsq(jac, e.unsqueeze(-1)).solution.squeeze(-1)
     return q_star + step
+
+
+def collision_free(ctx, attachment=None, margin: float = 0.0) -> Callable[[Tensor], Tensor] | None:
+    """A ``valid`` test for :func:`solve_ik`: every robot sphere clear of the scene's SDF by
+    ``margin``; None when the context has no scene."""
+    if getattr(ctx, "sdf", None) is None:
+        return None
+
+    def valid(q: Tensor) -> Tensor:
+        centers, radii = ctx.robot.spheres(q, attachment)
+        return ((ctx.sdf.query(centers)[0] - radii) > margin).all(-1)
+
+    return valid

@@ -132,6 +132,20 @@ def _scene(config: Config | None, scene_path: str | None):
     return scene, SDF.build(scene)
 
 
+def skill_tables(program: ir.Program, config: Config | None):
+    """The signature table, the skills by statement name and the names of mapped functions:
+    the plugins' skills plus the ``[skills.map]`` wrappers of the config (spidp.mapping)."""
+    from .mapping import mapped_skills
+
+    table = plugins.signature_table()
+    skills = {name: reg.skill for name, reg in plugins.skills().items()}
+    signatures, wrappers = mapped_skills(program, config, skills)
+    for sig in signatures:
+        table.register(sig, replace=True)
+    skills.update(wrappers)
+    return table, skills, frozenset(wrappers)
+
+
 def prepare(program: ir.Program, config: Config | None = None, scene_path: str | None = None,
             weights: dict[str, float] | None = None, device: str = "cpu",
             optimizer_overrides: dict[str, Any] | None = None) -> Job:
@@ -139,10 +153,9 @@ def prepare(program: ir.Program, config: Config | None = None, scene_path: str |
     dev = torch.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was given, but torch sees no CUDA device")
-    table = plugins.signature_table()
+    table, skills, mapped = skill_tables(program, config)
     params = find_parameters(program, config, table)
     free = [p for p in params if p.free]
-    skills = {name: reg.skill for name, reg in plugins.skills().items()}
     default_bounds(program, free, skills)
     scene, sdf = _scene(config, scene_path)
     task = dict(scene.meta.get("task", {})) if scene is not None else {}
@@ -167,7 +180,7 @@ def prepare(program: ir.Program, config: Config | None = None, scene_path: str |
                        generator=torch.Generator().manual_seed(0))
     from spidp.skills.opaque import Opaque
     shadow = ShadowProgram.build(program, params, skills, table, ctx, Opaque(),
-                                 statement_options(program, config, Path.cwd()))
+                                 statement_options(program, config, Path.cwd()), mapped=mapped)
     objs = plugins.objectives()
     w = dict(DEFAULT_WEIGHTS)
     if config is not None:

@@ -78,8 +78,10 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
             q0, q1 = state.q[i].detach(), q_goal[i].detach()
             qd = ((q1 - q0) / float(est[i])).expand(n, -1)
             init = torch.cat((q0 + s * (q1 - q0), qd), -1)
-        problems.append(PlanProblem(start=state.q[i], goal_q=None if pose is not None else q_goal[i],
-                                    goal_pose=pose[i] if pose is not None else None, duration=float(est[i]),
+        # The goal is the skill's IK solution (differentiable in the target pose through
+        # spidp.ikgrad, and checked collision-free there), so the planner cannot pick another
+        # IK branch than the one the rest of the program chains from.
+        problems.append(PlanProblem(start=state.q[i], goal_q=q_goal[i], duration=float(est[i]),
                                     n_waypoints=n, sdf=ctx.sdf, attachment=state.attachment, demo=demo,
                                     init=init))
     results = plan(robot, problems, config)
