@@ -179,8 +179,8 @@ class ShadowProgram:
                 args[slot] = tensor_value(p, values[p.name])
             elif p.value is not None and p.literals:
                 args[slot] = tensor_value(p, self.ctx.tensor(p.initial()).unsqueeze(0))
-            elif p.kind in ("bool", "string") and p.value is not None:
-                args[slot] = p.value
+            elif p.value is not None and not p.literals:
+                args[slot] = p.value  # a fixed non-numeric or nested value (string, bool, demonstration)
             else:
                 args[slot] = None
         for slot, value in list(args.items()):

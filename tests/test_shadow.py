@@ -169,3 +169,12 @@ def test_initial_value_outside_bounds_is_infeasible():
     with pytest.raises(InfeasibleError, match="outside its bounds"):
         optimize(job.shadow, job.free, job.start_q, job.weights, job.objectives,
                  OptimizerConfig(iterations=2, progress=False))
+
+
+def test_a_nested_demonstration_literal_reaches_the_skill():
+    from spidp.frontends import skillcode
+    path = Path(__file__).parent / "fixtures" / "skillcode" / "pick_and_place.spi"
+    job = prepare(skillcode.parse(path.read_text(), str(path)))
+    transfer = next(b for b in job.shadow.statements if b.stmt.name == "Transfer")
+    demo = job.shadow.arguments(transfer, {})["demonstration"]
+    assert len(demo) == 3 and all(len(q) == 6 for q in demo)
