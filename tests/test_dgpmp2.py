@@ -247,3 +247,24 @@ def test_gradient_wrt_movable_obstacle_pose_matches_finite_differences(robot, mo
         fd = _fd(lambda c: (w * run(c).q).sum(), center, 1e-5)
     assert fd.abs().max() > 1e-2, fd            # the obstacle really shapes the plan
     assert ((grad - fd).abs() <= tol * fd.abs().max()).all(), (grad, fd)
+
+
+@pytest.mark.parametrize("mode", ["implicit", "unrolled"])
+def test_batched_gradients_equal_one_by_one(robot, wall, mode):
+    """A batch whose problems stop at different iterations (the free one leaves the batch early)
+    gives each problem the gradient it gets alone."""
+    _, sdf = wall
+    cfg = PlannerConfig(grad_mode=mode)
+
+    def grads(problems):
+        goals = [p.goal_q.clone().requires_grad_(True) for p in problems]
+        res = plan(robot, [PlanProblem(p.start, goal_q=g, sdf=p.sdf) for p, g in zip(problems, goals)], cfg)
+        loss = sum(r.q.sum() + 0.1 * r.qd.sum() for r in res)
+        return [r.iterations for r in res], torch.autograd.grad(loss, goals)
+
+    problems = [PlanProblem(START, goal_q=GOAL, sdf=sdf), PlanProblem(START, goal_q=GOAL * 0.8)]
+    iters, batched = grads(problems)
+    assert iters[0] > iters[1], iters
+    for p, gb in zip(problems, batched):
+        (g1,) = grads([p])[1]
+        assert torch.allclose(gb, g1, atol=1e-8), (gb, g1)

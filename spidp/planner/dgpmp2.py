@@ -19,7 +19,7 @@ from torch import Tensor
 
 from ..diagnostics import ConfigError, InfeasibleError
 from .blocktri import _BlockTriSolve, damp, factor, solve
-from .factors import NormalEquations, collision_error, gp_matrices, gp_prior_error, limit_error, pose_error
+from .factors import NormalEquations, _dense_grad, collision_error, gp_matrices, gp_prior_error, limit_error, pose_error
 from .lie import so3_log
 
 __all__ = ["PlanProblem", "PlannerConfig", "PlanResult", "plan"]
@@ -376,10 +376,11 @@ def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
         hc = (cfg.epsilon + radii - dist).clamp_min(0.0) * batch.moving   # collision_error's hinge
         # -grad^T dc/dq with dc/dq_j = z_j x (c - o_j):  g.(z_j x (c - o_j)) = z_j.(c x g) - g.(z_j x o_j),
         # two small matmuls instead of the (S, 3, dof) sphere Jacobian.
-        # (elementwise products summed over xyz: autograd's backward of the equivalent matmuls
-        # met strided gradients and ran ~100x slower in the unrolled mode)
-        zo, cg = _cross(z, o)[..., None, :, :], _cross(centers, grad)[..., :, None, :]
-        jc = ((grad[..., :, None, :] * zo).sum(-1) - (cg * z[..., None, :, :]).sum(-1)) * batch.joint_mask
+        # (one matmul on contiguous operands; autograd's backward of matmuls on strided views
+        # and gradients measured far slower in the unrolled mode)
+        lhs = torch.cat((grad, -_cross(centers, grad)), -1).contiguous()           # (B, T, S, 6)
+        rhs = torch.cat((_cross(z, o), z), -1).mT.contiguous()                     # (B, T, 6, dof)
+        jc = _dense_grad(lhs @ rhs) * batch.joint_mask
         jc = jc * (hc > 0).to(jc.dtype)[..., None]
         w = (batch.has_sdf / cfg.sigma_obs**2)[:, None, None] * batch.moving
         ne.add_q_factor("collision", hc, jc, w.expand_as(hc))
@@ -417,8 +418,9 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
     last_step = theta.new_zeros(b)
     check_every = cfg.check_every or (1 if theta.device.type == "cpu" else 5)
     grad_iters = cfg.grad_mode == "unrolled" and torch.is_grad_enabled()
-    # Without autograd through the iterations, stopped problems leave the batch at the next check
-    # (their state is written to the outputs), so a batch runs at the cost of its live problems.
+    # Stopped problems leave the batch at the next check (their state is written to the outputs,
+    # differentiably: a stopped problem's theta no longer changes), so a batch runs at the cost of
+    # its live problems.
     out = [theta, iters, reason, last_step]
     live = torch.arange(b, device=theta.device)
     sub = batch
@@ -463,7 +465,7 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
                 n_live = int(active.sum())
                 if n_live == 0:
                     break
-                if not grad_iters and n_live < active.shape[0]:
+                if n_live < active.shape[0]:
                     out = _scatter(out, live, (theta, iters, reason, last_step))
                     keep = active.nonzero().flatten()
                     theta, r, active, iters, reason, best_coll, since_coll, last_step = (
