@@ -27,7 +27,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import torch  # noqa: E402
 
 from spidp.planner.checker import check_trajectory  # noqa: E402
-from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, plan
+from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, cpu_threads, plan
 from spidp.planner.lie import so3_log
 from spidp.planner.robot import Robot
 from spidp.planner.scene import load_scene
@@ -81,13 +81,14 @@ def goal_ok(robot, q_end, goal_q) -> bool:
     return pos < 1e-3 and rot < 0.01
 
 
-def timed(fn, repeat: int = 1) -> tuple[float, object]:
-    best, out = math.inf, None
+def timed(fn, repeat: int = 3) -> tuple[float, object]:
+    """Median wall time (ms) of ``repeat`` calls, and the last result."""
+    times, out = [], None
     for _ in range(repeat):
         t = time.perf_counter()
         out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best * 1e3, out
+        times.append(time.perf_counter() - t)
+    return statistics.median(times) * 1e3, out
 
 
 def fwd_bwd(robot, problems, cfg):
@@ -95,7 +96,8 @@ def fwd_bwd(robot, problems, cfg):
     ps = [PlanProblem(p.start, goal_q=g, sdf=p.sdf, n_waypoints=p.n_waypoints) for p, g in zip(problems, goals)]
     res = plan(robot, ps, cfg)
     loss = sum(r.q.sum() + 0.1 * r.qd.sum() for r in res)
-    loss.backward()
+    with cpu_threads(cfg.cpu_threads):  # the backward runs outside plan(): same thread setting
+        loss.backward()
     return res
 
 
@@ -118,8 +120,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 problems per scene, for a smoke run")
     ap.add_argument("--per-scene", type=int, default=20)
-    ap.add_argument("--unrolled-per-scene", type=int, default=5,
-                    help="time the unrolled fwd+bwd on only the first N problems of each scene (slowest mode)")
+    ap.add_argument("--unrolled-per-scene", type=int, default=None,
+                    help="time the unrolled fwd+bwd on only the first N problems of each scene (default: all)")
     ap.add_argument("--cache", type=Path, default=ROOT / "bench" / "data" / "planner_problems.pt",
                     help="drawn problems are kept here (seeded; delete the file to redraw)")
     ap.add_argument("--no-cache", action="store_true")
@@ -152,7 +154,7 @@ def main() -> None:
             fwd.append(ms)
         for mode in ("implicit", "unrolled"):
             mcfg = PlannerConfig(grad_mode=mode)
-            subset = probs if mode == "implicit" else probs[:args.unrolled_per_scene]
+            subset = probs if mode == "implicit" else probs[:args.unrolled_per_scene]  # None: all
             for p in subset:
                 all_fb[mode].append(timed(lambda: fwd_bwd(robot, [p], mcfg))[0])
         rows.append((name, len(probs), n_coll, sum(succ), statistics.median(iters), statistics.median(fwd)))
@@ -160,12 +162,12 @@ def main() -> None:
         iters_all += iters
         success_all += succ
     batch = problems_all[:16]
-    b16 = {m: timed(lambda: fwd_bwd(robot, batch, PlannerConfig(grad_mode=m)), repeat=3)[0]
+    b16 = {m: timed(lambda: fwd_bwd(robot, batch, PlannerConfig(grad_mode=m)))[0]
            for m in ("implicit", "unrolled")}
     print(f"{'scene':16s} {'n':>3s} {'line-coll':>9s} {'success':>8s} {'med iters':>9s} {'med fwd ms':>10s}")
     for name, n, nc, s, it, ms in rows:
         print(f"{name:16s} {n:3d} {nc:9d} {s:5d}/{n:<2d} {it:9.0f} {ms:10.1f}")
-    print(f"batch of {len(batch)} fwd+bwd (best of 3): implicit {b16['implicit']:.0f} ms, "
+    print(f"batch of {len(batch)} fwd+bwd (median of 3): implicit {b16['implicit']:.0f} ms, "
           f"unrolled {b16['unrolled']:.0f} ms")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({

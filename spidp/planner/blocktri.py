@@ -57,16 +57,17 @@ def _factor_once(d: Tensor, l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     l_blocks = l.unbind(1)
     chol: list[Tensor] = []
     gts: list[Tensor] = []
-    info_total = torch.zeros(d.shape[0], dtype=torch.int32, device=d.device)
+    infos: list[Tensor] = []
     s = d_blocks[0]
     for t in range(len(d_blocks)):
         c, info = torch.linalg.cholesky_ex(s)
-        info_total = info_total + info
+        infos.append(info)
         chol.append(c)
         if t + 1 < len(d_blocks):
             gt = torch.linalg.solve_triangular(c, l_blocks[t].mT, upper=False)  # C_t^-1 L_t^T = G_t^T
             gts.append(gt)
             s = torch.baddbmm(d_blocks[t + 1], gt.mT, gt, alpha=-1.0)
+    info_total = torch.stack(infos, 1).ne(0).sum(1)
     c_all = torch.stack(chol, 1)
     g_all = torch.stack(gts, 1) if gts else d.new_zeros(d.shape[0], 0, d.shape[2], d.shape[3])
     return c_all, g_all, info_total

@@ -22,7 +22,7 @@ from .blocktri import _BlockTriSolve, damp, factor, solve
 from .factors import NormalEquations, _dense_grad, collision_error, gp_matrices, gp_prior_error, limit_error, pose_error
 from .lie import so3_log
 
-__all__ = ["PlanProblem", "PlannerConfig", "PlanResult", "plan"]
+__all__ = ["PlanProblem", "PlannerConfig", "PlanResult", "plan", "cpu_threads"]
 
 
 @dataclass
@@ -159,7 +159,13 @@ def plan(robot, problems: list, config: PlannerConfig | None = None) -> list[Pla
 
 @contextmanager
 def _cpu_threads(n: int | None):
-    """Temporarily set torch's intra-op thread count (restored even on errors)."""
+    """Temporarily set torch's intra-op thread count (restored even on errors).
+
+    ``plan`` runs its iterations inside this; a backward pass through plans runs outside ``plan``,
+    so wrap it as well (``with cpu_threads(config.cpu_threads): loss.backward()``): measured on
+    the 2-core machine, the batch-16 unrolled fwd+bwd took 3.4-7.3 s with torch's default two
+    threads in the backward and 0.37 s with one.
+    """
     if n is None:
         yield
         return
@@ -169,6 +175,9 @@ def _cpu_threads(n: int | None):
         yield
     finally:
         torch.set_num_threads(before)
+
+
+cpu_threads = _cpu_threads
 
 
 # ------------------------------------------------------------------------------------- setup
