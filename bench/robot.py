@@ -7,7 +7,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import time
+
+import sys
+from pathlib import Path
+
+# Run as a script, this folder is sys.path[0] and bench/spidp.py would shadow the spidp package.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import torch
 
@@ -51,6 +58,7 @@ def main() -> None:
     q_true = ((torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
     target = robot.tcp_pose(q_true)
     seeds = ((torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
+    robot.inverse_kinematics(target[:2], seeds[:2])   # warm-up: the first linalg call initialises LAPACK
     t0 = time.perf_counter()
     _, ok1 = robot.inverse_kinematics(target, seeds)
     t1 = time.perf_counter()
@@ -60,6 +68,19 @@ def main() -> None:
     out["ik_rate_random_seed_plus4"] = ok5.double().mean().item()
     out["ik_ms_200_targets"] = 1000 * (t1 - t0)
     out["ik_ms_200_targets_5_seeds"] = 1000 * (t2 - t1)
+    singles = {"one_seed": [], "16_random_seeds": []}
+    for _ in range(8):   # one target at a time, as the planner and the skills call it
+        tgt = robot.tcp_pose(((torch.rand(6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device))
+        seed = ((torch.rand(6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
+        for key, extra in (("one_seed", 0), ("16_random_seeds", 16)):
+            t0 = time.perf_counter()
+            robot.inverse_kinematics(tgt, seed, n_random_seeds=extra, generator=g)
+            singles[key].append(1000 * (time.perf_counter() - t0))
+    for key, v in singles.items():
+        out[f"ik_ms_single_target_{key}_median"] = statistics.median(v)
+    print(f"IK, one target at a time (median of 8): one seed {out['ik_ms_single_target_one_seed_median']:.1f} ms, "
+          f"16 random seeds {out['ik_ms_single_target_16_random_seeds_median']:.1f} ms "
+          f"(closed-form UR5 seeds: {getattr(robot, 'analytic_dh', None) is not None})")
     print(f"IK, {n} random targets from one random seed each: {100 * out['ik_rate_random_seed']:.1f} % converged "
           f"({out['ik_ms_200_targets']:.0f} ms); with 4 extra random seeds: "
           f"{100 * out['ik_rate_random_seed_plus4']:.1f} % ({out['ik_ms_200_targets_5_seeds']:.0f} ms)")

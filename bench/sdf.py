@@ -7,13 +7,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import resource
+import statistics
+import tempfile
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
+import sys
+
+# Run as a script, this folder is sys.path[0] and bench/spidp.py would shadow the spidp package.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
 import torch
 
-from spidp.planner.checker import obstacle_distance
+from spidp.planner.checker import check_trajectory, obstacle_distance
+from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, load_scene, make_pose, rotvec_to_matrix
 from spidp.planner.sdf import METHODS, SDF
 
@@ -97,15 +108,52 @@ def speed(sdf: SDF, repeats: int, device: torch.device) -> dict:
     return out
 
 
-def checker_speed() -> dict:
+def checker_speed(repeats: int = 3) -> dict:
     scene = load_scene(ROOT / "examples" / "scenes" / "engine_block.toml")
     block = scene.obstacle("engine_block")
     p = np.random.default_rng(1).normal(block.pose_np[:3, 3], 0.2, size=(4000, 3))
     t = time.perf_counter()
     obstacle_distance(block, p)
     mesh_ms = (time.perf_counter() - t) * 1e3
+    # the problem-drawing workload of bench/planner.py: single configurations and straight lines
+    robot = Robot.ur5()
+    lo = torch.tensor([-math.pi, -2.6, -2.6, -math.pi, -math.pi, -math.pi], dtype=torch.float64)
+    hi = torch.tensor([math.pi, -0.5, 2.6, math.pi, math.pi, math.pi], dtype=torch.float64)
+    g = torch.Generator().manual_seed(1)
+    qs = [lo + torch.rand(6, generator=g, dtype=torch.float64) * (hi - lo) for _ in range(80)]
+    runs = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for q in qs[:40]:
+            check_trajectory(robot, scene, q[None])
+        for a, b in zip(qs[40:60], qs[60:80]):
+            check_trajectory(robot, scene, torch.stack((a, b)), max_joint_step=0.02)
+        runs.append(time.perf_counter() - t)
     return {"mesh_points": len(p), "mesh_faces": len(block.mesh.faces), "mesh_exact_ms": mesh_ms,
-            "mesh_us_per_point": mesh_ms * 1e3 / len(p)}
+            "mesh_us_per_point": mesh_ms * 1e3 / len(p),
+            "check_40_configs_20_lines_s_median": statistics.median(runs), "check_repeats": repeats}
+
+
+def build_figures(scene: Scene) -> dict:
+    """Build time, traced peak of numpy/Python allocations during the build, cache-hit load."""
+    with tempfile.TemporaryDirectory() as cache:
+        tracemalloc.start()
+        t = time.perf_counter()
+        sdf = SDF.build(scene, cache_dir=cache)
+        build_s = time.perf_counter() - t
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        del sdf
+        tracemalloc.start()
+        t = time.perf_counter()
+        hit = SDF.build(scene, cache_dir=cache)
+        d, _ = hit.query(torch.zeros(1000, 3, dtype=torch.float64))
+        hit_ms = (time.perf_counter() - t) * 1e3
+        hit_peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert hit.from_cache
+    return {"build_s": build_s, "build_traced_peak_mb": peak / 2**20, "grid_mb": hit.static.values.nbytes / 2**20,
+            "cache_hit_ms": hit_ms, "cache_hit_traced_peak_mb": hit_peak / 2**20}
 
 
 def main() -> None:
@@ -113,6 +161,7 @@ def main() -> None:
     ap.add_argument("--resolution", type=float, default=0.01)
     ap.add_argument("--repeats", type=int, default=50)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--build-repeats", type=int, default=3, help="builds per example scene (medians)")
     args = ap.parse_args()
     device = torch.device(args.device)
     scene = primitive_scene(args.resolution)
@@ -122,9 +171,8 @@ def main() -> None:
     build = {"primitive_grid_shape": list(sdf.static.shape), "primitive_build_s": build_s}
     for name in ("table_cupboard", "engine_block", "cluttered_cell"):
         s = load_scene(ROOT / "examples" / "scenes" / f"{name}.toml")
-        t = time.perf_counter()
-        SDF.build(s, use_cache=False)
-        build[f"{name}_build_s"] = time.perf_counter() - t
+        runs = [build_figures(s) for _ in range(args.build_repeats)]
+        build[name] = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
     acc = accuracy(scene, sdf)
     spd = speed(sdf, args.repeats, device)
     chk = checker_speed()
@@ -136,8 +184,16 @@ def main() -> None:
     for k, v in spd.items():
         print(f"{k:32s} forward {v['forward_ms']:7.3f} ms   forward+backward {v['forward_backward_ms']:7.3f} ms")
     print(f"exact mesh distance: {chk['mesh_points']} points x {chk['mesh_faces']} faces in {chk['mesh_exact_ms']:.1f} ms")
+    print(f"check_trajectory, engine_block, 40 configurations + 20 straight lines: "
+          f"{chk['check_40_configs_20_lines_s_median']:.2f} s (median of {chk['check_repeats']})")
     for k, v in build.items():
-        print(f"build {k}: {v}")
+        if isinstance(v, dict):
+            print(f"build {k} (median of {args.build_repeats}): {v['build_s']:.2f} s, traced peak "
+                  f"{v['build_traced_peak_mb']:.1f} MB (grid {v['grid_mb']:.1f} MB); cache hit {v['cache_hit_ms']:.1f} ms, "
+                  f"traced peak {v['cache_hit_traced_peak_mb']:.2f} MB")
+        else:
+            print(f"build {k}: {v}")
+    print(f"peak RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     print(json.dumps({"bench": "sdf", "resolution": args.resolution, "device": str(device),
                       "accuracy": acc, "speed": spd, "checker": chk, "build": build}, default=float))
 

@@ -128,3 +128,45 @@ def test_ur5_checker_agrees_with_the_sdf():
     d = d - radii
     d[:, result.ignored_spheres] = math.inf
     assert np.allclose(d.min(dim=1).values.numpy(), result.per_waypoint, atol=0.01)
+
+
+def test_mesh_culling_keeps_the_checker_exact():
+    """The bounding-box culling of mesh distances changes nothing: per-sample minima, the sphere
+    and obstacle of the first contact equal a brute-force pass over every sphere and obstacle."""
+    from spidp.planner.checker import fixed_spheres
+    from spidp.planner.robot import Robot
+
+    robot = Robot.ur5()
+    scene = load_scene(SCENES / "engine_block.toml")
+    g = torch.Generator().manual_seed(3)
+    lo = torch.tensor([-math.pi, -2.6, -2.6, -math.pi, -math.pi, -math.pi], dtype=torch.float64)
+    hi = torch.tensor([math.pi, -0.5, 2.6, math.pi, math.pi, math.pi], dtype=torch.float64)
+    q = lo + torch.rand(40, 6, generator=g, dtype=torch.float64) * (hi - lo)
+    above = torch.eye(4, dtype=torch.float64)                           # tool down, 4 cm above the block
+    above[:3, :3] = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+    above[:3, 3] = torch.tensor([0.45, 0.05, 0.16], dtype=torch.float64)
+    q_above, ok = robot.inverse_kinematics(above, torch.tensor([3.0, -1.4, 2.2, -2.3, -1.57, -1.7], dtype=torch.float64))
+    assert ok
+    q[::2] = q_above + 0.05 * torch.randn(20, 6, generator=g, dtype=torch.float64)
+    result = check_trajectory(robot, scene, q, max_joint_step=10.0)      # no dense samples: waypoints only
+    c, r = (t.numpy() for t in robot.spheres(q))
+    d = np.stack([obstacle_distance(o, c) - r for o in scene.obstacles])  # (O, T, S), no culling
+    d[:, :, fixed_spheres(robot)] = np.inf
+    assert np.allclose(d.min(axis=(0, 2)), result.per_waypoint, rtol=0, atol=1e-12)  # BLAS rounding only
+    nearest = d.min(axis=2).argmin(axis=0)
+    assert (nearest == [o.name for o in scene.obstacles].index("engine_block")).sum() >= 5
+    hits = np.flatnonzero(d.min(axis=(0, 2)) <= 0)
+    assert len(hits) and result.first_contact is not None
+    o, s = np.unravel_index(d[:, hits[0]].argmin(), d[:, hits[0]].shape)
+    assert scene.obstacles[o].name == result.first_contact.obstacle and s == result.first_contact.sphere
+
+
+def test_mesh_sign_only_tested_inside_the_bounding_box():
+    mesh = trimesh.creation.annulus(r_min=0.03, r_max=0.08, height=0.05)
+    rng = np.random.default_rng(4)
+    p = rng.uniform(-0.12, 0.12, size=(3000, 3))
+    from spidp.planner.checker import triangle_distance, winding_number
+    tri = np.asarray(mesh.triangles)
+    brute = np.where(winding_number(p, tri) > 0.5, -1.0, 1.0) * triangle_distance(p, tri)
+    got = mesh_distance(p, mesh)
+    assert np.allclose(got, brute, rtol=0, atol=1e-12) and (got < 0).sum() > 100

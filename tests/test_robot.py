@@ -172,6 +172,59 @@ def test_ik_converges_and_is_accurate(robot):
     assert ((q >= robot.lower) & (q <= robot.upper)).all()
 
 
+def test_analytic_ur5_ik_gives_the_eight_exact_solutions(robot):
+    from spidp.planner.robot import UR5_DH, _ur_analytic_ik
+    q_true = rand_q(100, seed=8) / 2                         # within +-pi
+    target = robot.tcp_pose(q_true)
+    sols = _ur_analytic_ik(target, UR5_DH)                   # (8, 100, 6)
+    valid = ~torch.isnan(sols).any(-1)
+    assert valid.double().mean().item() > 0.8
+    reached = robot.tcp_pose(torch.where(valid[..., None], sols, 0.0))
+    assert (reached - target).abs().amax((-1, -2))[valid].max().item() < 1e-9
+    wrapped = torch.remainder(sols - q_true + math.pi, 2 * math.pi) - math.pi
+    assert bool((wrapped.abs().amax(-1) < 1e-7).any(0).all())   # the true configuration is one of them
+
+
+def test_ik_returns_the_solution_nearest_the_seed(robot):
+    from spidp.planner.robot import UR5_DH, _ur_analytic_ik
+    g = torch.Generator().manual_seed(9)
+    q_true = (torch.rand(30, 6, generator=g, dtype=D) * 2 - 1) * math.pi
+    target = robot.tcp_pose(q_true)
+    near = q_true + 0.05 * torch.randn(30, 6, generator=g, dtype=D)
+    q, ok = robot.inverse_kinematics(target, near)
+    assert bool(ok.all()) and (q - q_true).abs().max().item() < 1e-7
+    # from far seeds: every converged result is the analytic solution (moved by 2 pi k per joint
+    # within the limits) nearest the seed
+    far = (torch.rand(30, 6, generator=g, dtype=D) * 2 - 1) * 2 * math.pi
+    q, ok = robot.inverse_kinematics(target, far)
+    assert bool(ok.all())
+    reached = robot.tcp_pose(q)
+    assert (reached[:, :3, 3] - target[:, :3, 3]).norm(dim=-1).max().item() < 1e-9
+    sols = _ur_analytic_ik(target, UR5_DH)
+    k = torch.round((far - sols) / (2 * math.pi))
+    cand = sols + 2 * math.pi * k
+    cand = torch.where(cand > robot.upper, cand - 2 * math.pi, cand)
+    cand = torch.where(cand < robot.lower, cand + 2 * math.pi, cand)
+    best = torch.nan_to_num((cand - far).abs().sum(-1), nan=math.inf).min(0).values
+    assert torch.allclose((q - far).abs().sum(-1), best, atol=1e-6)
+    # and with a TCP offset, through the same closed form
+    tool = torch.eye(4, dtype=D)
+    tool[:3, 3] = torch.tensor([0.0, 0.02, 0.15], dtype=D)
+    tcp = robot.with_tcp(tool)
+    q, ok = tcp.inverse_kinematics(tcp.tcp_pose(q_true), near)
+    assert bool(ok.all()) and (q - q_true).abs().max().item() < 1e-7
+
+
+def test_generic_lm_ik_without_the_closed_form():
+    generic = Robot.from_urdf(_ur5_urdf_path(), "tool0")          # same arm, no analytic_dh
+    assert generic.analytic_dh is None
+    g = torch.Generator().manual_seed(11)
+    q_true = (torch.rand(20, 6, generator=g, dtype=D) * 2 - 1) * math.pi
+    q, ok = generic.inverse_kinematics(generic.tcp_pose(q_true), q_true + 0.2 * torch.randn(20, 6, generator=g, dtype=D))
+    assert ok.double().mean().item() >= 0.9
+    assert (generic.tcp_pose(q[ok])[:, :3, 3] - generic.tcp_pose(q_true[ok])[:, :3, 3]).norm(dim=-1).max() < 1e-6
+
+
 def test_ik_reports_unreachable(robot):
     far = torch.eye(4, dtype=D)
     far[0, 3] = 2.0

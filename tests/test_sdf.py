@@ -48,9 +48,12 @@ def test_grid_values_are_exact_primitive_distances(field):
     g = sdf.static
     idx = np.random.default_rng(1).integers(0, g.shape, size=(200, 3))
     pts = g.origin + idx * g.resolution
-    assert np.allclose(g.values[tuple(idx.T)], exact(scene.obstacles, pts), atol=1e-12)
+    truth = exact(scene.obstacles, pts)
+    assert g.values.dtype == np.float32                  # stored in float32: rounding only
+    assert np.all(np.abs(g.values[tuple(idx.T)] - truth) <= np.spacing(np.abs(truth).astype(np.float32)))
     d, _ = sdf.query(torch.from_numpy(pts))
-    assert np.allclose(d.numpy(), exact(scene.obstacles, pts), atol=1e-12)
+    assert d.dtype == torch.float64
+    assert np.allclose(d.numpy(), truth, rtol=0, atol=1.2e-7)
 
 
 @pytest.mark.parametrize("method", ["trilinear", "gradmean26"])
@@ -91,7 +94,8 @@ def test_gradmean26_is_exact_for_a_linear_field():
     sdf = SDF.build(scene, use_cache=False)
     p = torch.from_numpy(np.random.default_rng(0).uniform(BOUNDS[0], BOUNDS[1], size=(200, 3)))
     _, g = sdf.query(p, "gradmean26")
-    assert torch.allclose(g, torch.from_numpy(normal).expand_as(g), atol=1e-12)
+    # exact up to the float32 rounding of the stored values (~6e-8 m over 5 cm steps)
+    assert torch.allclose(g, torch.from_numpy(normal).expand_as(g), rtol=0, atol=1e-5)
 
 
 OUTSIDE = [[2.0, 0.0, 0.2], [0.0, -3.0, 0.5], [1.0, 1.0, 2.0], [0.3, 0.0, 0.9], [0.61, 0.0, 0.2]]
@@ -181,13 +185,43 @@ def test_cache_hit_and_invalidation(tmp_path):
     again = SDF.build(scene, cache_dir=tmp_path)
     assert not first.from_cache and again.from_cache and again.key == first.key
     assert np.array_equal(again.static.values, first.static.values)
+    # both are memory-mapped from the cache file (only touched pages become resident)
+    assert isinstance(first.static.values, np.memmap) and isinstance(again.static.values, np.memmap)
+    p = torch.tensor([[0.1, 0.0, 0.3]], dtype=torch.float64)
+    assert torch.equal(first.query(p)[0], again.query(p)[0])
     assert content_key(scene, 0.04, scene.bounds) != first.key
     assert content_key(scene, 0.05, ((-1, -1, -1), (1, 1, 1))) != first.key
     changed = Scene("c", primitives()[:3] + [Obstacle("floor", "plane", make_pose((0, 0, -0.11)))], BOUNDS, 0.05)
     rebuilt = SDF.build(changed, cache_dir=tmp_path)
     assert not rebuilt.from_cache and rebuilt.key != first.key
-    (tmp_path / f"{first.key}.npz").write_bytes(b"corrupt")
+    (tmp_path / f"{first.key}.sdf").write_bytes(b"corrupt")
     assert not SDF.build(scene, cache_dir=tmp_path).from_cache
+    data = (tmp_path / f"{first.key}.sdf").read_bytes()
+    (tmp_path / f"{first.key}.sdf").write_bytes(data[:-100])          # truncated: rebuilt
+    assert not SDF.build(scene, cache_dir=tmp_path).from_cache
+
+
+def test_slab_build_matches_the_exact_distances_everywhere(tmp_path, monkeypatch):
+    """The slab-wise, broadcasting build equals the exact per-point distances at every grid point
+    (float32 rounding), for any slab size, with rotated, movable and mesh obstacles."""
+    import spidp.planner.sdf as sdf_mod
+
+    obstacles = primitives(movable=True)
+    ref = SDF.build(Scene("slabs", obstacles, BOUNDS, 0.04), use_cache=False)
+    g = ref.static
+    pts = np.stack(np.meshgrid(*[g.axis(k) for k in range(3)], indexing="ij"), -1)
+    truth = exact([o for o in obstacles if not o.movable], pts)
+    assert np.all(np.abs(g.values - truth) <= np.spacing(np.abs(truth).astype(np.float32)))
+    ball, _ = ref.movable["ball"]
+    local = np.stack(np.meshgrid(*[ball.axis(k) for k in range(3)], indexing="ij"), -1)
+    assert np.all(np.abs(ball.values - (np.linalg.norm(local, axis=-1) - 0.1)) <= 1.2e-7)
+    mesh = trimesh.creation.box([0.2, 0.1, 0.12])
+    scene = Scene("slabs", obstacles + [Obstacle("m", "mesh", make_pose((0.0, 0.35, 0.1)), mesh=mesh)], BOUNDS, 0.04)
+    ref = SDF.build(scene, use_cache=False)
+    monkeypatch.setattr(sdf_mod, "_SLAB_POINTS", 97)                  # many ragged slabs
+    again = SDF.build(scene, use_cache=False)
+    assert np.array_equal(again.static.values, ref.static.values)
+    assert np.array_equal(again.static.gradmean26(), ref.static.gradmean26())
 
 
 def test_mesh_bytes_are_part_of_the_key(tmp_path):

@@ -26,7 +26,13 @@ def _norm3(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
 
 def box_distance(p: np.ndarray, size: tuple[float, ...]) -> np.ndarray:
     """Signed distance to a centred box of full extents ``size`` (per-component ops: fast)."""
-    qx, qy, qz = (np.abs(p[..., k]) - 0.5 * size[k] for k in range(3))
+    return box_distance_xyz(p[..., 0], p[..., 1], p[..., 2], size)
+
+
+def box_distance_xyz(x, y, z, size: tuple[float, ...]) -> np.ndarray:
+    """``box_distance`` from coordinate components that broadcast against each other (the SDF
+    build passes one 1-D axis per component, so an axis-aligned box costs no point array)."""
+    qx, qy, qz = (np.abs(c) - 0.5 * size[k] for k, c in enumerate((x, y, z)))
     outside = _norm3(np.maximum(qx, 0.0), np.maximum(qy, 0.0), np.maximum(qz, 0.0))
     return outside + np.minimum(np.maximum(np.maximum(qx, qy), qz), 0.0)
 
@@ -37,10 +43,28 @@ def sphere_distance(p: np.ndarray, radius: float) -> np.ndarray:
 
 def cylinder_distance(p: np.ndarray, radius: float, height: float) -> np.ndarray:
     """Signed distance to a centred cylinder with its axis along z."""
-    dr = np.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2) - radius
-    dz = np.abs(p[..., 2]) - 0.5 * height
+    return cylinder_distance_xyz(p[..., 0], p[..., 1], p[..., 2], radius, height)
+
+
+def cylinder_distance_xyz(x, y, z, radius: float, height: float) -> np.ndarray:
+    dr = np.sqrt(x * x + y * y) - radius
+    dz = np.abs(z) - 0.5 * height
     outside = np.sqrt(np.maximum(dr, 0.0) ** 2 + np.maximum(dz, 0.0) ** 2)
     return np.minimum(np.maximum(dr, dz), 0.0) + outside
+
+
+def primitive_distance_xyz(obstacle: Obstacle, x, y, z) -> np.ndarray:
+    """Exact signed distance of a primitive from local coordinate components (broadcasting)."""
+    kind, size = obstacle.kind, obstacle.size
+    if kind == "box":
+        return box_distance_xyz(x, y, z, size)
+    if kind == "sphere":
+        return _norm3(x, y, z) - size[0]
+    if kind == "cylinder":
+        return cylinder_distance_xyz(x, y, z, size[0], size[1])
+    if kind == "plane":
+        return np.broadcast_to(z, np.broadcast_shapes(np.shape(x), np.shape(y), np.shape(z))).copy()
+    raise ValueError(f"not a primitive: {kind}")
 
 
 def _chunks(n_points: int, n_faces: int):
@@ -112,10 +136,22 @@ def winding_number(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
 def mesh_distance(p: np.ndarray, mesh: trimesh.Trimesh, signed: bool = True) -> np.ndarray:
     """Distance to a mesh surface, negative inside when ``signed`` (watertight meshes only)."""
     tri = np.asarray(mesh.triangles, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
     d = triangle_distance(p, tri)
-    if signed:
-        d = np.where(winding_number(p, tri) > 0.5, -d, d)
+    if signed:  # a closed mesh lies inside its bounding box: only points in the box can be inside
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in mesh.bounds)
+        inb = np.flatnonzero(np.all((p >= lo) & (p <= hi), axis=-1))
+        if len(inb):
+            d[inb] = np.where(winding_number(p[inb], tri) > 0.5, -d[inb], d[inb])
     return d
+
+
+def mesh_box_bound(obstacle: Obstacle, p_local: np.ndarray) -> np.ndarray:
+    """A lower bound of a mesh's (signed or unsigned) distance: the signed distance to its
+    axis-aligned bounding box in its own frame (the mesh lies inside the box)."""
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in obstacle.mesh.bounds)
+    c, size = 0.5 * (lo + hi), tuple((hi - lo).tolist())
+    return box_distance_xyz(p_local[..., 0] - c[0], p_local[..., 1] - c[1], p_local[..., 2] - c[2], size)
 
 
 def local_distance(obstacle: Obstacle, p_local: np.ndarray) -> np.ndarray:
@@ -236,9 +272,26 @@ def check_trajectory(robot, scene: Scene, q, attachment=None, max_joint_step: fl
             c = centers.detach().cpu().double().numpy()
             r = radii.detach().cpu().double().numpy()
             n_spheres = c.shape[1]
+            # primitives first (closed form, cheap): their minimum bounds what a mesh can change
+            dists: list[np.ndarray | None] = [None] * len(scene.obstacles)
+            upper = np.full(len(c), np.inf)
             for k, o in enumerate(scene.obstacles):
-                d = obstacle_distance(o, c, poses[o.name]) - r        # (n, S)
-                d[:, ignored] = np.inf
+                if o.kind != "mesh":
+                    d = obstacle_distance(o, c, poses[o.name]) - r        # (n, S)
+                    d[:, ignored] = np.inf
+                    dists[k] = d
+                    upper = np.minimum(upper, d.min(axis=1))
+            for k, o in enumerate(scene.obstacles):
+                if o.kind == "mesh":  # exact distances only where the bounding box could beat ``upper``
+                    local = to_local(poses[o.name], c)
+                    d = mesh_box_bound(o, local) - r
+                    d[:, ignored] = np.inf
+                    near = d <= upper[:, None]
+                    if near.any():
+                        d[near] = local_distance(o, local[near]) - np.broadcast_to(r, d.shape)[near]
+                    dists[k] = d
+                    upper = np.minimum(upper, d.min(axis=1))
+            for k, d in enumerate(dists):   # in scene order, as one pass over all obstacles would
                 j = d.argmin(axis=1)
                 dmin = d[np.arange(len(d)), j]
                 better = dmin < best[s:s + batch]

@@ -200,6 +200,72 @@ class Attachment:
                           self.radii.to(device=device, dtype=dtype))
 
 
+UR5_DH = (0.089159, -0.425, -0.39225, 0.10915, 0.09465, 0.0823)  # d1, a2, a3, d4, d5, d6 (m), UR CB3
+
+
+def _ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
+    """The 8 closed-form UR solutions (Hawkins 2013) for flange poses (B, 4, 4) -> (8, B, 6).
+
+    Standard DH with alpha = (pi/2, 0, 0, pi/2, -pi/2, 0) and a1 = a4 = a5 = a6 = 0, d2 = d3 = 0.
+    Branches (shoulder, wrist, elbow) = bits of the leading index. Unreachable branches and the
+    singular wrist (sin q5 = 0, q6 then free: set to 0) come out NaN or approximate; callers
+    refine every branch by Levenberg-Marquardt and keep only the converged ones.
+    """
+    d1, a2, a3, d4, d5, d6 = dh
+    r, p = flange[:, :3, :3], flange[:, :3, 3]
+    p05 = p - d6 * r[:, :, 2]
+    rho = torch.sqrt(p05[:, 0] ** 2 + p05[:, 1] ** 2)
+    psi = torch.atan2(p05[:, 1], p05[:, 0])
+    phi = torch.acos((d4 / rho).clamp(-1.0, 1.0))
+    phi = torch.where(rho < abs(d4), torch.nan, phi)
+    out = []
+    for s1 in (1.0, -1.0):
+        q1 = psi + s1 * phi + math.pi / 2
+        c1, n1 = torch.cos(q1), torch.sin(q1)
+        arg5 = (p[:, 0] * n1 - p[:, 1] * c1 - d4) / d6
+        bad5 = arg5.abs() > 1.0 + 1e-9
+        a5 = torch.acos(arg5.clamp(-1.0, 1.0))
+        for s5 in (1.0, -1.0):
+            q5 = s5 * a5
+            sn5 = torch.sin(q5)
+            small = sn5.abs() < 1e-9
+            safe = torch.where(small, torch.ones_like(sn5), sn5)
+            q6 = torch.atan2((-r[:, 0, 1] * n1 + r[:, 1, 1] * c1) / safe, (r[:, 0, 0] * n1 - r[:, 1, 0] * c1) / safe)
+            q6 = torch.where(small, torch.zeros_like(q6), q6)
+            # T14 = T01^-1 T06 T56^-1 T45^-1
+            t01 = _dh(q1, d1, 0.0, math.pi / 2)
+            t45 = _dh(q5, d5, 0.0, -math.pi / 2)
+            t56 = _dh(q6, d6, 0.0, 0.0)
+            t14 = torch.linalg.solve(t01, flange) @ torch.linalg.inv(t45 @ t56)
+            # frames 1..4 form a planar 2-link arm in the x-y plane of frame 1 (d4 along its z)
+            x, y = t14[:, 0, 3], t14[:, 1, 3]
+            arg3 = (x * x + y * y - a2 * a2 - a3 * a3) / (2 * a2 * a3)
+            bad3 = arg3.abs() > 1.0 + 1e-9
+            a3c = torch.acos(arg3.clamp(-1.0, 1.0))
+            for s3 in (1.0, -1.0):
+                q3 = s3 * a3c
+                q2 = torch.atan2(y, x) - torch.atan2(a3 * torch.sin(q3), a2 + a3 * torch.cos(q3))
+                t12 = _dh(q2, 0.0, a2, 0.0)
+                t23 = _dh(q3, 0.0, a3, 0.0)
+                t34 = torch.linalg.solve(t12 @ t23, t14)
+                q4 = torch.atan2(t34[:, 1, 0], t34[:, 0, 0])
+                q = torch.stack((q1, q2, q3, q4, q5, q6), -1)
+                out.append(torch.where((bad5 | bad3)[:, None], torch.nan, q))
+    return torch.stack(out)
+
+
+def _dh(theta: Tensor, d: float, a: float, alpha: float) -> Tensor:
+    """Standard DH transforms Rz(theta) Tz(d) Tx(a) Rx(alpha), (B,) -> (B, 4, 4)."""
+    ct, st = torch.cos(theta), torch.sin(theta)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    z, o = torch.zeros_like(ct), torch.ones_like(ct)
+    return torch.stack([
+        torch.stack([ct, -st * ca, st * sa, a * ct], -1),
+        torch.stack([st, ct * ca, -ct * sa, a * st], -1),
+        torch.stack([z, z + sa, z + ca, z + d], -1),
+        torch.stack([z, z, z, o], -1)], -2)
+
+
 def _cross(a: Tensor, b: Tensor) -> Tensor:
     """Broadcasting cross product over the last dim (elementwise; avoids expand copies)."""
     ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
@@ -212,7 +278,7 @@ class Robot:
 
     def __init__(self, name: str, joint_names: list[str], lower: Tensor, upper: Tensor, max_velocity: Tensor,
                  fused: _FusedChain, spheres: SphereSet, tcp_offset: Tensor, chain=None,
-                 end_link: str = "") -> None:
+                 end_link: str = "", analytic_dh: tuple[float, ...] | None = None) -> None:
         self.name = name
         self.joint_names = list(joint_names)
         self.dof = len(joint_names)
@@ -220,6 +286,7 @@ class Robot:
         self.tcp_offset = tcp_offset
         self.chain = chain  # the pytorch-kinematics chain it was built from (reference / tests)
         self.end_link = end_link
+        self.analytic_dh = analytic_dh  # UR DH constants: closed-form IK seeds (the shipped UR5 only)
         self._fused = fused
         self._sphere_set = spheres
         # Sphere centres expressed in the frame of the joint that moves them. Spheres fixed to the
@@ -249,6 +316,7 @@ class Robot:
         path = _ur5_urdf_path()
         robot = cls.from_urdf(path, "tool0", spheres=path.with_name("ur5_spheres.toml"))
         robot.name = "ur5"
+        robot.analytic_dh = UR5_DH
         if elbow_limit is not None:
             robot.lower = robot.lower.clone()
             robot.upper = robot.upper.clone()
@@ -279,7 +347,8 @@ class Robot:
     def _copy(self, **changes) -> "Robot":
         args = dict(name=self.name, joint_names=self.joint_names, lower=self.lower, upper=self.upper,
                     max_velocity=self.max_velocity, fused=self._fused, spheres=self._sphere_set,
-                    tcp_offset=self.tcp_offset, chain=self.chain, end_link=self.end_link)
+                    tcp_offset=self.tcp_offset, chain=self.chain, end_link=self.end_link,
+                    analytic_dh=self.analytic_dh)
         args.update(changes)
         return Robot(**args)
 
@@ -388,29 +457,75 @@ class Robot:
                            generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
         """Batched damped least squares (Levenberg-Marquardt) to a TCP pose, within joint limits.
 
-        ``pose`` (..., 4, 4), ``q_seed`` (..., dof). With ``n_random_seeds`` > 0 extra uniform seeds
-        are tried too; the converged solution nearest the given seed wins. Returns ``(q, converged)``
-        where converged means position and rotation errors are both below ``sqrt(tol)``-ish levels
-        (squared error norm < ``tol``).
+        ``pose`` (..., 4, 4), ``q_seed`` (..., dof). The converged solution nearest the given seed
+        (sum of absolute joint differences) wins. Returns ``(q, converged)`` where converged means
+        the squared error norm [position; rotation] is below ``tol``.
+
+        For the shipped UR5 (``analytic_dh`` set) the candidates are the 8 closed-form solutions,
+        each joint moved by 2 pi k nearest the seed within the limits, polished by LM; they cover
+        every solution, so LM from ``q_seed`` runs only where none converged or the wrist is
+        singular, and the ``n_random_seeds`` uniform seeds only for targets still unsolved. Other
+        robots run LM from the given seed and ``n_random_seeds`` uniform seeds at once.
         """
         batch = torch.broadcast_shapes(pose.shape[:-2], q_seed.shape[:-1])
-        pose = pose.expand(*batch, 4, 4)
-        q0 = q_seed.expand(*batch, self.dof)
-        seeds = [q0]
-        if n_random_seeds > 0:
-            u = torch.rand(n_random_seeds, *batch, self.dof, generator=generator, dtype=q0.dtype,
-                           device="cpu").to(q0.device)
-            lo, hi = self.lower.to(q0), self.upper.to(q0)
-            seeds.extend(lo + u * (hi - lo))
-        q = torch.stack(seeds)                                              # (N, ..., dof)
-        target = pose.expand(q.shape[0], *pose.shape)
-        q, err = self._lm_solve(target, q, max_iters, tol, damping)
+        pose = pose.expand(*batch, 4, 4).reshape(-1, 4, 4)
+        q0 = q_seed.expand(*batch, self.dof).reshape(-1, self.dof)
+        if self.analytic_dh is not None and self.dof == 6:
+            q, err = self._analytic_candidates(pose, q0, max_iters, tol, damping)
+        else:
+            seeds = [q0] + (list(self._random_seeds(n_random_seeds, len(q0), q0, generator))
+                            if n_random_seeds > 0 else [])
+            q, err = self._lm_solve(pose.expand(len(seeds), *pose.shape), torch.stack(seeds), max_iters, tol, damping)
+            n_random_seeds = 0
+        q_best, ok = self._nearest(q, err, q0, tol)
+        if n_random_seeds > 0 and not bool(ok.all()):   # closed form failed: uniform restarts
+            bad = (~ok).nonzero().flatten()
+            extra = self._random_seeds(n_random_seeds, len(bad), q0[bad], generator)
+            q2, err2 = self._lm_solve(pose[bad].expand(n_random_seeds, len(bad), 4, 4), extra, max_iters, tol, damping)
+            q2_best, ok2 = self._nearest(torch.cat((q_best[bad][None], q2)),
+                                         torch.cat((torch.where(ok[bad], 0.0, math.inf)[None], err2)), q0[bad], tol)
+            q_best, ok = q_best.index_copy(0, bad, q2_best), ok.index_copy(0, bad, ok2)
+        return q_best.reshape(*batch, self.dof), ok.reshape(batch)
+
+    def _analytic_candidates(self, pose: Tensor, q0: Tensor, max_iters: int, tol: float,
+                             damping: float) -> tuple[Tensor, Tensor]:
+        """The 8 closed-form solutions, each joint moved by 2 pi k nearest ``q0`` within the limits
+        and polished by LM; LM from ``q0`` itself only where none of them converged or the wrist is
+        singular (sin q5 ~ 0: a continuum of solutions, one of which may lie nearer the seed).
+        Returns candidates (9, B, dof) and squared errors (9, B) (inf where not tried)."""
+        lo, hi = self.lower.to(q0), self.upper.to(q0)
+        flange = pose @ torch.linalg.inv(self.tcp_offset.to(pose))
+        sols = _ur_analytic_ik(flange, self.analytic_dh)                      # (8, B, 6)
+        two_pi = 2 * math.pi
+        sols = sols + two_pi * torch.round((q0 - sols) / two_pi)
+        sols = torch.where(sols > hi, sols - two_pi, sols)
+        sols = torch.where(sols < lo, sols + two_pi, sols)
+        valid = ~torch.isnan(sols).any(-1)                 # unreachable branches are skipped
+        q = torch.cat((q0[None], torch.where(valid[..., None], sols, q0)))
+        err = torch.full(q.shape[:-1], math.inf, dtype=q.dtype, device=q.device)
+        target = pose.expand(9, *pose.shape)
+        rows = torch.cat((torch.zeros_like(valid[:1]), valid))
+        q[rows], err[rows] = self._lm_solve(target[rows], q[rows], max_iters, tol, damping)
+        singular = (valid & (torch.sin(sols[..., 4]).abs() < 1e-6)).any(0)
+        need = ~(err[1:] < tol).any(0) | singular
+        if bool(need.any()):
+            q[0, need], err[0, need] = self._lm_solve(pose[need], q0[need], max_iters, tol, damping)
+        return q, err
+
+    def _random_seeds(self, n: int, batch: int, like: Tensor, generator: torch.Generator | None) -> Tensor:
+        u = torch.rand(n, batch, self.dof, generator=generator, dtype=like.dtype, device="cpu").to(like.device)
+        lo, hi = self.lower.to(like), self.upper.to(like)
+        return lo + u * (hi - lo)
+
+    @staticmethod
+    def _nearest(q: Tensor, err: Tensor, q0: Tensor, tol: float) -> tuple[Tensor, Tensor]:
+        """Per target, the converged candidate (of N, (N, B, dof)) nearest q0 (else the best)."""
         ok = err < tol
         dist = (q - q0).abs().sum(-1) + torch.where(ok, 0.0, math.inf) + err
+        dist = torch.where(ok.any(0, keepdim=True), dist, err)       # none converged: least error
         best = dist.argmin(0)
-        pick = lambda t: torch.gather(t, 0, best[None, ..., None].expand(1, *t.shape[1:])).squeeze(0)  # noqa: E731
-        q_best = pick(q)
-        return q_best, torch.gather(ok, 0, best[None]).squeeze(0)
+        cols = torch.arange(q.shape[1], device=q.device)
+        return q[best, cols], ok[best, cols]
 
     def _pose_error(self, q: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
         t, jac = self.tcp_jacobian(q)
@@ -418,24 +533,36 @@ class Robot:
         return e, jac
 
     def _lm_solve(self, target: Tensor, q: Tensor, max_iters: int, tol: float, damping: float):
+        """LM on every row of (..., dof) at once; a row leaves the batch once polished well below
+        ``tol`` (err < 1e-8 tol: one or two quadratic steps after crossing it) or stalled (damping
+        at its cap and the step still rejected)."""
+        shape = q.shape
         lo, hi = self.lower.to(q), self.upper.to(q)
-        q = q.clamp(lo, hi)
+        target = target.reshape(-1, 4, 4)
+        q = q.reshape(-1, self.dof).clamp(lo, hi)
         e, jac = self._pose_error(q, target)
         err = (e * e).sum(-1)
         lam = torch.full_like(err, damping)
         eye = torch.eye(6, dtype=q.dtype, device=q.device)
+        polish = tol * 1e-8
+        active = (err >= polish).nonzero().flatten()
         for _ in range(max_iters):
-            if bool((err < tol).all()):
+            if active.numel() == 0:
                 break
-            jjt = jac @ jac.transpose(-1, -2) + (lam * lam)[..., None, None] * eye
-            dq = (jac.transpose(-1, -2) @ torch.linalg.solve(jjt, e[..., None])).squeeze(-1)
-            q_new = (q + dq).clamp(lo, hi)
-            e_new, jac_new = self._pose_error(q_new, target)
+            qa, ea, ja, la, erra = q[active], e[active], jac[active], lam[active], err[active]
+            jt = ja.transpose(-1, -2)
+            jjt = ja @ jt + (la * la)[:, None, None] * eye
+            dq = (jt @ torch.linalg.solve(jjt, ea[:, :, None])).squeeze(-1)
+            q_new = (qa + dq).clamp(lo, hi)
+            e_new, j_new = self._pose_error(q_new, target[active])
             err_new = (e_new * e_new).sum(-1)
-            better = err_new < err
-            q = torch.where(better[..., None], q_new, q)
-            e = torch.where(better[..., None], e_new, e)
-            jac = torch.where(better[..., None, None], jac_new, jac)
-            err = torch.where(better, err_new, err)
-            lam = torch.where(better, (lam * 0.5).clamp_min(1e-6), (lam * 4.0).clamp_max(1e3))
-        return q, err
+            better = err_new < erra
+            q[active] = torch.where(better[:, None], q_new, qa)
+            e[active] = torch.where(better[:, None], e_new, ea)
+            jac[active] = torch.where(better[:, None, None], j_new, ja)
+            err[active] = torch.where(better, err_new, erra)
+            lam_new = torch.where(better, (la * 0.5).clamp_min(1e-6), (la * 4.0).clamp_max(1e3))
+            lam[active] = lam_new
+            keep = (err[active] >= polish) & ~(~better & (la >= 1e3))
+            active = active[keep]
+        return q.reshape(shape), err.reshape(shape[:-1])

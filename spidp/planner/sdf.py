@@ -9,10 +9,10 @@ transforms, with exact point-triangle distances in a two-voxel band around the s
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 import os
+import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,17 +22,19 @@ import torch
 from scipy import ndimage
 
 from ..diagnostics import ConfigError
-from ..source import write_atomic
-from .checker import local_distance, triangle_distance, winding_number
+from .checker import primitive_distance_xyz, triangle_distance, winding_number
 from .scene import Obstacle, Scene
 
 METHODS = ("trilinear", "gradmean26")
 DEFAULT_METHOD = "trilinear"  # its gradient is the true derivative of its value (finite-difference-consistent); see docs/scenes.md
 FAR = 1.0e3                  # distance (m) reported by a scene without obstacles
-_FORMAT = "spidp-sdf-2"
+_FORMAT = "spidp-sdf-3"
+_MAGIC = b"SPIDPSDF"
 _MOVABLE_MARGIN = 0.1        # m of free space kept around a movable obstacle in its own grid
 _MESH_REGION = 0.25          # m around a mesh where its field comes from distance transforms
-_SLAB_POINTS = 1_000_000     # grid points evaluated per chunk while building
+_SLAB_POINTS = 65_536        # grid points evaluated per chunk while building (float64 temporaries)
+STORAGE = np.float32         # grid values are stored (on disk, in memory, as tensors) in float32:
+                             # rounding <= 6e-8 m for |d| < 1 m, far below the trilinear error
 
 
 def _code_version() -> str:
@@ -49,7 +51,7 @@ def default_cache_dir() -> Path:
 class Grid:
     """Signed distances (m) at the points ``origin + index * resolution`` of one frame."""
 
-    values: np.ndarray      # (nx, ny, nz) float64
+    values: np.ndarray      # (nx, ny, nz) float32 (STORAGE)
     origin: np.ndarray      # (3,)
     resolution: float
     closed: bool = True     # every obstacle of the grid lies inside its box (see SDF.query)
@@ -63,52 +65,72 @@ class Grid:
     def upper(self) -> np.ndarray:
         return self.origin + (np.asarray(self.shape) - 1) * self.resolution
 
-    def points(self, start: int, stop: int) -> np.ndarray:
-        """Coordinates of the grid points with x index in [start, stop), flattened C-order."""
-        axes = [self.origin[0] + np.arange(start, stop) * self.resolution]
-        axes += [self.origin[k] + np.arange(self.shape[k]) * self.resolution for k in (1, 2)]
-        pts = np.empty((stop - start, self.shape[1], self.shape[2], 3))
-        for k in range(3):
-            pts[..., k] = axes[k].reshape([-1 if j == k else 1 for j in range(3)])
-        return pts.reshape(-1, 3)
+    def axis(self, k: int, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """Coordinates (float64) of grid indices [start, stop) along axis k."""
+        stop = self.shape[k] if stop is None else stop
+        return self.origin[k] + np.arange(start, stop) * self.resolution
 
     def slabs(self):
-        """Chunks ``(start, stop, points)`` along x that bound the temporary memory."""
+        """Chunks ``(start, stop)`` of x indices that bound the temporary memory while building."""
         per = max(1, _SLAB_POINTS // (self.shape[1] * self.shape[2]))
         for s in range(0, self.shape[0], per):
-            e = min(self.shape[0], s + per)
-            yield s, e, self.points(s, e)
+            yield s, min(self.shape[0], s + per)
+
+    def local_axes(self, start: int, stop: int, pose: np.ndarray) -> list[np.ndarray]:
+        """The slab's grid points in the frame of ``pose`` as three broadcasting components.
+
+        Without rotation each component is a 1-D axis shaped for broadcasting (no point array);
+        with one, each is a (slab, ny, nz) float64 array."""
+        d = [self.axis(0, start, stop) - pose[0, 3], self.axis(1) - pose[1, 3], self.axis(2) - pose[2, 3]]
+        d = [v.reshape([-1 if j == k else 1 for j in range(3)]) for k, v in enumerate(d)]
+        rot = pose[:3, :3]
+        if np.array_equal(rot, np.eye(3)):
+            return d
+        return [rot[0, k] * d[0] + rot[1, k] * d[1] + rot[2, k] * d[2] for k in range(3)]
 
     def gradmean26(self) -> np.ndarray:
-        """The 26-neighbour gradient at every grid point, (nx*ny*nz, 3); see ``SDF.query``."""
+        """The 26-neighbour gradient at every grid point, (nx*ny*nz, 3) float32; see ``SDF.query``.
+
+        Computed slab by slab in float64 (temporaries of one slab only)."""
         h = self.resolution
-        v = np.pad(self.values, 1, mode="reflect", reflect_type="odd")
-        core = v[1:-1, 1:-1, 1:-1]
-        g = np.zeros(self.shape + (3,))
-        total = 0.0
         n = self.shape
+        v = np.pad(self.values, 1, mode="reflect", reflect_type="odd")
+        out = np.empty(n + (3,), dtype=STORAGE)
+        terms, total = [], 0.0
         for dx in (-1, 0, 1):
             for dy in (-1, 0, 1):
                 for dz in (-1, 0, 1):
-                    k = np.array([dx, dy, dz], dtype=np.float64)
-                    norm = float(np.linalg.norm(k))
-                    if norm == 0:
-                        continue
-                    w = 1.0 / norm ** 2
-                    total += w
-                    nb = v[1 + dx:1 + dx + n[0], 1 + dy:1 + dy + n[1], 1 + dz:1 + dz + n[2]]
-                    g += (w * (nb - core) / (norm * h))[..., None] * (k / norm)
-        return (g * (3.0 / total)).reshape(-1, 3)
+                    norm2 = dx * dx + dy * dy + dz * dz
+                    if norm2:
+                        terms.append((dx, dy, dz, 1.0 / norm2, math.sqrt(norm2)))
+                        total += 1.0 / norm2
+        per = max(1, _SLAB_POINTS // (n[1] * n[2]))
+        for s in range(0, n[0], per):
+            e = min(n[0], s + per)
+            core = v[1 + s:1 + e, 1:-1, 1:-1].astype(np.float64)
+            g = np.zeros((e - s,) + n[1:] + (3,))
+            for dx, dy, dz, w, norm in terms:
+                diff = v[1 + s + dx:1 + e + dx, 1 + dy:1 + dy + n[1], 1 + dz:1 + dz + n[2]] - core
+                scale = 3.0 * w / (total * norm * norm * h)
+                for k, kk in enumerate((dx, dy, dz)):
+                    if kk:
+                        g[..., k] += (scale * kk) * diff
+            out[s:e] = g
+        return out.reshape(-1, 3)
 
     def tensors(self, dtype: torch.dtype, device: torch.device, need_grad26: bool) -> dict:
-        """The grid as contiguous tensors of one dtype/device, made once and kept."""
+        """The grid as contiguous tensors for queries of one dtype/device, made once and kept.
+
+        The big arrays (values, 26-neighbour gradients) stay in their float32 storage, one copy
+        per device (on the CPU a view of the numpy array, no copy); a lookup casts only the
+        gathered corners to the query dtype."""
         key = (dtype, str(device))
         t = self._torch.get(key)
         if t is None:
             sx, sy, sz = self.shape[1] * self.shape[2], self.shape[2], 1
             offsets = [bx * sx + by * sy + bz * sz for bx in (0, 1) for by in (0, 1) for bz in (0, 1)]
             t = {
-                "values": torch.as_tensor(self.values.reshape(-1), dtype=dtype, device=device),
+                "values": self._big("values", device, lambda: self.values.reshape(-1)),
                 "h": self.resolution,
                 "closed": self.closed,
                 "lo": torch.as_tensor(self.origin, dtype=dtype, device=device),
@@ -120,14 +142,28 @@ class Grid:
             }
             self._torch[key] = t
         if need_grad26 and "grad26" not in t:
-            t["grad26"] = torch.as_tensor(self.gradmean26(), dtype=dtype, device=device)
+            t["grad26"] = self._big("grad26", device, self.gradmean26)
         return t
+
+    def _big(self, name: str, device: torch.device, make) -> torch.Tensor:
+        key = (name, str(device))
+        if key not in self._torch:
+            array = np.ascontiguousarray(make(), dtype=STORAGE)
+            if not array.flags.writeable:
+                array = array.copy()
+            self._torch[key] = torch.from_numpy(array).to(device)
+        return self._torch[key]
+
+
+def _aligned(n: int, to: int = 64) -> int:
+    return -(-n // to) * to
 
 
 def _grid_for(lo: np.ndarray, hi: np.ndarray, resolution: float) -> Grid:
     n = np.ceil((hi - lo) / resolution - 1e-9).astype(int) + 1
     n = np.maximum(n, 2)
-    return Grid(np.full(tuple(n.tolist()), np.inf), np.asarray(lo, dtype=np.float64), float(resolution))
+    return Grid(np.full(tuple(n.tolist()), np.inf, dtype=STORAGE), np.asarray(lo, dtype=np.float64),
+                float(resolution))
 
 
 # ------------------------------------------------------------------------------ building
@@ -153,15 +189,12 @@ def _inside(o: Obstacle, lo: np.ndarray, hi: np.ndarray) -> bool:
     return bool(np.all(world >= lo) and np.all(world <= hi))
 
 
-def _add_primitive(grid: Grid, o: Obstacle, pose: np.ndarray, out: np.ndarray | None = None) -> None:
-    """Union (min) the exact distances of ``o`` into ``out`` (default: the grid's values)."""
-    out = grid.values if out is None else out
-    for s, e, pts in grid.slabs():
-        local = pts - pose[:3, 3]
-        if not np.array_equal(pose[:3, :3], np.eye(3)):
-            local = local @ pose[:3, :3]
-        d = local_distance(o, local).reshape((e - s,) + grid.shape[1:])
-        np.minimum(out[s:e], d, out=out[s:e])
+def _add_primitive(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
+    """Union (min) the exact distances of ``o`` into the grid, one x slab at a time (float64
+    arithmetic on broadcasting coordinate axes, the minimum written into the float32 grid)."""
+    for s, e in grid.slabs():
+        d = primitive_distance_xyz(o, *grid.local_axes(s, e, pose))
+        np.minimum(grid.values[s:e], d, out=grid.values[s:e], casting="same_kind")
 
 
 def _index_box(grid: Grid, lo: np.ndarray, hi: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]:
@@ -202,19 +235,23 @@ def _add_mesh(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
     exact = unsigned if o.surface_only else np.where(solid, -unsigned, unsigned)
     local = region[near].reshape(-1)
     region[near] = np.where(np.abs(local) < 2 * h, exact, local).reshape(region[near].shape)
-    # beyond the region: sqrt(d_box^2 + V(nearest region point)^2), a lower bound of the distance
-    idx = [np.clip(np.arange(grid.shape[k]), ra[k], rb[k] - 1) for k in range(3)]
-    gap = [(np.arange(grid.shape[k]) - idx[k]) * h for k in range(3)]
-    boundary = region[np.ix_(idx[0] - ra[0], idx[1] - ra[1], idx[2] - ra[2])]
-    gap2 = gap[0][:, None, None] ** 2 + gap[1][None, :, None] ** 2 + gap[2][None, None, :] ** 2
-    field_ = np.where(gap2 > 0, np.sqrt(gap2 + np.maximum(boundary, 0.0) ** 2), boundary)
-    # ... and never below the distance to the mesh's own bounding box (also a lower bound)
+    # beyond the region: sqrt(d_box^2 + V(nearest region point)^2), a lower bound of the distance,
+    # and never below the distance to the mesh's own bounding box (also a lower bound); slab by
+    # slab, so the temporaries never cover the whole grid
     lo_m, hi_m = (np.asarray(v, dtype=np.float64) for v in o.mesh.bounds)
     hull = Obstacle("hull", "box", pose @ _translation(0.5 * (lo_m + hi_m)), tuple(hi_m - lo_m))
-    beyond = np.full(grid.shape, np.inf)
-    _add_primitive(grid, hull, hull.pose_np, out=beyond)
-    field_ = np.where(gap2 > 0, np.maximum(field_, beyond), field_)
-    np.minimum(grid.values, field_, out=grid.values)
+    idx = [np.clip(np.arange(grid.shape[k]), ra[k], rb[k] - 1) for k in range(3)]
+    gap = [(np.arange(grid.shape[k]) - idx[k]) * h for k in range(3)]
+    gap_yz = gap[1][:, None] ** 2 + gap[2][None, :] ** 2
+    for s, e in grid.slabs():
+        boundary = region[np.ix_(idx[0][s:e] - ra[0], idx[1] - ra[1], idx[2] - ra[2])]
+        gap2 = gap[0][s:e, None, None] ** 2 + gap_yz
+        outer = gap2 > 0
+        if outer.any():
+            far = np.sqrt(gap2 + np.maximum(boundary, 0.0) ** 2)
+            far = np.maximum(far, primitive_distance_xyz(hull, *grid.local_axes(s, e, hull.pose_np)))
+            boundary = np.where(outer, far, boundary)
+        np.minimum(grid.values[s:e], boundary, out=grid.values[s:e], casting="same_kind")
 
 
 def _translation(t: np.ndarray) -> np.ndarray:
@@ -258,7 +295,7 @@ def _interpolate(t: dict, p: torch.Tensor, method: str) -> tuple[torch.Tensor, t
     i0 = torch.minimum(f.detach().floor(), t["cells"]).clamp_(min=0)
     w = f - i0
     base = (i0.long() * t["strides"]).sum(-1)
-    corner = t["values"][base.unsqueeze(-1) + t["offsets"]]          # (N, 8), bits (x, y, z)
+    corner = t["values"][base.unsqueeze(-1) + t["offsets"]].to(p.dtype)  # (N, 8), bits (x, y, z)
     wx, wy, wz = w.unbind(-1)
     lo_z, hi_z = corner[:, 0::2], corner[:, 1::2]                       # (N, 4) over (x, y)
     dz = hi_z - lo_z
@@ -273,7 +310,7 @@ def _interpolate(t: dict, p: torch.Tensor, method: str) -> tuple[torch.Tensor, t
                             dzy[:, 0] + wx * (dzy[:, 1] - dzy[:, 0])], -1) / h
     else:
         nearest = torch.minimum(torch.round(f.detach()), t["top"]).long()
-        grad = t["grad26"][(nearest * t["strides"]).sum(-1)]
+        grad = t["grad26"][(nearest * t["strides"]).sum(-1)].to(p.dtype)
         value = value.detach() + ((c - c.detach()) * grad).sum(-1)       # autograd sees ``grad``
     out = p - c
     out2 = (out * out).sum(-1)
@@ -314,7 +351,7 @@ class SDF:
                               "[[x, y, z], [x, y, z]] with the high corner above the low one")
         key = content_key(scene, res, (lo, hi))
         cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-        file = cache / f"{key}.npz"
+        file = cache / f"{key}.sdf"
         if use_cache and file.is_file():
             loaded = cls._load(file, scene, key)
             if loaded is not None:
@@ -333,42 +370,70 @@ class SDF:
             _add(grid, o, np.eye(4))
             movable[o.name] = (grid, o.pose.clone())
         sdf = cls(static, movable, key)
-        if use_cache:
-            sdf._save(file)
+        if use_cache and sdf._save(file):
+            mapped = cls._load(file, scene, key)   # the grids now live in the page cache, mapped
+            if mapped is not None:
+                mapped.from_cache = False
+                return mapped
         return sdf
 
-    def _save(self, file: Path) -> None:
-        arrays: dict[str, np.ndarray] = {"format": np.array(_FORMAT)}
-        if self.static is not None:
-            arrays.update(static_values=self.static.values, static_origin=self.static.origin,
-                          static_res=np.array(self.static.resolution),
-                          static_closed=np.array(self.static.closed))
-        for i, (name, (grid, _)) in enumerate(self.movable.items()):
-            arrays.update({f"m{i}_name": np.array(name), f"m{i}_values": grid.values,
-                           f"m{i}_origin": grid.origin, f"m{i}_res": np.array(grid.resolution)})
-        buffer = io.BytesIO()
-        np.savez(buffer, **arrays)
-        try:
+    def _save(self, file: Path) -> bool:
+        """Write the grids as one file: magic, header length, JSON header, 64-byte aligned raw
+        float32 arrays (so a load can memory-map them). Returns whether the file was written."""
+        grids = ([("static", self.static)] if self.static is not None else []) + \
+                [(name, grid) for name, (grid, _) in self.movable.items()]
+        entries, offset = [], 0
+        for name, grid in grids:
+            entries.append({"name": name, "static": grid is self.static, "origin": grid.origin.tolist(),
+                            "resolution": grid.resolution, "closed": grid.closed,
+                            "shape": list(grid.shape), "offset": offset})
+            offset += _aligned(grid.values.size * np.dtype(STORAGE).itemsize)
+        header = json.dumps({"format": _FORMAT, "dtype": np.dtype(STORAGE).str, "grids": entries}).encode()
+        start = _aligned(len(_MAGIC) + 8 + len(header))
+        tmp = None
+        try:  # straight into a temporary file, then renamed: no in-memory copy of the grids
             file.parent.mkdir(parents=True, exist_ok=True)
-            write_atomic(file, buffer.getvalue())
+            fd, tmp = tempfile.mkstemp(prefix=f".{file.name}.", suffix=".tmp", dir=file.parent)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(_MAGIC + len(header).to_bytes(8, "little") + header)
+                for (_, grid), entry in zip(grids, entries):
+                    fh.seek(start + entry["offset"])
+                    fh.write(np.ascontiguousarray(grid.values, dtype=STORAGE).data)
+                fh.truncate(start + offset)
+            os.replace(tmp, file)
+            return True
         except OSError as exc:
+            if tmp is not None and os.path.exists(tmp):
+                os.unlink(tmp)
             warnings.warn(f"SDF cache not written ({file}): {exc}", stacklevel=3)
+            return False
 
     @classmethod
     def _load(cls, file: Path, scene: Scene, key: str) -> "SDF | None":
+        """Memory-map a cache file (copy-on-write): only the grid pages a query touches are read
+        into memory, and they are shared with the page cache."""
         try:
-            with np.load(file, allow_pickle=False) as z:
-                static = None
-                if "static_values" in z:
-                    static = Grid(z["static_values"], z["static_origin"], float(z["static_res"]),
-                                  bool(z["static_closed"]))
-                movable = {}
-                i = 0
-                while f"m{i}_name" in z:
-                    name = str(z[f"m{i}_name"])
-                    grid = Grid(z[f"m{i}_values"], z[f"m{i}_origin"], float(z[f"m{i}_res"]))
-                    movable[name] = (grid, scene.obstacle(name).pose.clone())
-                    i += 1
+            with open(file, "rb") as fh:
+                head = fh.read(len(_MAGIC) + 8)
+                if head[:len(_MAGIC)] != _MAGIC:
+                    return None
+                header = json.loads(fh.read(int.from_bytes(head[len(_MAGIC):], "little")))
+            if header["format"] != _FORMAT or np.dtype(header["dtype"]) != np.dtype(STORAGE):
+                return None
+            start = _aligned(len(_MAGIC) + 8 + len(json.dumps(header).encode()))
+            size = file.stat().st_size
+            static, movable = None, {}
+            for e in header["grids"]:
+                shape = tuple(e["shape"])
+                if start + e["offset"] + int(np.prod(shape)) * np.dtype(STORAGE).itemsize > size:
+                    return None
+                values = np.memmap(file, dtype=STORAGE, mode="c", offset=start + e["offset"], shape=shape)
+                grid = Grid(values, np.asarray(e["origin"], dtype=np.float64), float(e["resolution"]),
+                            bool(e["closed"]))
+                if e["static"]:
+                    static = grid
+                else:
+                    movable[e["name"]] = (grid, scene.obstacle(e["name"]).pose.clone())
         except Exception:  # a truncated or foreign file: rebuild instead
             return None
         return cls(static, movable, key, from_cache=True)
