@@ -255,10 +255,15 @@ def _moving_spheres(robot, attachment, like: Tensor) -> Tensor:
     """Mask of spheres that can move: base-fixed spheres touch the mounting surface in every plan
     and no plan can change that (the exact checker ignores the same ones)."""
     from .checker import fixed_spheres
+    cache = robot.__dict__.setdefault("_dgpmp2_moving", [])   # [(attachment, device, dtype, mask)]
+    for att, dev, dtype, mask in cache:
+        if att is attachment and dev == like.device and dtype == like.dtype:
+            return mask
     n = robot.spheres(like[:1], attachment)[1].shape[0]
     mask = torch.ones(n, dtype=like.dtype, device=like.device)
     fixed = torch.as_tensor(fixed_spheres(robot, attachment), dtype=torch.long)
     mask[fixed.to(like.device)] = 0.0
+    cache[:] = cache[-7:] + [(attachment, like.device, like.dtype, mask)]
     return mask
 
 
@@ -301,8 +306,9 @@ def _check_endpoints(robot, batch: _Batch, cfg: PlannerConfig) -> None:
     if not batch.sdf_groups:
         return
     with torch.no_grad():
-        for name, q in (("start", batch.start), ("goal", batch.goal_q)):
-            clear, _ = _sphere_clearance(robot, batch, q[:, None], cfg)
+        both, _ = _sphere_clearance(robot, batch, torch.stack((batch.start, batch.goal_q), 1), cfg)
+        for which, (name, q) in enumerate((("start", batch.start), ("goal", batch.goal_q))):
+            clear = both[:, which]
             worst = clear.flatten(1).amin(1)
             for k in (worst < 0).nonzero().flatten().tolist():
                 s = int(clear[k].flatten().argmin())
