@@ -275,6 +275,32 @@ def test_from_urdf_fits_spheres_and_reports_errors(tmp_path):
         Robot.from_urdf(mesh_urdf, "l2")
 
 
+@pytest.mark.parametrize("which", ["ur5", "two"])
+def test_plain_chains_are_read_without_pytorch_kinematics(tmp_path, which):
+    """A plain revolute/fixed URDF chain is fused from the XML directly (pytorch-kinematics, which
+    imports matplotlib, is loaded only for ``robot.chain``); it equals the pytorch-kinematics path."""
+    from spidp.planner.robot import _FusedChain, _load_chain, _xml_joints
+    if which == "ur5":
+        path, end = _ur5_urdf_path(), "tool0"
+    else:
+        path, end = tmp_path / "two.urdf", "l2"
+        path.write_text(URDF_TWO_LINK)
+    robot = Robot.from_urdf(path, end, fit_spheres=False)
+    assert robot._chain is None                                   # not built yet
+    chain, root = _load_chain(path, end, None)
+    chain = chain.to(dtype=D)
+    ref = _FusedChain.from_chain(chain, _xml_joints(root), D)
+    f = robot._fused
+    assert torch.equal(f.pre, ref.pre) and torch.equal(f.axes, ref.axes) and torch.equal(f.post, ref.post)
+    assert f.link_parent == ref.link_parent and f.link_offset.keys() == ref.link_offset.keys()
+    assert all(torch.equal(f.link_offset[k], ref.link_offset[k]) for k in f.link_offset)
+    assert robot.joint_names == chain.get_joint_parameter_names()
+    lo, hi = (torch.as_tensor(x, dtype=D) for x in chain.get_joint_limits())
+    assert torch.allclose(robot.lower, lo) and torch.allclose(robot.upper, hi)
+    assert torch.allclose(robot.max_velocity, torch.as_tensor(chain.get_joint_velocity_limits()[1], dtype=D).abs())
+    assert robot.chain is not None and robot.chain.get_joint_parameter_names() == robot.joint_names
+
+
 def test_standard_attachments():
     for att in (Attachment.cup(), Attachment.wine_glass(), Attachment.parallel_gripper()):
         assert att.centers.shape[0] == att.radii.shape[0] > 0 and bool((att.radii > 0).all())

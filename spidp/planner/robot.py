@@ -1,9 +1,12 @@
 """The robot model: fused serial-chain kinematics, collision spheres, Jacobians and IK.
 
-pytorch-kinematics loads and describes the URDF; its per-joint static transforms and axes are
-then folded into a short fused chain (one matmul per joint), which is several times faster for
-the planner's small batches. Tests check the fused path against pytorch-kinematics and UR's DH
-formula. All methods are batched over leading dims and keep the input's dtype and device.
+A plain serial URDF chain (revolute and fixed joints) is read from the XML; anything else is
+described by pytorch-kinematics (imported only then, or for ``Robot.chain``). The per-joint static
+transforms and axes are folded into a short fused chain (one matmul per joint), which is several
+times faster for the planner's small batches. Tests check the fused path against
+pytorch-kinematics and UR's DH formula. IK uses the UR closed form for the shipped UR5 and
+Levenberg-Marquardt. All methods are batched over leading dims and keep the input's dtype and
+device.
 """
 from __future__ import annotations
 
@@ -28,10 +31,8 @@ def _ur5_urdf_path() -> Path:
     return Path(str(resources.files("spidp.data") / "robots" / "ur5" / "ur5.urdf"))
 
 
-def _load_chain(urdf: Path, end_link: str, base_link: str | None):
-    """Build a pytorch-kinematics serial chain, turning its failures into ConfigErrors."""
-    import pytorch_kinematics as pk
-
+def _read_urdf(urdf: Path, end_link: str, base_link: str | None) -> tuple[bytes, ET.Element]:
+    """The URDF's bytes and XML root, its mistakes turned into ConfigErrors."""
     if not urdf.is_file():
         raise ConfigError(f"URDF file not found: {urdf}", path=str(urdf))
     data = urdf.read_bytes()
@@ -44,6 +45,14 @@ def _load_chain(urdf: Path, end_link: str, base_link: str | None):
         if wanted is not None and wanted not in links:
             raise ConfigError(f"link '{wanted}' is not in the URDF", path=str(urdf),
                               notes=[f"links: {', '.join(str(n) for n in links)}"])
+    return data, root
+
+
+def _load_chain(urdf: Path, end_link: str, base_link: str | None):
+    """Build a pytorch-kinematics serial chain, turning its failures into ConfigErrors."""
+    import pytorch_kinematics as pk  # imports matplotlib (~30 MB): only when really needed
+
+    data, root = _read_urdf(urdf, end_link, base_link)
     try:
         chain = pk.build_serial_chain_from_urdf(data, end_link, root_link_name=base_link or "")
     except Exception as exc:  # pytorch-kinematics raises assorted types for bad URDFs
@@ -72,6 +81,33 @@ def _xml_joints(root: ET.Element) -> dict[str, tuple[Tensor, Tensor]]:
         m[:3, :3], m[:3, 3] = rot, torch.tensor(xyz, dtype=torch.float64)
         out[j.get("name")] = (m, axis / axis.norm())
     return out
+
+
+def _xml_serial(root: ET.Element, end_link: str, base_link: str | None):
+    """The joints from the base (``base_link`` or the URDF's root) to ``end_link`` when they form a
+    plain chain of revolute (with lower/upper/velocity limits) and fixed joints; else None (then
+    pytorch-kinematics builds the chain). Returns (root link, [joint elements])."""
+    by_child = {}
+    for j in root.findall("joint"):
+        child, parent = j.find("child"), j.find("parent")
+        if child is None or parent is None or child.get("link") in by_child:
+            return None
+        by_child[child.get("link")] = j
+    path, link = [], end_link
+    while link in by_child and link != base_link:
+        path.append(by_child[link])
+        link = by_child[link].find("parent").get("link")
+        if len(path) > len(by_child):
+            return None
+    if base_link is not None and link != base_link:
+        return None
+    for j in path:
+        kind, limit = j.get("type"), j.find("limit")
+        if j.find("mimic") is not None or kind not in ("revolute", "fixed"):
+            return None
+        if kind == "revolute" and (limit is None or any(limit.get(k) is None for k in ("lower", "upper", "velocity"))):
+            return None
+    return link, path[::-1]
 
 
 @dataclass(frozen=True)
@@ -115,6 +151,27 @@ class _FusedChain:
             link_name = frame.link.name or name
             parent[link_name] = len(pre) - 1
             offset[link_name] = acc.clone()
+        return _FusedChain(torch.stack(pre), torch.stack(axes), acc, parent, offset)
+
+    @staticmethod
+    def from_xml(base: str, joints: list[ET.Element], xml_joints: dict[str, tuple[Tensor, Tensor]],
+                 dtype: torch.dtype) -> "_FusedChain":
+        """The same fused chain as ``from_chain``, read from a plain serial URDF chain directly."""
+        eye = torch.eye(4, dtype=dtype)
+        acc = eye.clone()
+        pre, axes = [], []
+        parent: dict[str, int] = {base: -1}
+        offset: dict[str, Tensor] = {base: eye.clone()}
+        for j in joints:
+            origin, axis = xml_joints[j.get("name")]
+            acc = acc @ origin.to(dtype)
+            if j.get("type") == "revolute":
+                pre.append(acc)
+                axes.append(axis.to(dtype))
+                acc = eye.clone()
+            link = j.find("child").get("link")
+            parent[link] = len(pre) - 1
+            offset[link] = acc.clone()
         return _FusedChain(torch.stack(pre), torch.stack(axes), acc, parent, offset)
 
     def to(self, device, dtype) -> "_FusedChain":
@@ -278,13 +335,15 @@ class Robot:
 
     def __init__(self, name: str, joint_names: list[str], lower: Tensor, upper: Tensor, max_velocity: Tensor,
                  fused: _FusedChain, spheres: SphereSet, tcp_offset: Tensor, chain=None,
-                 end_link: str = "", analytic_dh: tuple[float, ...] | None = None) -> None:
+                 end_link: str = "", analytic_dh: tuple[float, ...] | None = None,
+                 urdf: tuple[Path, str | None] | None = None) -> None:
         self.name = name
         self.joint_names = list(joint_names)
         self.dof = len(joint_names)
         self.lower, self.upper, self.max_velocity = lower, upper, max_velocity
         self.tcp_offset = tcp_offset
-        self.chain = chain  # the pytorch-kinematics chain it was built from (reference / tests)
+        self._chain = chain  # the pytorch-kinematics chain (reference / tests), built lazily from ``urdf``
+        self._urdf = urdf
         self.end_link = end_link
         self.analytic_dh = analytic_dh  # UR DH constants: closed-form IK seeds (the shipped UR5 only)
         self._fused = fused
@@ -309,6 +368,14 @@ class Robot:
         self._sphere_local = (torch.stack(local) if local else torch.zeros(0, 3)).to(ref)
         self._sphere_radii = (torch.stack(radii) if radii else torch.zeros(0)).to(ref)
 
+    @property
+    def chain(self):
+        """The pytorch-kinematics chain of the URDF (float64), for reference; built on first use."""
+        if self._chain is None and self._urdf is not None:
+            chain, _ = _load_chain(self._urdf[0], self.end_link, self._urdf[1])
+            self._chain = chain.to(dtype=torch.float64)
+        return self._chain
+
     # ----------------------------------------------------------------------------- builders
     @classmethod
     def ur5(cls, tcp_offset: Tensor | None = None, elbow_limit: float | None = None) -> "Robot":
@@ -328,27 +395,38 @@ class Robot:
                   fit_spheres: bool = True, base_link: str | None = None) -> "Robot":
         """Any serial URDF; spheres from a sidecar TOML, or fitted from its <collision> elements."""
         path = Path(path)
-        chain, xml_root = _load_chain(path, end_link, base_link)
-        chain = chain.to(dtype=torch.float64)
-        fused = _FusedChain.from_chain(chain, _xml_joints(xml_root), torch.float64)
+        _, xml_root = _read_urdf(path, end_link, base_link)
+        serial = _xml_serial(xml_root, end_link, base_link)
+        if serial is not None:   # a plain chain: no pytorch-kinematics (and matplotlib) import
+            chain = None
+            fused = _FusedChain.from_xml(*serial, _xml_joints(xml_root), torch.float64)
+            revolute = [j for j in serial[1] if j.get("type") == "revolute"]
+            joint_names = [j.get("name") for j in revolute]
+            lim = lambda key: torch.tensor([float(j.find("limit").get(key)) for j in revolute],  # noqa: E731
+                                           dtype=torch.float64)
+            lower, upper, vel = lim("lower"), lim("upper"), lim("velocity").abs()
+        else:
+            chain, _ = _load_chain(path, end_link, base_link)
+            chain = chain.to(dtype=torch.float64)
+            fused = _FusedChain.from_chain(chain, _xml_joints(xml_root), torch.float64)
+            joint_names = chain.get_joint_parameter_names()
+            lower, upper = (torch.as_tensor(x, dtype=torch.float64) for x in chain.get_joint_limits())
+            vel = torch.as_tensor(chain.get_joint_velocity_limits()[1], dtype=torch.float64).abs()
         if spheres is not None:
             sphere_set = load_sphere_toml(Path(spheres), known_links=list(fused.link_parent))
         elif fit_spheres:
             sphere_set = fit_link_spheres(xml_root, path.parent, list(fused.link_parent))
         else:
             sphere_set = SphereSet.empty()
-        joint_names = chain.get_joint_parameter_names()
-        lower, upper = (torch.as_tensor(x, dtype=torch.float64) for x in chain.get_joint_limits())
-        vel = torch.as_tensor(chain.get_joint_velocity_limits()[1], dtype=torch.float64).abs()
         name = xml_root.get("name") or path.stem
         return cls(name, joint_names, lower, upper, vel, fused, sphere_set, torch.eye(4, dtype=torch.float64),
-                   chain=chain, end_link=end_link)
+                   chain=chain, end_link=end_link, urdf=(path, base_link))
 
     def _copy(self, **changes) -> "Robot":
         args = dict(name=self.name, joint_names=self.joint_names, lower=self.lower, upper=self.upper,
                     max_velocity=self.max_velocity, fused=self._fused, spheres=self._sphere_set,
-                    tcp_offset=self.tcp_offset, chain=self.chain, end_link=self.end_link,
-                    analytic_dh=self.analytic_dh)
+                    tcp_offset=self.tcp_offset, chain=self._chain, end_link=self.end_link,
+                    analytic_dh=self.analytic_dh, urdf=self._urdf)
         args.update(changes)
         return Robot(**args)
 
