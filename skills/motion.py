@@ -95,7 +95,8 @@ class _Motion(ShadowSkill):
         if pose is not None:
             q1 = solve_ik(robot, pose, seed, what=f"{stmt.name} target at line {stmt.line}",
                           cache=ctx.cache, key=("ik", stmt.index, "target"),
-                          valid=collision_free(ctx, state.attachment))
+                          valid=collision_free(ctx),  # the arm only: a held object may rest on its support
+                          strict=self._planned(stmt, args))
         else:
             q1 = target.expand(k, robot.dof)
         v, a = self._speed(args, ctx, k), self._accel(args, ctx, k)

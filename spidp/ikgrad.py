@@ -51,11 +51,11 @@ def _restarts(robot, pose: Tensor, seed: Tensor, tol: float, valid: Callable[[Te
 
 def solve_ik(robot, pose: Tensor, seed: Tensor, what: str = "target pose", tol: float = 1e-12,
              cache: MutableMapping[Any, Tensor] | None = None, key: Any = None,
-             valid: Callable[[Tensor], Tensor] | None = None) -> Tensor:
+             valid: Callable[[Tensor], Tensor] | None = None, strict: bool = True) -> Tensor:
     """Joint configuration (K, dof) reaching ``pose`` (K, 4, 4), nearest to ``seed`` (K, dof).
 
     ``valid(q) -> bool (...)`` (e.g. collision-free) rejects solutions; then other IK branches
-    are searched. Raises ``InfeasibleError`` when no (valid) solution is found, naming ``what``
+    are searched, and when none is valid the nearest solution is used unless ``strict``. Raises ``InfeasibleError`` when no (valid) solution is found, naming ``what``
     and the residual position error."""
     with torch.no_grad():
         p, s = pose.detach(), seed.detach()
@@ -69,9 +69,11 @@ def solve_ik(robot, pose: Tensor, seed: Tensor, what: str = "target pose", tol: 
             q_star = torch.where(ok[..., None], q_star, q_retry)
             ok = ok | ok_retry
         if not bool(ok.all()) and valid is not None:
-            reachable = bool(_restarts(robot, p, seed.detach(), tol, None)[1].all())
-            if reachable:
+            q_any, ok_any = _restarts(robot, p, seed.detach(), tol, None)
+            if bool(ok_any.all()) and strict:
                 raise InfeasibleError(f"{what}: every inverse-kinematics solution found is in collision")
+            q_star = torch.where(ok[..., None], q_star, q_any)  # not strict: the nearest one, valid or not
+            ok = ok | ok_any
         if not bool(ok.all()):
             err = (robot.tcp_pose(q_star)[..., :3, 3] - p[..., :3, 3]).norm(dim=-1).max()
             raise InfeasibleError(f"{what} is out of reach of {robot.name}: inverse kinematics left "

@@ -132,6 +132,27 @@ def _scene(config: Config | None, scene_path: str | None):
     return scene, SDF.build(scene)
 
 
+def tool_offset(program: ir.Program, config: Config | None) -> torch.Tensor | None:
+    """The TCP offset: ``[robot] tcp = [x, y, z, rx, ry, rz]`` of the config, else the first
+    ``set_tcp(p[...])`` with a literal pose in the program (PolyScope writes it in the preamble)."""
+    from .planner.lie import vec_to_pose
+
+    value = config.section("robot").get("tcp") if config is not None else None
+    if value is None:
+        for call in program.calls():
+            if call.name == "set_tcp" and call.args and isinstance(call.args[0].value, ir.Pose):
+                try:
+                    value = ir.literal_value(call.args[0].value)
+                except ValueError:
+                    continue
+                break
+    if value is None:
+        return None
+    if len(value) != 6 or not all(isinstance(v, (int, float)) for v in value):
+        raise ConfigError("[robot] tcp must be a pose [x, y, z, rx, ry, rz]", path=config.path if config else None)
+    return vec_to_pose(torch.tensor([float(v) for v in value], dtype=torch.float64))
+
+
 def skill_tables(program: ir.Program, config: Config | None):
     """The signature table, the skills by statement name and the names of mapped functions:
     the plugins' skills plus the ``[skills.map]`` wrappers of the config (spidp.mapping)."""
@@ -162,7 +183,11 @@ def prepare(program: ir.Program, config: Config | None = None, scene_path: str |
     if config is not None:
         task.update(config.section("task"))
     # The elbow is limited to +-pi, as UR recommends: IK then stays on the usual elbow branches.
-    robot = Robot.ur5(elbow_limit=math.pi).to(device=dev)
+    robot = Robot.ur5(elbow_limit=math.pi)
+    tcp = tool_offset(program, config)
+    if tcp is not None:
+        robot = robot.with_tcp(tcp)
+    robot = robot.to(device=dev)
     start = config.section("robot").get("start", UR5_HOME) if config is not None else UR5_HOME
     start_q = torch.as_tensor(start, dtype=torch.float64, device=dev)
     if start_q.shape != (robot.dof,):

@@ -1,0 +1,35 @@
+"""What the pipeline takes from the program and the config: the TCP offset."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from spidp.config import parse_config
+from spidp.diagnostics import ConfigError
+from spidp.frontends import urscript
+from spidp.pipeline import prepare, tool_offset
+
+PROGRAM = """def prog():
+  set_tcp(p[0.0, 0.0, .150000, 0.0, 0.0, 0.0])
+  movel(p[0.3, -0.3, 0.3, 0, 3.1416, 0], a=1.2, v=0.25)
+end
+"""
+
+
+def test_set_tcp_in_the_preamble_sets_the_robot_tcp() -> None:
+    program = urscript.parse(PROGRAM, "prog.script")
+    offset = tool_offset(program, None)
+    assert offset is not None and float(offset[2, 3]) == pytest.approx(0.15)
+    job = prepare(program)
+    flange = job.shadow.ctx.robot.with_tcp(torch.eye(4, dtype=torch.float64))
+    q = job.start_q
+    gap = job.shadow.ctx.robot.tcp_pose(q)[:3, 3] - flange.tcp_pose(q)[:3, 3]
+    assert float(gap.norm()) == pytest.approx(0.15, abs=1e-9)
+
+
+def test_config_tcp_overrides_the_program_and_is_checked() -> None:
+    program = urscript.parse(PROGRAM, "prog.script")
+    config = parse_config("[robot]\ntcp = [0, 0, 0.2, 0, 0, 0]\n", "c.toml")
+    assert float(tool_offset(program, config)[2, 3]) == pytest.approx(0.2)
+    with pytest.raises(ConfigError, match="tcp must be a pose"):
+        tool_offset(program, parse_config("[robot]\ntcp = [0, 0, 0.2]\n", "c.toml"))
