@@ -18,6 +18,7 @@ from torch import Tensor
 from .diagnostics import InfeasibleError
 from .objectives import Objective, evaluate
 from .params import Parameter
+from .planner.dgpmp2 import cpu_threads
 from .shadow import ShadowProgram
 
 
@@ -30,6 +31,9 @@ class OptimizerConfig:
     starts: int = 1
     seed: int = 0
     progress: bool = True
+    cpu_threads: int | None = 1  # torch intra-op threads on CPU while optimizing (None: leave as is):
+    # the shadow program's ops are small; one thread ran an outer iteration of bench/spidp.py in
+    # 0.17 s against 0.60 s with two on the 2-core machine
 
 
 @dataclass
@@ -70,6 +74,13 @@ def _bounds(params: list[Parameter], ctx) -> tuple[Tensor, Tensor, Tensor]:
 def optimize(shadow: ShadowProgram, free: list[Parameter], start_q: Tensor, weights: dict[str, float],
              objectives: dict[str, Objective], config: OptimizerConfig = OptimizerConfig()) -> OptimizationResult:
     """Run SPI-DP on ``shadow`` for the ``free`` parameters from the start configuration (dof,)."""
+    threads = config.cpu_threads if start_q.device.type == "cpu" else None
+    with cpu_threads(threads):
+        return _optimize(shadow, free, start_q, weights, objectives, config)
+
+
+def _optimize(shadow: ShadowProgram, free: list[Parameter], start_q: Tensor, weights: dict[str, float],
+              objectives: dict[str, Objective], config: OptimizerConfig) -> OptimizationResult:
     ctx = shadow.ctx
     t0 = time.perf_counter()
     lo, hi, x0 = _bounds(free, ctx)
