@@ -7,11 +7,17 @@ from spidp.signatures import default_table
 from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold
 
 _TABLE = default_table()
-OBJECTS = {"cup": Attachment.cup, "wine_glass": Attachment.wine_glass}
+def _peg() -> Attachment:
+    """A held peg: 8 mm diameter, 4 cm long, its tip at the TCP and its body running back
+    toward the flange (as spidp.executor models it)."""
+    return Attachment.cylinder("peg", radius=0.004, height=0.04, offset=(0.0, 0.0, -0.02), n_spheres=4)
+
+
+OBJECTS = {"cup": Attachment.cup, "wine_glass": Attachment.wine_glass, "peg": _peg}
 
 
 def task_object(ctx: SkillContext) -> tuple[str, Attachment]:
-    """The object a grasp picks up: ``[task] object`` names a standard one (cup, wine_glass)."""
+    """The object a grasp picks up: ``[task] object`` names a standard one (cup, wine_glass, peg)."""
     name = str(ctx.task.get("object", "cup"))
     if name not in OBJECTS:
         from spidp.diagnostics import ConfigError

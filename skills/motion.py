@@ -92,7 +92,13 @@ class _Motion(ShadowSkill):
             pose = robot.tcp_pose(seed)       # a joint target backed off along its tool z: solve by IK
         if pose is not None and offset is not None:
             pose = back_off(pose, ctx.tensor(offset).reshape(-1).expand(k))
-        if pose is not None:
+        qnear = args.get("qnear")
+        if pose is not None and qnear is not None:
+            # get_inverse_kin(x, qnear=q): the controller takes the solution nearest q, colliding or not
+            q1 = solve_ik(robot, pose, ctx.tensor(qnear).reshape(-1, robot.dof).expand(k, -1),
+                          what=f"{stmt.name} target at line {stmt.line}", cache=ctx.cache,
+                          key=("ik", stmt.index, "target"))
+        elif pose is not None:
             q1 = solve_ik(robot, pose, seed, what=f"{stmt.name} target at line {stmt.line}",
                           cache=ctx.cache, key=("ik", stmt.index, "target"),
                           valid=collision_free(ctx),  # the arm only: a held object may rest on its support

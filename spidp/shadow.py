@@ -121,6 +121,24 @@ def executed_calls(program: ir.Program, mapped: frozenset[str] = frozenset(),
     return out
 
 
+def _ik_seed(expr: ir.Node, calls_index: dict[int, int], by_use: dict) -> "Parameter | list | None":
+    """The ``qnear`` of a ``get_inverse_kin(x, qnear=...)`` target: a parameter, a literal list,
+    or None when there is none (or it is computed)."""
+    if not (isinstance(expr, ir.Call) and expr.name == "get_inverse_kin"):
+        return None
+    use = (calls_index[id(expr)], "qnear")
+    if use in by_use:
+        return by_use[use]
+    arg = next((a for a in expr.args if a.keyword == "qnear"), expr.args[1] if len(expr.args) > 1 and
+               expr.args[1].keyword is None else None)
+    if arg is None:
+        return None
+    try:
+        return ir.literal_value(arg.value)
+    except ValueError:
+        return None
+
+
 def tensor_value(param: Parameter, flat: Tensor) -> Tensor:
     """Turn a parameter's flat values (K, size) into what skills take: a pose (K, 4, 4), a vector
     (K, n) or a scalar (K,)."""
@@ -150,6 +168,7 @@ class ShadowProgram:
         (``planned``, ``demo``) from annotations or the config; ``mapped`` names user functions
         that stand for a skill (not inlined, see ``executed_calls``)."""
         by_use = {use: p for p in params for use in p.uses}
+        calls_index = {id(c): i for i, c in enumerate(program.calls())}
         bound = []
         for index, call in executed_calls(program, frozenset(mapped), known=set(skills)):
             line = program.source.line_col(call.span.start)[0]
@@ -169,6 +188,9 @@ class ShadowProgram:
                         consts[slot] = ir.literal_value(arg.value)
                     except ValueError:
                         pass
+                seed = _ik_seed(arg.value, calls_index, by_use)
+                if seed is not None:  # movej(get_inverse_kin(X_p, qnear=X_q)): the controller's branch choice
+                    (ps if isinstance(seed, Parameter) else consts)["qnear"] = seed
             bound.append(BoundStatement(stmt, skill, ps, consts, False))
         return cls(program, params, bound, ctx)
 

@@ -1,0 +1,35 @@
+"""The URScript peg-in-hole example end to end: the exported program collides on the simulated
+robot (spidp.executor, independent of the shadow skills); after spidp has planned its transfer
+with the held peg in the collision model, the emitted program runs collision-free and succeeds."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from spidp.executor import execute
+from spidp.frontends.urscript import parse
+from spidp.planner.scene import load_scene
+from spidp.testing import run_cli
+
+EXAMPLES = Path(__file__).parents[1] / "examples"
+
+
+def _run(path: Path, scene) -> object:
+    task = dict(scene.meta.get("task", {}), object="peg")
+    return execute(parse(path.read_text(), str(path)), scene, task, seed=0)
+
+
+def test_planned_transfer_turns_a_colliding_export_into_a_working_program(tmp_path: Path) -> None:
+    for name in ("peg_in_hole.script", "peg_in_hole_script.toml"):
+        shutil.copy(EXAMPLES / name, tmp_path / name)
+    (tmp_path / "scenes").symlink_to(EXAMPLES / "scenes")
+    out = tmp_path / "out.script"
+    result = run_cli([str(tmp_path / "peg_in_hole.script"), "--config", str(tmp_path / "peg_in_hole_script.toml"),
+                      "--iterations", "5", "--no-progress", "-o", str(out)])
+    assert result.exit_code == 0, result.stderr
+    text = out.read_text()
+    assert text.count("# >>> spidp:plan:movej[2]") == 1 and "movej([" in text
+    scene = load_scene(EXAMPLES / "scenes" / "engine_block.toml")
+    before, after = _run(EXAMPLES / "peg_in_hole.script", scene), _run(out, scene)
+    assert not before.collision_free
+    assert after.collision_free and after.success
