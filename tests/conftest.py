@@ -44,3 +44,14 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
             terminalreporter.write_line(f"updated {path}")
     else:
         terminalreporter.write_line("no golden file changed")
+
+
+@pytest.fixture
+def no_third_party_plugins(monkeypatch: pytest.MonkeyPatch):
+    """Only the built-in plugins, whatever else is installed (``usefixtures`` it per module)."""
+    from spidp import plugins
+
+    monkeypatch.setenv(plugins.AUTOLOAD_ENV, "1")
+    plugins.get_plugin_manager.cache_clear()
+    yield
+    plugins.get_plugin_manager.cache_clear()

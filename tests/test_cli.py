@@ -23,12 +23,7 @@ PROGRAM = (
 )
 
 
-@pytest.fixture(autouse=True)
-def no_third_party_plugins(monkeypatch: pytest.MonkeyPatch):
-    monkeypatch.setenv(plugins.AUTOLOAD_ENV, "1")
-    plugins.get_plugin_manager.cache_clear()
-    yield
-    plugins.get_plugin_manager.cache_clear()
+pytestmark = pytest.mark.usefixtures("no_third_party_plugins")
 
 
 @pytest.fixture

@@ -27,12 +27,7 @@ CASES = sorted(p.parent for p in GOLDEN.glob("e2e_*/e2e-args.txt"))
 PLANNED = {"e2e_peg_in_hole_spi": ["plan:MoveArm[2]"], "e2e_over_the_block_script": ["plan:movej[3]"]}
 
 
-@pytest.fixture(autouse=True)
-def no_third_party_plugins(monkeypatch: pytest.MonkeyPatch):
-    monkeypatch.setenv(plugins.AUTOLOAD_ENV, "1")
-    plugins.get_plugin_manager.cache_clear()
-    yield
-    plugins.get_plugin_manager.cache_clear()
+pytestmark = pytest.mark.usefixtures("no_third_party_plugins")
 
 
 def test_the_cases_exist() -> None:

@@ -29,12 +29,7 @@ FIXTURES = sorted(p for p in (TESTS / "fixtures").rglob("*") if p.is_file()
                   and any(p.name.endswith(e) for f in plugins.frontends().values() for e in f.extensions))
 
 
-@pytest.fixture(autouse=True)
-def no_third_party_plugins(monkeypatch: pytest.MonkeyPatch):
-    monkeypatch.setenv(plugins.AUTOLOAD_ENV, "1")
-    plugins.get_plugin_manager.cache_clear()
-    yield
-    plugins.get_plugin_manager.cache_clear()
+pytestmark = pytest.mark.usefixtures("no_third_party_plugins")
 
 
 def case_input(case: Path) -> Path:

@@ -46,12 +46,7 @@ when = { n = 0, b = false }
 """
 
 
-@pytest.fixture(autouse=True)
-def no_third_party_plugins(monkeypatch: pytest.MonkeyPatch):
-    monkeypatch.setenv(plugins.AUTOLOAD_ENV, "1")
-    plugins.get_plugin_manager.cache_clear()
-    yield
-    plugins.get_plugin_manager.cache_clear()
+pytestmark = pytest.mark.usefixtures("no_third_party_plugins")
 
 
 def skills() -> dict:
