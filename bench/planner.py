@@ -6,6 +6,7 @@ until that holds. Success = the plan is collision-free by the exact checker and 
 1 mm / 0.01 rad of the goal. Prints a per-scene table and a final JSON line.
 
     .venv/bin/python bench/planner.py [--quick] [--per-scene N] [--unrolled-per-scene N]
+                                      [--sdf-method {trilinear,gradmean26}]
 
 Drawn problems are cached in bench/data/planner_problems.pt (per scene and size; seeded per
 scene), so only the first run pays for drawing with the exact checker.
@@ -31,7 +32,7 @@ from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, cpu_threads, plan
 from spidp.planner.lie import so3_log
 from spidp.planner.robot import Robot
 from spidp.planner.scene import load_scene
-from spidp.planner.sdf import SDF
+from spidp.planner.sdf import DEFAULT_METHOD, METHODS, SDF
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ["table_cupboard", "engine_block", "cluttered_cell"]
@@ -125,12 +126,15 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=ROOT / "bench" / "data" / "planner_problems.pt",
                     help="drawn problems are kept here (seeded; delete the file to redraw)")
     ap.add_argument("--no-cache", action="store_true")
+    ap.add_argument("--sdf-method", choices=METHODS, default=DEFAULT_METHOD,
+                    help=f"SDF lookup for the planner's collision factor (default {DEFAULT_METHOD}); "
+                         "problems are drawn with the default lookup either way")
     args = ap.parse_args()
     per_scene = 3 if args.quick else args.per_scene
     cache = None if args.no_cache else args.cache
     torch.set_default_dtype(torch.float64)
     robot = Robot.ur5()
-    cfg = PlannerConfig()
+    cfg = PlannerConfig(sdf_method=args.sdf_method)
     t_start = time.perf_counter()
     rows, all_fwd, all_fb = [], [], {"implicit": [], "unrolled": []}
     iters_all, success_all, problems_all = [], [], []
@@ -153,7 +157,7 @@ def main() -> None:
             iters.append(res.iterations)
             fwd.append(ms)
         for mode in ("implicit", "unrolled"):
-            mcfg = PlannerConfig(grad_mode=mode)
+            mcfg = PlannerConfig(grad_mode=mode, sdf_method=args.sdf_method)
             subset = probs if mode == "implicit" else probs[:args.unrolled_per_scene]  # None: all
             for p in subset:
                 all_fb[mode].append(timed(lambda: fwd_bwd(robot, [p], mcfg))[0])
@@ -162,8 +166,9 @@ def main() -> None:
         iters_all += iters
         success_all += succ
     batch = problems_all[:16]
-    b16 = {m: timed(lambda: fwd_bwd(robot, batch, PlannerConfig(grad_mode=m)))[0]
+    b16 = {m: timed(lambda: fwd_bwd(robot, batch, PlannerConfig(grad_mode=m, sdf_method=args.sdf_method)))[0]
            for m in ("implicit", "unrolled")}
+    print(f"SDF lookup: {args.sdf_method}")
     print(f"{'scene':16s} {'n':>3s} {'line-coll':>9s} {'success':>8s} {'med iters':>9s} {'med fwd ms':>10s}")
     for name, n, nc, s, it, ms in rows:
         print(f"{name:16s} {n:3d} {nc:9d} {s:5d}/{n:<2d} {it:9.0f} {ms:10.1f}")
@@ -171,6 +176,7 @@ def main() -> None:
           f"unrolled {b16['unrolled']:.0f} ms")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({
+        "sdf_method": args.sdf_method,
         "n_problems": len(success_all),
         "success_rate": round(sum(success_all) / len(success_all), 4),
         "median_forward_ms": round(statistics.median(all_fwd), 2),

@@ -268,3 +268,74 @@ def test_batched_gradients_equal_one_by_one(robot, wall, mode):
     for p, gb in zip(problems, batched):
         (g1,) = grads([p])[1]
         assert torch.allclose(gb, g1, atol=1e-8), (gb, g1)
+
+
+def _line_demo(robot, m):
+    """A demonstration across free space: m TCP poses with the positions evenly spaced on the straight
+    segment between the TCP at START and at GOAL (the planner's joint-space path is an arc off it) and
+    the rotations of the joint-space line. Returns (positions (m, 3), rotations (m, 3, 3), basis (2, 3)
+    of two unit directions across the segment)."""
+    s = torch.linspace(0, 1, m)[:, None]
+    p0, p1 = robot.tcp_pose(START)[:3, 3], robot.tcp_pose(GOAL)[:3, 3]
+    rot = robot.tcp_pose(START + s * (GOAL - START))[:, :3, :3]
+    axis = (p1 - p0) / (p1 - p0).norm()
+    e1 = torch.linalg.cross(axis, torch.tensor([0.0, 0.0, 1.0]))
+    e1 = e1 / e1.norm()
+    return p0 + s * (p1 - p0), rot, torch.stack((e1, torch.linalg.cross(axis, e1)))
+
+
+def _matrix_to_quat(r):
+    """Rotation matrices (..., 3, 3) -> unit quaternions [w, x, y, z] (w > 0 branch; fine away from pi)."""
+    w = 0.5 * (1 + r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2]).clamp_min(1e-12).sqrt()
+    xyz = torch.stack((r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]), -1)
+    return torch.cat((w[..., None], xyz / (4 * w[..., None])), -1)
+
+
+@pytest.mark.parametrize("form", ["4x4", "7"])
+@pytest.mark.parametrize("mode", ["implicit", "unrolled"])
+def test_gradient_wrt_demonstration_matches_finite_differences(robot, mode, form):
+    """d(loss of the plan)/d(demo) through PlanProblem.demo, (M, 4, 4) or (M, 7), against central
+    differences. Parameters: each demo position's offset across the segment (2 per pose) and each
+    rotation (axis-angle increment on the 4x4 form, the raw quaternion on the 7 form). The arc-length
+    resampling is computed without gradient (spidp/planner/demo.py), which is exact here: these
+    offsets change the segment lengths only to second order and rotations not at all.
+
+    Unrolled is the exact derivative of the iterations: measured 4e-10 of the largest entry, tested
+    at 1e-6. Implicit uses the Gauss-Newton matrix, which drops the curvature of the demo pose errors
+    (nonzero at the optimum, the demo pulls against the GP prior): measured 4.2 % of the largest entry
+    on the offsets, 1.1-1.4 % on the rotations; tested at 10 % like the wall.
+    """
+    from spidp.planner.lie import so3_exp
+    m, n = 4, 8
+    pos0, rot0, basis = _line_demo(robot, m)
+    rot_param0 = torch.zeros(m, 3) if form == "4x4" else _matrix_to_quat(rot0)
+    cfg = PlannerConfig(r0=1.0, decay=1.0, step_tol=1e-11, rel_tol=0.0, j_max=100, patience=200, free_window=None,
+                        grad_mode=mode)
+    w = torch.randn(n, 6, generator=torch.Generator().manual_seed(4))
+
+    def demo_of(offset, rot_param):
+        pos = pos0 + offset @ basis
+        if form == "7":
+            return torch.cat((pos, rot_param), -1)
+        top = torch.cat((rot0 @ so3_exp(rot_param), pos[:, :, None]), -1)
+        return torch.cat((top, torch.tensor([0.0, 0, 0, 1]).expand(m, 1, 4)), -2)
+
+    def run(offset, rot_param):
+        return plan(robot, [PlanProblem(START, goal_q=GOAL, n_waypoints=n, demo=demo_of(offset, rot_param))], cfg)[0]
+
+    def loss(res):
+        return (w * res.q).sum() + 0.1 * (w * res.qd).sum()
+
+    off = torch.zeros(m, 2, requires_grad=True)
+    rp = rot_param0.clone().requires_grad_(True)
+    res = run(off, rp)
+    assert res.final_step < 1e-8 and res.converged, (res.stop_reason, res.final_step)
+    assert res.errors["demo"] > 0
+    g_off, g_rot = torch.autograd.grad(loss(res), (off, rp))
+    with torch.no_grad():
+        fd_off = _fd(lambda x: loss(run(x, rot_param0)), torch.zeros(m, 2), 1e-5)
+        fd_rot = _fd(lambda x: loss(run(torch.zeros(m, 2), x)), rot_param0, 1e-5)
+    grad, fd = torch.cat((g_off.flatten(), g_rot.flatten())), torch.cat((fd_off.flatten(), fd_rot.flatten()))
+    assert fd.abs().max() > 1e-2, fd            # the demonstration really shapes the plan
+    tol = 1e-6 if mode == "unrolled" else 0.1
+    assert ((grad - fd).abs() <= tol * fd.abs().max()).all(), (grad, fd)
