@@ -65,14 +65,10 @@ def clearance(traj: ProgramTrajectory, ctx: SkillContext) -> Tensor:
 
 def demonstration(traj: ProgramTrajectory, ctx: SkillContext) -> Tensor:
     """Mean squared TCP distance (m^2) of each planned motion from its demonstration."""
-    from .planner.demo import resample_poses
     out = traj.durations.new_zeros(traj.durations.shape[0])
-    for b, s in zip(traj.statements, traj.segments):
-        demo = ctx.cache.get(("demo", str(b.stmt.options.get("demo")))) if b.stmt.options.get("demo") else None
-        if demo is None:
-            continue
-        ref = resample_poses(demo, s.tcp.shape[1])[..., :3, 3]
-        out = out + (s.tcp[..., :3, 3] - ref[None]).pow(2).sum(-1).mean(-1)
+    for s in traj.segments:
+        if "demonstration" in s.terms:
+            out = out + s.terms["demonstration"]
     return out
 
 

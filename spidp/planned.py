@@ -15,6 +15,7 @@ poses by forward kinematics.
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -31,6 +32,7 @@ DEFAULT_WAYPOINTS = 32
 def _demo(stmt: Statement, ctx: SkillContext, arg: Any = None) -> Tensor | None:
     path = stmt.options.get("demo") or (arg if isinstance(arg, str) else None)
     if path:
+        path = Path(stmt.options.get("base_dir", ".")) / path  # relative to the program's folder
         key = ("demo", str(path))
         if key not in ctx.cache:
             ctx.cache[key] = load_demo_csv(path, dtype=ctx.dtype)[0].to(ctx.device)
@@ -100,6 +102,11 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
         dist, _ = ctx.sdf.query(centers)
         clearance = dist - radii
         terms["clearance"] = -0.005 * torch.logsumexp(-clearance.flatten(1) / 0.005, dim=-1)
-    return SkillOutput(q=q, tcp=robot.tcp_pose(q), wrench=q.new_zeros(k, n, 6), duration=duration,
+    tcp = robot.tcp_pose(q)
+    if demo is not None:  # mean squared TCP distance (m^2) from the demonstration, resampled to the path
+        from .planner.demo import as_poses, resample_poses
+        ref = resample_poses(as_poses(demo), n)[..., :3, 3]
+        terms["demonstration"] = (tcp[..., :3, 3] - ref[None]).pow(2).sum(-1).mean(-1)
+    return SkillOutput(q=q, tcp=tcp, wrench=q.new_zeros(k, n, 6), duration=duration,
                        success=q.new_ones(k), end=RobotState(q[:, -1], state.attachment, state.holding),
                        terms=terms, plan=results)

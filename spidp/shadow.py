@@ -11,6 +11,7 @@ state and returns the whole predicted trajectory.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Collection, Mapping
 
 import torch
@@ -169,10 +170,12 @@ class ShadowProgram:
         that stand for a skill (not inlined, see ``executed_calls``)."""
         by_use = {use: p for p in params for use in p.uses}
         calls_index = {id(c): i for i, c in enumerate(program.calls())}
+        base_dir = str(Path(program.source.name).parent)  # relative file arguments (a demonstration CSV)
         bound = []
         for index, call in executed_calls(program, frozenset(mapped), known=set(skills)):
             line = program.source.line_col(call.span.start)[0]
-            stmt = Statement(index, call.name, line, dict((options or {}).get(index, {})))
+            stmt = Statement(index, call.name, line,
+                             {"base_dir": base_dir, **(options or {}).get(index, {})})
             skill = skills.get(call.name)
             sig = table.lookup(call.name)
             if skill is None or sig is None:

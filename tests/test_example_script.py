@@ -33,3 +33,20 @@ def test_planned_transfer_turns_a_colliding_export_into_a_working_program(tmp_pa
     before, after = _run(EXAMPLES / "peg_in_hole.script", scene), _run(out, scene)
     assert not before.collision_free
     assert after.collision_free and after.success
+
+
+def test_pick_and_place_example_plans_its_transfer_near_the_demonstration(tmp_path: Path) -> None:
+    import json
+
+    out, report = tmp_path / "out.spi", tmp_path / "report.json"
+    result = run_cli([str(EXAMPLES / "pick_and_place.spi"), "--config", str(EXAMPLES / "pick_and_place.toml"),
+                      "--iterations", "3", "--no-progress", "-o", str(out), "--report", str(report)])
+    assert result.exit_code == 0, result.stderr
+    data = json.loads(report.read_text())
+    assert data["status"] == "ok" and data["objective"]["after"] < data["objective"]["before"]
+    assert all(m["collision_free"] for m in data["planned_motions"]) and len(data["planned_motions"]) == 2
+    assert "demonstration" in data["objective"]["terms_before"]
+    src, new = (EXAMPLES / "pick_and_place.spi").read_text().splitlines(), out.read_text().splitlines()
+    changed = [b for b in new if b not in src]
+    assert changed and all(line.startswith(("pre_place", "place_pose", "carry_speed", "# ", "    # "))
+                           or "spidp:plan" in line or line.lstrip().startswith("#") for line in changed)
