@@ -295,10 +295,11 @@ def _matrix_to_quat(r):
 @pytest.mark.parametrize("mode", ["implicit", "unrolled"])
 def test_gradient_wrt_demonstration_matches_finite_differences(robot, mode, form):
     """d(loss of the plan)/d(demo) through PlanProblem.demo, (M, 4, 4) or (M, 7), against central
-    differences. Parameters: each demo position's offset across the segment (2 per pose) and each
-    rotation (axis-angle increment on the 4x4 form, the raw quaternion on the 7 form). The arc-length
-    resampling is computed without gradient (spidp/planner/demo.py), which is exact here: these
-    offsets change the segment lengths only to second order and rotations not at all.
+    differences. Parameters: each demo position's offset across the segment (2 per pose) and along it
+    (1 per pose: this moves the arc-length parameters, so where the waypoints sample the demo, which
+    spidp/planner/demo.py differentiates too) and each rotation (axis-angle increment on the 4x4
+    form, the raw quaternion on the 7 form). No waypoint sits on a demo pose (8 samples of 4
+    evenly spaced poses), so the resampling is smooth in all of them.
 
     Unrolled is the exact derivative of the iterations: measured 4e-10 of the largest entry, tested
     at 1e-6. Implicit uses the Gauss-Newton matrix, which drops the curvature of the demo pose errors
@@ -307,7 +308,9 @@ def test_gradient_wrt_demonstration_matches_finite_differences(robot, mode, form
     """
     from spidp.planner.lie import so3_exp
     m, n = 4, 8
-    pos0, rot0, basis = _line_demo(robot, m)
+    pos0, rot0, across = _line_demo(robot, m)
+    along = (pos0[-1] - pos0[0]) / (pos0[-1] - pos0[0]).norm()
+    basis = torch.cat((across, along[None]))
     rot_param0 = torch.zeros(m, 3) if form == "4x4" else _matrix_to_quat(rot0)
     cfg = PlannerConfig(r0=1.0, decay=1.0, step_tol=1e-11, rel_tol=0.0, j_max=100, patience=200, free_window=None,
                         grad_mode=mode)
@@ -326,16 +329,18 @@ def test_gradient_wrt_demonstration_matches_finite_differences(robot, mode, form
     def loss(res):
         return (w * res.q).sum() + 0.1 * (w * res.qd).sum()
 
-    off = torch.zeros(m, 2, requires_grad=True)
+    off = torch.zeros(m, 3, requires_grad=True)
     rp = rot_param0.clone().requires_grad_(True)
     res = run(off, rp)
     assert res.final_step < 1e-8 and res.converged, (res.stop_reason, res.final_step)
     assert res.errors["demo"] > 0
     g_off, g_rot = torch.autograd.grad(loss(res), (off, rp))
     with torch.no_grad():
-        fd_off = _fd(lambda x: loss(run(x, rot_param0)), torch.zeros(m, 2), 1e-5)
-        fd_rot = _fd(lambda x: loss(run(torch.zeros(m, 2), x)), rot_param0, 1e-5)
+        fd_off = _fd(lambda x: loss(run(x, rot_param0)), torch.zeros(m, 3), 1e-5)
+        fd_rot = _fd(lambda x: loss(run(torch.zeros(m, 3), x)), rot_param0, 1e-5)
     grad, fd = torch.cat((g_off.flatten(), g_rot.flatten())), torch.cat((fd_off.flatten(), fd_rot.flatten()))
     assert fd.abs().max() > 1e-2, fd            # the demonstration really shapes the plan
+    # along the path is no small part (measured: the largest entry of all, on the second pose)
+    assert fd_off[:, 2].abs().max() > 0.5 * fd.abs().max(), fd_off
     tol = 1e-6 if mode == "unrolled" else 0.1
     assert ((grad - fd).abs() <= tol * fd.abs().max()).all(), (grad, fd)

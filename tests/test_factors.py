@@ -141,3 +141,54 @@ def test_normal_equations_equal_autograd_hessian_for_linear_factors():
             torch.cat((theta[:k], x[None], theta[k + 1:]))).total_cost()[k], theta[k])
         n = t * 2 * DOF
         assert torch.allclose(dense_from_blocks(d, l)[k], hess.reshape(n, n), atol=1e-7)
+
+
+def _sphere_inputs(seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    g, c = (torch.randn(2, 3, 5, 3, generator=gen).requires_grad_(True) for _ in range(2))
+    z, o = (torch.randn(2, 3, 4, 3, generator=gen).requires_grad_(True) for _ in range(2))
+    return g, c, z, o
+
+
+def test_sphere_jacobian_value_and_custom_backward():
+    """-g_s . (z_j x (c_s - o_j)) as the explicit triple product, and the hand-written backward
+    against finite differences (gradcheck) and against autograd of the explicit product."""
+    from spidp.planner.factors import sphere_jacobian
+    g, c, z, o = _sphere_inputs()
+    ref = -(g[..., :, None, :] * torch.linalg.cross(z[..., None, :, :].expand(2, 3, 5, 4, 3),
+                                                       c[..., :, None, :] - o[..., None, :, :], dim=-1)).sum(-1)
+    out = sphere_jacobian(g, c, z, o)
+    assert out.shape == (2, 3, 5, 4)
+    assert torch.allclose(out, ref, atol=1e-12)
+    assert torch.autograd.gradcheck(sphere_jacobian, (g, c, z, o))
+    w = torch.randn(2, 3, 5, 4, generator=torch.Generator().manual_seed(1))
+    mine = torch.autograd.grad((out * w).sum(), (g, c, z, o))
+    auto = torch.autograd.grad((ref * w).sum(), (g, c, z, o))
+    for a, b in zip(mine, auto):
+        assert torch.allclose(a, b, atol=1e-12)
+
+
+def test_collision_normal_is_xtx_and_xtv_with_exact_gradients():
+    """(X^T X, X^T v) with X = scale * mask * J: values against the plain products, gradients of both
+    outputs against finite differences (gradcheck), mask and scale constant."""
+    from spidp.planner.factors import collision_normal, sphere_jacobian
+    g, c, z, o = _sphere_inputs(2)
+    gen = torch.Generator().manual_seed(3)
+    mask = (torch.rand(5, 4, generator=gen) > 0.3).to(torch.float64)
+    scale = torch.rand(2, 3, 5, generator=gen)
+    v = torch.randn(2, 3, 5, generator=gen).requires_grad_(True)
+    x = sphere_jacobian(g, c, z, o) * mask * scale[..., None]
+    jtj, jtv = collision_normal(g, c, z, o, mask, scale, v)
+    assert torch.allclose(jtj, x.mT @ x, atol=1e-12)
+    assert torch.allclose(jtv, (x.mT @ v[..., None]).squeeze(-1), atol=1e-12)
+    assert not torch.allclose(jtj, torch.zeros_like(jtj))
+    for pick in (lambda r: r, lambda r: r[0], lambda r: r[1]):  # both outputs, each alone
+        assert torch.autograd.gradcheck(lambda *a: pick(collision_normal(*a[:4], mask, scale, a[4])),
+                                        (g, c, z, o, v))
+
+
+def test_gram_backward_matches_autograd():
+    from spidp.planner.factors import _gram
+    x = torch.randn(2, 3, 5, 4, generator=torch.Generator().manual_seed(5)).requires_grad_(True)
+    assert torch.allclose(_gram(x), x.mT @ x)
+    assert torch.autograd.gradcheck(_gram, (x,))

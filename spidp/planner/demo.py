@@ -3,7 +3,8 @@
 A demonstration is a sampled TCP pose trajectory (base frame). The planner needs one reference
 pose per waypoint, so the samples are resampled by arc length of the positions (default: the
 timing of a human demonstration says little about the robot's timing) or by sample time.
-Interpolation is differentiable with respect to the demonstration poses.
+Interpolation is differentiable with respect to the demonstration poses, including the arc-length
+parameters (a position moved along the path changes where the waypoints sample it).
 """
 from __future__ import annotations
 
@@ -57,18 +58,26 @@ def resample_poses(poses: Tensor, n: int, times: Tensor | None = None) -> Tensor
         raise ConfigError("a demonstration needs at least one pose")
     if m == 1:
         return poses.expand(n, 4, 4)
+    # The arc-length parameters u and the fractions are differentiable in the positions (and the
+    # times): moving a demo position along the path moves where the waypoints sample it. Only the
+    # segment index i is piecewise constant (no gradient); at a sample that lands exactly on a
+    # demo pose the derivative is one-sided.
+    if times is None:
+        diff = poses[1:, :3, 3] - poses[:-1, :3, 3]
+        sq = (diff * diff).sum(-1)
+        if float(sq.detach().sum()) == 0.0:  # a pure rotation: fall back to sample index
+            seg = torch.ones_like(sq)
+        else:  # sqrt with a floor: a repeated sample (zero segment) has a zero, not NaN, gradient
+            seg = torch.where(sq > 0, sq.clamp_min(torch.finfo(sq.dtype).tiny).sqrt(), torch.zeros_like(sq))
+        u = torch.cat((seg.new_zeros(1), seg.cumsum(0)))
+    else:
+        times = times.to(poses)
+        u = times - times[0]
+    u = u / u[-1]
+    s = torch.linspace(0.0, 1.0, n, dtype=poses.dtype, device=poses.device)
     with torch.no_grad():
-        if times is None:
-            seg = (poses[1:, :3, 3] - poses[:-1, :3, 3]).norm(dim=-1)
-            if float(seg.sum()) == 0.0:  # a pure rotation: fall back to sample index
-                seg = torch.ones_like(seg)
-            u = torch.cat((seg.new_zeros(1), seg.cumsum(0)))
-        else:
-            u = times.to(poses).detach() - times[0]
-        u = u / u[-1]
-        s = torch.linspace(0.0, 1.0, n, dtype=poses.dtype, device=poses.device)
-        i = (torch.searchsorted(u, s, right=True) - 1).clamp(0, m - 2)
-        frac = ((s - u[i]) / (u[i + 1] - u[i]).clamp_min(1e-12)).clamp(0.0, 1.0)
+        i = (torch.searchsorted(u.detach().contiguous(), s, right=True) - 1).clamp(0, m - 2)
+    frac = ((s - u[i]) / (u[i + 1] - u[i]).clamp_min(1e-12)).clamp(0.0, 1.0)
     a, b = poses[i], poses[i + 1]
     pos = a[:, :3, 3] + frac[:, None] * (b[:, :3, 3] - a[:, :3, 3])
     rot = a[:, :3, :3] @ so3_exp(frac[:, None] * so3_log(a[:, :3, :3].mT @ b[:, :3, :3]))

@@ -19,7 +19,8 @@ from torch import Tensor
 
 from ..diagnostics import ConfigError, InfeasibleError
 from .blocktri import _BlockTriSolve, damp, factor, solve
-from .factors import NormalEquations, _dense_grad, collision_error, gp_matrices, gp_prior_error, limit_error, pose_error
+from .factors import NormalEquations, collision_error, gp_matrices, gp_prior_error, limit_error, pose_error, \
+    collision_normal
 from .lie import so3_log
 
 __all__ = ["PlanProblem", "PlannerConfig", "PlanResult", "plan", "cpu_threads"]
@@ -389,16 +390,15 @@ def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
             dist = dist.index_copy(0, m, dd)
             grad = grad.index_copy(0, m, gg)
         hc = (cfg.epsilon + radii - dist).clamp_min(0.0) * batch.moving   # collision_error's hinge
-        # -grad^T dc/dq with dc/dq_j = z_j x (c - o_j):  g.(z_j x (c - o_j)) = z_j.(c x g) - g.(z_j x o_j),
-        # two small matmuls instead of the (S, 3, dof) sphere Jacobian.
-        # (one matmul on contiguous operands; autograd's backward of matmuls on strided views
-        # and gradients measured far slower in the unrolled mode)
-        lhs = torch.cat((grad, -_cross(centers, grad)), -1).contiguous()           # (B, T, S, 6)
-        rhs = torch.cat((_cross(z, o), z), -1).mT.contiguous()                     # (B, T, 6, dof)
-        jc = _dense_grad(lhs @ rhs) * batch.joint_mask
-        jc = jc * (hc > 0).to(jc.dtype)[..., None]
-        w = (batch.has_sdf / cfg.sigma_obs**2)[:, None, None] * batch.moving
-        ne.add_q_factor("collision", hc, jc, w.expand_as(hc))
+        # The collision rows -grad^T dc/dq with dc/dq_j = z_j x (c - o_j) go straight into
+        # J^T W J and J^T W h (factors.collision_normal): two small matmuls per waypoint
+        # (g.(z_j x (c - o_j)) = z_j.(c x g) - g.(z_j x o_j)) instead of the (S, 3, dof) sphere
+        # Jacobian, and a custom backward that keeps only grad, centres, axes and origins per
+        # unrolled iteration (J itself is recomputed there).
+        w = ((batch.has_sdf / cfg.sigma_obs**2)[:, None, None] * batch.moving).expand_as(hc)
+        sw = w.sqrt()
+        jtj, jth = collision_normal(grad, centers, z, o, batch.joint_mask, sw * (hc > 0).to(hc.dtype), sw * hc)
+        ne.add_q_normal("collision", hc, w, jtj, jth)
         coll = (hc * batch.has_sdf[:, None, None]).flatten(1).sum(1)
         gap = torch.where(batch.moving > 0, dist - radii, math.inf)
         clearance = torch.where(batch.has_sdf > 0, gap.flatten(1).amin(1), clearance)

@@ -18,7 +18,7 @@ from .lie import hat, so3_log
 
 __all__ = [
     "gp_matrices", "gp_prior_error", "so3_right_jacobian_inv", "pose_error", "collision_error",
-    "limit_error", "NormalEquations",
+    "limit_error", "sphere_jacobian", "collision_normal", "NormalEquations",
 ]
 
 
@@ -40,7 +40,16 @@ def gp_matrices(dt: float | Tensor, qc: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _vecmat(x: Tensor, m: Tensor) -> Tensor:
-    """Row vectors times matrices with batch broadcasting: x (..., n), m (..., n, k) -> (..., k)."""
+    """Row vectors times matrices with batch broadcasting: x (..., n), m (..., n, k) -> (..., k).
+
+    The planner's case, x (B, T, n) against one matrix per problem m (B, 1, n, k) or a shared
+    (n, k), runs as one (B, T, n) x (B, n, k) product: the generic row-vector form broadcasts m
+    to (B, T, n, k), and autograd saved that expanded copy in every unrolled iteration.
+    """
+    if m.ndim == 2:
+        return x @ m
+    if m.ndim == x.ndim + 1 and m.shape[-3] == 1 and m.shape[:-3] == x.shape[:-2]:
+        return x @ m.squeeze(-3)
     return (x[..., None, :] @ m).squeeze(-2)
 
 
@@ -120,6 +129,116 @@ def _dense_grad(x: Tensor) -> Tensor:
     return _DenseGrad.apply(x) if x.requires_grad else x
 
 
+class _Gram(torch.autograd.Function):
+    """``X^T X`` over the last two dims, saving only X (backward ``X (G + G^T)``)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
+        ctx.save_for_backward(x)
+        return x.mT @ x
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> Tensor:  # type: ignore[override]
+        (x,) = ctx.saved_tensors
+        return x @ (g + g.mT)
+
+
+def _gram(x: Tensor) -> Tensor:
+    return _Gram.apply(x) if x.requires_grad else x.mT @ x
+
+
+class _SphereJacobian(torch.autograd.Function):
+    """Collision Jacobian rows ``-g_s . (z_j x (c_s - o_j))`` (..., S, dof) of SDF gradients g and
+    sphere centres c (..., S, 3) and joint axes z and origins o (..., dof, 3).
+
+    Forward as two small products (``g.(z x (c - o)) = z.(c x g) - g.(z x o)``); the backward is
+    written out so autograd keeps only the four inputs instead of the crosses and the (S, 6)
+    operands of every iteration:
+    dg = G (Z x O) - (G Z) x c,  dc = -g x (G Z),  dz = o x (G^T g) - G^T (c x g),  do = (G^T g) x z.
+    """
+
+    @staticmethod
+    def forward(ctx, g: Tensor, c: Tensor, z: Tensor, o: Tensor) -> Tensor:  # type: ignore[override]
+        ctx.save_for_backward(g, c, z, o)
+        return _sphere_jac_forward(g, c, z, o)
+
+    @staticmethod
+    def backward(ctx, gj: Tensor):  # type: ignore[override]
+        g, c, z, o = ctx.saved_tensors
+        gj = gj.contiguous()
+        gz = gj @ z                                      # (..., S, 3): sum_j G_sj z_j
+        gtg = gj.mT @ g                                  # (..., dof, 3): sum_s G_sj g_s
+        dg = gj @ torch.linalg.cross(z, o, dim=-1) - torch.linalg.cross(gz, c, dim=-1)
+        dc = -torch.linalg.cross(g, gz, dim=-1)
+        dz = torch.linalg.cross(o, gtg, dim=-1) - gj.mT @ torch.linalg.cross(c, g, dim=-1)
+        do = torch.linalg.cross(gtg, z, dim=-1)
+        return dg, dc, dz, do
+
+
+def sphere_jacobian(g: Tensor, c: Tensor, z: Tensor, o: Tensor) -> Tensor:
+    """``-g^T dc/dq`` per sphere and joint (..., S, dof), every joint assumed to move every sphere
+    (mask afterwards); see ``_SphereJacobian``."""
+    g, c = torch.broadcast_tensors(g, c)
+    z, o = torch.broadcast_tensors(z, o)
+    if torch.is_grad_enabled() and any(x.requires_grad for x in (g, c, z, o)):
+        return _SphereJacobian.apply(g, c, z, o)
+    return _sphere_jac_forward(g, c, z, o)
+
+
+def _sphere_jac_forward(g: Tensor, c: Tensor, z: Tensor, o: Tensor) -> Tensor:
+    return (torch.cat((g, -torch.linalg.cross(c, g, dim=-1)), -1)
+            @ torch.cat((torch.linalg.cross(z, o, dim=-1), z), -1).mT)
+
+
+class _CollisionNormal(torch.autograd.Function):
+    """``(X^T X, X^T v)`` per waypoint with ``X = scale * mask * J``, J the sphere Jacobian of
+    (g, c, z, o) (see ``_SphereJacobian``), summed over spheres: the collision factor's share of
+    ``H^T W H`` and ``H^T W h`` without keeping J or X for the backward (J is recomputed there,
+    one small product); only the inputs are saved."""
+
+    @staticmethod
+    def forward(ctx, g, c, z, o, mask, scale, v):  # type: ignore[override]
+        x = _sphere_jac_forward(g, c, z, o) * mask * scale[..., None]
+        ctx.save_for_backward(g, c, z, o, mask, scale, v)
+        return x.mT @ x, (x.mT @ v[..., None]).squeeze(-1)
+
+    @staticmethod
+    def backward(ctx, g_dq, g_gq):  # type: ignore[override]
+        g, c, z, o, mask, scale, v = ctx.saved_tensors
+        m = mask * scale[..., None]
+        x = _sphere_jac_forward(g, c, z, o) * m
+        dx = x.new_zeros(x.shape)
+        dv = None
+        if g_dq is not None:
+            dx = dx + x @ (g_dq + g_dq.mT)
+        if g_gq is not None:
+            dx = dx + v[..., None] * g_gq[..., None, :]
+            dv = (x @ g_gq[..., None]).squeeze(-1)
+        dg, dc, dz, do = _SphereJacobian.backward(_Saved(g, c, z, o), dx * m)
+        return dg, dc, dz, do, None, None, dv
+
+
+class _Saved:
+    """Stand-in ctx for calling a Function's backward directly."""
+
+    def __init__(self, *saved: Tensor) -> None:
+        self.saved_tensors = saved
+
+
+def collision_normal(g: Tensor, c: Tensor, z: Tensor, o: Tensor, mask: Tensor, scale: Tensor,
+                     v: Tensor) -> tuple[Tensor, Tensor]:
+    """``(X^T X, X^T v)`` (..., dof, dof), (..., dof) with ``X = scale[..., None] * mask * J`` and J
+    = ``sphere_jacobian(g, c, z, o)`` (..., S, dof); mask (S, dof) and scale (..., S) are constants
+    (no gradient), v (..., S). For the collision factor: scale = sqrt(w) * active, v = sqrt(w) h."""
+    g, c = torch.broadcast_tensors(g, c)
+    z, o = torch.broadcast_tensors(z, o)
+    mask, scale = mask.detach(), scale.detach()
+    if torch.is_grad_enabled() and any(x.requires_grad for x in (g, c, z, o, v)):
+        return _CollisionNormal.apply(g, c, z, o, mask, scale, v)
+    x = _sphere_jac_forward(g, c, z, o) * mask * scale[..., None]
+    return x.mT @ x, (x.mT @ v[..., None]).squeeze(-1)
+
+
 def _pad_time(x: Tensor, t: int, at: int | None) -> Tensor:
     """Place a single-waypoint term (B, 1, ...) at waypoint ``at`` (0 or -1) of T; None: as is."""
     if at is None:
@@ -170,9 +289,19 @@ class NormalEquations:
 
         h (B, T', m), jac (B, T', m, dof), w broadcastable to h (inverse variances, 0 masks out).
         """
-        wj = w[..., None] * jac
-        self.dq = self.dq + _pad_time(_dense_grad(jac.mT @ wj), self.t, at)
-        self.gq = self.gq + _pad_time(_dense_grad((wj.mT @ h[..., None]).squeeze(-1)), self.t, at)
+        # J^T W J = X^T X with X = sqrt(W) J: autograd keeps X once (the Gram product's backward
+        # needs only X) instead of both J and W J.
+        sw = w.sqrt()
+        x = sw[..., None] * jac
+        self.dq = self.dq + _pad_time(_dense_grad(_gram(x)), self.t, at)
+        self.gq = self.gq + _pad_time(_dense_grad((x.mT @ (sw * h)[..., None]).squeeze(-1)), self.t, at)
+        self._cost(name, h, w)
+
+    def add_q_normal(self, name: str, h: Tensor, w: Tensor, jtwj: Tensor, jtwh: Tensor) -> None:
+        """A per-waypoint ``q`` factor given as its products ``J^T W J`` (B, T, d, d) and
+        ``J^T W h`` (B, T, d) (e.g. from ``collision_normal``); h, w (B, T, m) for the cost."""
+        self.dq = self.dq + _dense_grad(jtwj)
+        self.gq = self.gq + _dense_grad(jtwh)
         self._cost(name, h, w)
 
     def add_diag_factor(self, name: str, h: Tensor, jdiag: Tensor, w: Tensor, at: int | None = None) -> None:
