@@ -11,6 +11,7 @@ Where things come from:
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -155,11 +156,18 @@ def tool_offset(program: ir.Program, config: Config | None) -> torch.Tensor | No
 
 def skill_tables(program: ir.Program, config: Config | None):
     """The signature table, the skills by statement name and the names of mapped functions:
-    the plugins' skills plus the ``[skills.map]`` wrappers of the config (spidp.mapping)."""
+    the plugins' skills (copies carrying the config's ``[skills.residual]`` models, spidp.residual)
+    plus the ``[skills.map]`` wrappers of the config (spidp.mapping)."""
     from .mapping import mapped_skills
+    from .residual import load_residuals
 
     table = plugins.signature_table()
     skills = {name: reg.skill for name, reg in plugins.skills().items()}
+    residuals = config.section("skills").get("residual", {}) if config is not None else {}
+    for name in residuals if isinstance(residuals, dict) else ():
+        if name in skills:  # a copy: the model belongs to this job, not to the shared skill object
+            skills[name] = copy.copy(skills[name])
+    load_residuals(config, skills)
     signatures, wrappers = mapped_skills(program, config, skills)
     for sig in signatures:
         table.register(sig, replace=True)

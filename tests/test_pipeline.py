@@ -33,3 +33,19 @@ def test_config_tcp_overrides_the_program_and_is_checked() -> None:
     assert float(tool_offset(program, config)[2, 3]) == pytest.approx(0.2)
     with pytest.raises(ConfigError, match="tcp must be a pose"):
         tool_offset(program, parse_config("[robot]\ntcp = [0, 0, 0.2]\n", "c.toml"))
+
+
+def test_config_residual_models_attach_to_this_jobs_skills_only(tmp_path) -> None:
+    from spidp import plugins
+    from spidp.config import load_config
+    from spidp.pipeline import skill_tables
+    from spidp.residual import ResidualModel, save_model
+
+    save_model(ResidualModel({"skill": "Insert", "args": [["depth", 1], ["pushing_force", 1], ["speed", 1]]}),
+               tmp_path / "insert.pt")
+    (tmp_path / "c.toml").write_text('[skills.residual]\nInsert = "insert.pt"\n')
+    program = urscript.parse(PROGRAM, "prog.script")
+    _, skills, _ = skill_tables(program, load_config(tmp_path / "c.toml"))
+    assert isinstance(skills["Insert"].residual, ResidualModel)
+    assert plugins.skills()["Insert"].skill.residual is None
+    prepare(program, load_config(tmp_path / "c.toml"))  # the pipeline accepts the table
