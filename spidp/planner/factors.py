@@ -147,14 +147,45 @@ def _gram(x: Tensor) -> Tensor:
     return _Gram.apply(x) if x.requires_grad else x.mT @ x
 
 
+def _cross3(a: Tensor, b: Tensor) -> Tensor:
+    """Cross product over the last dim (same shapes); ~1.5x faster than ``torch.linalg.cross`` on
+    the planner's (B, T, S, 3) operands on CPU (measured 0.30 vs 0.47 ms at B = 16)."""
+    ax, ay, az = a.unbind(-1)
+    bx, by, bz = b.unbind(-1)
+    return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), -1)
+
+
+def _sphere_jac_parts(g: Tensor, c: Tensor, z: Tensor, o: Tensor) -> tuple[Tensor, Tensor]:
+    """``J = P Q^T`` with P = [g, -(c x g)] (..., S, 6) per sphere, Q = [z x o, z] (..., dof, 6)."""
+    return torch.cat((g, -_cross3(c, g)), -1), torch.cat((_cross3(z, o), z), -1)
+
+
+def _sphere_jac_forward(g: Tensor, c: Tensor, z: Tensor, o: Tensor) -> Tensor:
+    p, q = _sphere_jac_parts(g, c, z, o)
+    return p @ q.mT
+
+
+def _sphere_jac_backward(g: Tensor, c: Tensor, z: Tensor, o: Tensor, p: Tensor, q: Tensor, gj: Tensor):
+    """Input gradients of ``J = P Q^T`` for the upstream gradient gj (..., S, dof), P and Q given."""
+    dp = gj @ q                                      # (..., S, 6)
+    dq = gj.mT @ p                                   # (..., dof, 6)
+    du = -dp[..., 3:]                                # gradient w.r.t. u = c x g
+    dg = dp[..., :3] + _cross3(du, c)
+    dc = _cross3(g, du)
+    dw = dq[..., :3]                                 # gradient w.r.t. w = z x o
+    dz = dq[..., 3:] + _cross3(o, dw)
+    do = _cross3(dw, z)
+    return dg, dc, dz, do
+
+
 class _SphereJacobian(torch.autograd.Function):
     """Collision Jacobian rows ``-g_s . (z_j x (c_s - o_j))`` (..., S, dof) of SDF gradients g and
     sphere centres c (..., S, 3) and joint axes z and origins o (..., dof, 3).
 
-    Forward as two small products (``g.(z x (c - o)) = z.(c x g) - g.(z x o)``); the backward is
-    written out so autograd keeps only the four inputs instead of the crosses and the (S, 6)
-    operands of every iteration:
-    dg = G (Z x O) - (G Z) x c,  dc = -g x (G Z),  dz = o x (G^T g) - G^T (c x g),  do = (G^T g) x z.
+    Forward as one small product ``J = P Q^T`` with P = [g, -(c x g)], Q = [z x o, z]
+    (``g.(z x (c - o)) = z.(c x g) - g.(z x o)``); the backward is written out so autograd keeps
+    only the four inputs instead of the crosses and the (S, 6) operands of every iteration:
+    dP = G Q, dQ = G^T P, then through the two cross products.
     """
 
     @staticmethod
@@ -165,14 +196,8 @@ class _SphereJacobian(torch.autograd.Function):
     @staticmethod
     def backward(ctx, gj: Tensor):  # type: ignore[override]
         g, c, z, o = ctx.saved_tensors
-        gj = gj.contiguous()
-        gz = gj @ z                                      # (..., S, 3): sum_j G_sj z_j
-        gtg = gj.mT @ g                                  # (..., dof, 3): sum_s G_sj g_s
-        dg = gj @ torch.linalg.cross(z, o, dim=-1) - torch.linalg.cross(gz, c, dim=-1)
-        dc = -torch.linalg.cross(g, gz, dim=-1)
-        dz = torch.linalg.cross(o, gtg, dim=-1) - gj.mT @ torch.linalg.cross(c, g, dim=-1)
-        do = torch.linalg.cross(gtg, z, dim=-1)
-        return dg, dc, dz, do
+        p, q = _sphere_jac_parts(g, c, z, o)
+        return _sphere_jac_backward(g, c, z, o, p, q, gj.contiguous())
 
 
 def sphere_jacobian(g: Tensor, c: Tensor, z: Tensor, o: Tensor) -> Tensor:
@@ -183,11 +208,6 @@ def sphere_jacobian(g: Tensor, c: Tensor, z: Tensor, o: Tensor) -> Tensor:
     if torch.is_grad_enabled() and any(x.requires_grad for x in (g, c, z, o)):
         return _SphereJacobian.apply(g, c, z, o)
     return _sphere_jac_forward(g, c, z, o)
-
-
-def _sphere_jac_forward(g: Tensor, c: Tensor, z: Tensor, o: Tensor) -> Tensor:
-    return (torch.cat((g, -torch.linalg.cross(c, g, dim=-1)), -1)
-            @ torch.cat((torch.linalg.cross(z, o, dim=-1), z), -1).mT)
 
 
 class _CollisionNormal(torch.autograd.Function):
@@ -206,23 +226,19 @@ class _CollisionNormal(torch.autograd.Function):
     def backward(ctx, g_dq, g_gq):  # type: ignore[override]
         g, c, z, o, mask, scale, v = ctx.saved_tensors
         m = mask * scale[..., None]
-        x = _sphere_jac_forward(g, c, z, o) * m
-        dx = x.new_zeros(x.shape)
-        dv = None
+        p, q = _sphere_jac_parts(g, c, z, o)
+        x = (p @ q.mT) * m
+        dx = dv = None
         if g_dq is not None:
-            dx = dx + x @ (g_dq + g_dq.mT)
+            dx = x @ (g_dq + g_dq.mT)
         if g_gq is not None:
-            dx = dx + v[..., None] * g_gq[..., None, :]
+            outer = v[..., None] * g_gq[..., None, :]
+            dx = outer if dx is None else dx + outer
             dv = (x @ g_gq[..., None]).squeeze(-1)
-        dg, dc, dz, do = _SphereJacobian.backward(_Saved(g, c, z, o), dx * m)
+        if dx is None:
+            return None, None, None, None, None, None, dv
+        dg, dc, dz, do = _sphere_jac_backward(g, c, z, o, p, q, dx * m)
         return dg, dc, dz, do, None, None, dv
-
-
-class _Saved:
-    """Stand-in ctx for calling a Function's backward directly."""
-
-    def __init__(self, *saved: Tensor) -> None:
-        self.saved_tensors = saved
 
 
 def collision_normal(g: Tensor, c: Tensor, z: Tensor, o: Tensor, mask: Tensor, scale: Tensor,
