@@ -82,6 +82,19 @@ def goal_ok(robot, q_end, goal_q) -> bool:
     return pos < 1e-3 and rot < 0.01
 
 
+def rss_mb() -> tuple[float, float]:
+    """(current, peak) resident set size of this process in MB (Linux /proc; (0, peak) elsewhere)."""
+    cur = 0.0
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    cur = int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return cur, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def timed(fn, repeat: int = 3) -> tuple[float, object]:
     """Median wall time (ms) of ``repeat`` calls, and the last result."""
     times, out = [], None
@@ -133,7 +146,9 @@ def main() -> None:
     per_scene = 3 if args.quick else args.per_scene
     cache = None if args.no_cache else args.cache
     torch.set_default_dtype(torch.float64)
+    stages = {"imports": rss_mb()}
     robot = Robot.ur5()
+    stages["robot"] = rss_mb()
     cfg = PlannerConfig(sdf_method=args.sdf_method)
     t_start = time.perf_counter()
     rows, all_fwd, all_fb = [], [], {"implicit": [], "unrolled": []}
@@ -146,6 +161,7 @@ def main() -> None:
             pairs, n_coll = load_or_draw(robot, name, scene, sdf, per_scene, gen, cache)
         except RuntimeError as exc:
             raise SystemExit(f"{name}: {exc}") from None
+        stages[f"sdf+problems {name}"] = rss_mb()
         probs = [PlanProblem(a, goal_q=b, sdf=sdf, n_waypoints=32) for a, b in pairs]
         problems_all.extend(probs)
         succ, iters, fwd = [], [], []
@@ -161,19 +177,25 @@ def main() -> None:
             subset = probs if mode == "implicit" else probs[:args.unrolled_per_scene]  # None: all
             for p in subset:
                 all_fb[mode].append(timed(lambda: fwd_bwd(robot, [p], mcfg))[0])
+        stages[f"single plans {name}"] = rss_mb()
         rows.append((name, len(probs), n_coll, sum(succ), statistics.median(iters), statistics.median(fwd)))
         all_fwd += fwd
         iters_all += iters
         success_all += succ
     batch = problems_all[:16]
-    b16 = {m: timed(lambda: fwd_bwd(robot, batch, PlannerConfig(grad_mode=m, sdf_method=args.sdf_method)))[0]
-           for m in ("implicit", "unrolled")}
+    b16 = {}
+    for m in ("implicit", "unrolled"):
+        b16[m] = timed(lambda: fwd_bwd(robot, batch, PlannerConfig(grad_mode=m, sdf_method=args.sdf_method)))[0]
+        stages[f"batch16 {m}"] = rss_mb()
     print(f"SDF lookup: {args.sdf_method}")
     print(f"{'scene':16s} {'n':>3s} {'line-coll':>9s} {'success':>8s} {'med iters':>9s} {'med fwd ms':>10s}")
     for name, n, nc, s, it, ms in rows:
         print(f"{name:16s} {n:3d} {nc:9d} {s:5d}/{n:<2d} {it:9.0f} {ms:10.1f}")
     print(f"batch of {len(batch)} fwd+bwd (median of 3): implicit {b16['implicit']:.0f} ms, "
           f"unrolled {b16['unrolled']:.0f} ms")
+    print("RSS by stage (MB, current / peak so far):")
+    for k, (cur, hwm) in stages.items():
+        print(f"  {k:28s} {cur:6.0f} / {hwm:6.0f}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({
         "sdf_method": args.sdf_method,
@@ -186,6 +208,7 @@ def main() -> None:
         "batch_size": len(batch),
         "median_iterations": statistics.median(iters_all),
         "peak_rss_mb": round(peak, 1),
+        "peak_rss_mb_by_stage": {k: round(v[1], 1) for k, v in stages.items()},
         "torch_threads_while_planning": cfg.cpu_threads,
         "wall_s": round(time.perf_counter() - t_start, 1),
     }))
