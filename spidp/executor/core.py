@@ -19,6 +19,7 @@ import torch
 from .. import ir
 from ..backend import generated_spans
 from ..planner.checker import Contact, check_trajectory, obstacle_distance
+from ..planner.dgpmp2 import cpu_threads
 from ..planner.lie import pose_to_vec, so3_exp, so3_log, vec_to_pose
 from ..planner.robot import Attachment
 from ..shadow import executed_calls
@@ -253,6 +254,24 @@ class _Runner:
         if not ok:
             raise RuntimeError("target out of reach (no IK solution)")
         return q[0]
+
+    def joint_goal(self, pose: np.ndarray) -> np.ndarray:
+        """The configuration a joint move to a pose ends in: the IK solution nearest the current
+        joints whose arm is clear of the scene (the rule of spidp's skill language; URScript's
+        get_inverse_kin(x, qnear=q) is evaluated separately and picks the solution nearest q)."""
+        first = self.ik(pose, self.q)
+        if self.scene is None or check_trajectory(self.robot, self.scene, first[None]).collision_free:
+            return first
+        seeds = np.repeat(self.q[None], 12, 0)
+        seeds[:, 0] += np.linspace(-math.pi, math.pi, 13)[:-1]
+        with torch.no_grad():
+            q, ok = self.robot.inverse_kinematics(torch.as_tensor(pose).expand(12, 4, 4),
+                                                  torch.as_tensor(seeds), max_iters=100)
+        cands = sorted((float(np.abs(c - self.q).sum()), i) for i, c in enumerate(q.numpy()) if bool(ok[i]))
+        for _, i in cands:
+            if check_trajectory(self.robot, self.scene, q[i].numpy()[None]).collision_free:
+                return q[i].numpy()
+        return first
 
     def ik_batch(self, poses: np.ndarray, seed: np.ndarray, jump: bool = True) -> tuple[np.ndarray, bool]:
         """Per control step, IK seeded from the solution of the step (chunk) before."""
@@ -498,7 +517,7 @@ class _Runner:
         t = float(args.get("t") or 0.0)
         r = float(args.get("r", args.get("blend")) or 0.0)
         if joint:
-            q1 = self.ik(pose, self.q) if pose is not None else np.asarray(target, dtype=float)
+            q1 = self.joint_goal(pose) if pose is not None else np.asarray(target, dtype=float)
             path = self.joint_path(self.q, q1, v, a, t)
         else:
             if pose is None:
@@ -716,7 +735,8 @@ def execute(program: ir.Program, scene=None, task: dict | None = None, seed: int
         task = dict(scene.meta.get("task", {})) if scene is not None and getattr(scene, "meta", None) else {}
     r = _Runner(program, scene, task, seed, robot or default_robot(), start_q, dt, config)
     start = np.asarray(start_q, dtype=float)
-    r.run()
+    with cpu_threads(1):  # many small IK batches: one thread ran 6-20x faster on the 2-core machine
+        r.run()
     n = len(r.Q)
     q = np.asarray(r.Q) if n else start[None]
     t = np.asarray(r.T) if n else np.zeros(1)
