@@ -141,7 +141,9 @@ def planned_blocks(job: Job, result: OptimizationResult, traj, checks: list[dict
         if seg.plan is None or b.stmt.index in seen or b.stmt.index not in labels:
             continue
         seen.add(b.stmt.index)
-        include_goal = job.program.language == "urscript" and not getattr(b.skill, "joint_space", True)
+        # a tool-space statement (movel, Transfer) would run its last stretch as an unchecked straight
+        # line: its goal becomes the last via-point, so the statement itself covers no distance
+        include_goal = not getattr(b.skill, "joint_space", True)
         vp = via_points(job.shadow.ctx.robot, job.scene, seg.q[0].cpu(), attachment=seg.end.attachment,
                         include_goal=include_goal)
         args = job.shadow.arguments(b, values)

@@ -10,7 +10,8 @@ block, just before the statement's line and with its indentation::
 
 The planned statement itself stays and moves from the last via-point to the goal. Skill
 pseudocode has no via-point statement, so the block holds comment lines
-``# via joints(...) r=...`` there (documentation of the path, not executed).
+``# via joints(...) r=...`` there: a skill runtime (and spidp.executor) runs them as blended joint
+moves before the statement; a controller that ignores comments would not.
 
 How the via-points are chosen (``via_points``):
 
