@@ -10,7 +10,7 @@ state and returns the whole predicted trajectory.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Collection, Mapping
 
@@ -43,9 +43,8 @@ class ProgramTrajectory:
 
     segments: list[SkillOutput]
     statements: list[BoundStatement]
-    start: Tensor                                   # (K,) start time of each segment, stacked below
-    starts: Tensor = field(default=None)            # (K, S)
-    durations: Tensor = field(default=None)         # (K, S)
+    starts: Tensor       # (K, S) start time of each statement (s)
+    durations: Tensor    # (K, S)
 
     @property
     def cycle_time(self) -> Tensor:
@@ -233,4 +232,4 @@ class ShadowProgram:
         durations = torch.stack([s.duration.expand(start_q.shape[0]) for s in segments], -1) if segments \
             else start_q.new_zeros(start_q.shape[0], 0)
         starts = torch.cumsum(durations, -1) - durations
-        return ProgramTrajectory(segments, self.statements, start_q.new_zeros(start_q.shape[0]), starts, durations)
+        return ProgramTrajectory(segments, self.statements, starts, durations)
