@@ -60,6 +60,21 @@ def find_parameters(program: ir.Program, config: Config | None = None,
     return params
 
 
+def call_labels(program: ir.Program, generated=None) -> dict[int, str]:
+    """Index in ``program.calls()`` -> ``"movej[2]"`` (the 2nd movej call, 1-based, source order),
+    the names of inline parameters and planned statements. Calls inside spidp's generated blocks
+    get none and are not counted, so a re-run on spidp's own output names everything alike."""
+    generated = generated_regions(program) if generated is None else generated
+    counts: dict[str, int] = {}
+    labels = {}
+    for i, call in enumerate(program.calls()):
+        if generated and generated.contains(call.span.start):
+            continue
+        counts[call.name] = counts.get(call.name, 0) + 1
+        labels[i] = f"{call.name}[{counts[call.name]}]"
+    return labels
+
+
 def scan_parameters(program: ir.Program, table: SignatureTable | None = None) -> list[Parameter]:
     """The parameters of ``program``, all fixed; annotations and config are not read."""
     return _Scanner(program, table or default_table()).run()
@@ -92,13 +107,11 @@ class _Scanner:
     def run(self) -> list[Parameter]:
         generated = generated_regions(self.program)
         scoped = [(call, scope) for call, scope in _calls_with_scope(self.program, self.assigns, generated)]
-        counts: dict[str, int] = {}
+        labels = call_labels(self.program, generated)
         for i, call in enumerate(self.program.calls()):
             self.call_index[id(call)] = i
-            if generated and generated.contains(call.span.start):
-                continue  # spidp's own via-point block: not part of the program's parameters
-            counts[call.name] = counts.get(call.name, 0) + 1
-            self.call_label[id(call)] = f"{call.name}[{counts[call.name]}]"
+            if i in labels:  # calls in spidp's own via-point blocks have none: not the program's parameters
+                self.call_label[id(call)] = labels[i]
         deferred = []
         for call, scope in scoped:
             sig = self.table.lookup(call.name)

@@ -21,12 +21,11 @@ import torch
 
 from . import ir, plugins
 from .annotations import parse_annotations
-from .backend import generated_regions
 from .config import Config
 from .diagnostics import ConfigError, InfeasibleError
 from .objectives import DEFAULT_WEIGHTS
 from .optimizer import OptimizerConfig
-from .params import Parameter, find_parameters
+from .params import Parameter, call_labels, find_parameters
 from .planner.robot import Robot
 from .shadow import ShadowProgram
 from .skill import SkillContext
@@ -49,23 +48,8 @@ class Job:
 
 
 def statement_refs(program: ir.Program) -> dict[str, int]:
-    """``"movej[2]"`` -> index in ``program.calls()`` of the 2nd movej call (1-based, source
-    order). Calls inside spidp's generated blocks are not counted, so a re-run on spidp's own
-    output names every statement as the first run did."""
-    generated = generated_regions(program)
-    counts: dict[str, int] = {}
-    refs = {}
-    for i, call in enumerate(program.calls()):
-        if generated and generated.contains(call.span.start):
-            continue
-        counts[call.name] = counts.get(call.name, 0) + 1
-        refs[f"{call.name}[{counts[call.name]}]"] = i
-    return refs
-
-
-def statement_labels(program: ir.Program) -> dict[int, str]:
-    """The inverse of ``statement_refs``: call index -> ``"movej[2]"``."""
-    return {i: ref for ref, i in statement_refs(program).items()}
+    """``"movej[2]"`` -> index in ``program.calls()`` (see ``params.call_labels``)."""
+    return {ref: i for i, ref in call_labels(program).items()}
 
 
 def statement_options(program: ir.Program, config: Config | None, base: Path) -> dict[int, dict]:

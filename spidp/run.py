@@ -128,10 +128,10 @@ def planned_blocks(job: Job, result: OptimizationResult, traj, checks: list[dict
     execution where a statement runs more than once); adds the via-point figures to ``checks``."""
     if job.scene is None:
         return []  # no scene: nothing to check the via-points against, the program stays as it is
-    from .pipeline import statement_labels
+    from .params import call_labels
     from .viapoints import body_for, marker, via_points
 
-    labels = statement_labels(job.program)
+    labels = call_labels(job.program)
     calls = list(job.program.calls())
     values = {name: torch.as_tensor(v, dtype=torch.float64, device=job.start_q.device)[None]
               for name, v in result.values.items()}
