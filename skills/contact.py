@@ -106,8 +106,8 @@ class SpiralSearch(ShadowSkill):
             ext = ext.reshape(1, -1).expand(k, -1)
         ex, ey = ext[:, 0], ext[:, -1]
         force = _scalar(args, "contact_force", ctx, k)
-        pitch = ctx.tensor(args.get("pitch", 0.001)).reshape(-1).expand(k)
-        speed = ctx.tensor(args.get("speed", 0.01)).reshape(-1).expand(k)
+        pitch = self.scalar(args, "pitch", ctx, k)
+        speed = self.scalar(args, "speed", ctx, k)
         holes = self.hole_samples(ctx, centre, stmt.index)                           # (M, 3)
         d = holes[None] - centre[:, None]                                # (K, M, 3)
         local = (rot.transpose(-1, -2)[:, None] @ d[..., None]).squeeze(-1)
@@ -150,7 +150,7 @@ class Insert(ShadowSkill):
         k = state.q.shape[0]
         depth = _scalar(args, "depth", ctx, k)
         force = _scalar(args, "pushing_force", ctx, k)
-        speed = ctx.tensor(args.get("speed", 0.01)).reshape(-1).expand(k)
+        speed = self.scalar(args, "speed", ctx, k)
         success = _band(force, float(task_value(ctx, "insert_force_min")), float(task_value(ctx, "insert_force_max")), 1.5) \
             * torch.sigmoid((float(task_value(ctx, "insert_speed_max")) - speed) / 0.002)
         duration = depth.abs() / speed + 0.1
@@ -192,8 +192,8 @@ class Place(ShadowSkill):
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         k = state.q.shape[0]
         target = ctx.tensor(args["target"]).expand(k, 4, 4)
-        force = ctx.tensor(args.get("force", 10.0)).reshape(-1).expand(k)
-        speed = ctx.tensor(args.get("speed", 0.05)).reshape(-1).expand(k)
+        force = self.scalar(args, "force", ctx, k)
+        speed = self.scalar(args, "speed", ctx, k)
         tcp0 = ctx.robot.tcp_pose(state.q)
         travel = (target[:, :3, 3] - tcp0[:, :3, 3]).norm(dim=-1)
         t_move = trapezoid_duration(travel, ctx.tensor(0.25).expand(k), ctx.tensor(1.2).expand(k))

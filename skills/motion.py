@@ -105,7 +105,7 @@ class _Motion(ShadowSkill):
                           strict=self._planned(stmt, args))
         else:
             q1 = target.expand(k, robot.dof)
-        v, a = self._speed(args, ctx, k), self._accel(args, ctx, k)
+        v, a = self.scalar(args, "v", ctx, k), self.scalar(args, "a", ctx, k)
         if self._planned(stmt, args):
             return self._planned_motion(stmt, state, q1, pose, v, a, ctx, args)
         tcp0 = robot.tcp_pose(state.q)
@@ -127,19 +127,6 @@ class _Motion(ShadowSkill):
         return slot is not None and slot.default is None
 
     # ------------------------------------------------------------------ pieces
-    def _slot_value(self, args, name: str, ctx, k) -> Tensor:
-        """The argument, or the signature's default (movej: v=1.05, a=1.4; movel: 0.25, 1.2)."""
-        value = args.get(name)
-        if value is None:
-            value = self.signatures[0].slot(name).default
-        return ctx.tensor(value).reshape(-1).expand(k)
-
-    def _speed(self, args, ctx, k) -> Tensor:
-        return self._slot_value(args, "v", ctx, k)
-
-    def _accel(self, args, ctx, k) -> Tensor:
-        return self._slot_value(args, "a", ctx, k)
-
     def _duration(self, args, dist, v, a, k, ctx) -> Tensor:
         duration = trapezoid_duration(dist, v, a)
         r = args.get("r", args.get("blend"))      # URScript r; the MoveArm family calls it blend

@@ -95,6 +95,13 @@ class ShadowSkill:
     def forward(self, stmt: Statement, args: Args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         raise NotImplementedError
 
+    def scalar(self, args: Args, name: str, ctx: SkillContext, k: int) -> Tensor:
+        """Slot ``name`` as a (K,) tensor: the argument, else the default of the skill's signature."""
+        value = args.get(name)
+        if value is None:
+            value = self.signatures[0].slot(name).default
+        return ctx.tensor(value).reshape(-1).expand(k)
+
     def __call__(self, stmt: Statement, args: Args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         out = self.forward(stmt, args, state, ctx)
         if self.residual is not None:
