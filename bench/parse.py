@@ -13,7 +13,7 @@ import json
 import random
 import time
 
-from spidp import ir
+from spidp.lang import ir
 from spidp.frontends.urscript import parse
 
 

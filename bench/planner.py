@@ -22,12 +22,10 @@ import sys
 import time
 from pathlib import Path
 
-# bench/spidp.py would shadow the spidp package when this script runs as bench/planner.py.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-import torch  # noqa: E402
+import torch
 
-from spidp.planner.checker import check_trajectory  # noqa: E402
+from spidp.planner.checker import check_trajectory
 from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, cpu_threads, plan
 from spidp.planner.lie import so3_log
 from spidp.planner.robot import Robot

@@ -13,8 +13,6 @@ import time
 import sys
 from pathlib import Path
 
-# Run as a script, this folder is sys.path[0] and bench/spidp.py would shadow the spidp package.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import torch
 

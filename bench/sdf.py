@@ -18,8 +18,6 @@ from pathlib import Path
 import numpy as np
 import sys
 
-# Run as a script, this folder is sys.path[0] and bench/spidp.py would shadow the spidp package.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import torch
 

@@ -19,8 +19,8 @@ from lark import Lark, Token
 from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
 from lark.lexer import PatternStr
 
-from spidp.diagnostics import ParseError
-from spidp.source import SourceText, Span
+from spidp.lang.diagnostics import ParseError
+from spidp.lang.source import SourceText, Span
 
 _MAX_SHOWN = 30  # characters of an offending token quoted in a message
 

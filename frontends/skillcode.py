@@ -14,9 +14,9 @@ from typing import Iterator
 from lark import Lark, Token, Tree
 from lark.exceptions import UnexpectedCharacters, UnexpectedInput, UnexpectedToken
 
-from spidp import ir
-from spidp.diagnostics import ParseError
-from spidp.source import SourceText, Span
+from spidp.lang import ir
+from spidp.lang.diagnostics import ParseError
+from spidp.lang.source import SourceText, Span
 
 LANGUAGE = "skillcode"
 EXTENSIONS = (".spi",)

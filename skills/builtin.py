@@ -1,7 +1,7 @@
 """The shadow skills that ship with spidp, registered through the same hook as any plugin."""
 from __future__ import annotations
 
-from spidp.hookspecs import RegisterSkill, hookimpl
+from spidp.plugins.hookspecs import RegisterSkill, hookimpl
 
 
 @hookimpl

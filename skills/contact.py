@@ -30,10 +30,10 @@ import math
 import torch
 from torch import Tensor
 
-from spidp.ikgrad import solve_ik
-from spidp.profile import trapezoid_duration
-from spidp.signatures import default_table
-from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
+from spidp.shadow.ikgrad import solve_ik
+from spidp.shadow.profile import trapezoid_duration
+from spidp.params.signatures import default_table
+from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
 
 _TABLE = default_table()
 

@@ -3,8 +3,8 @@ Release detaches it. Both take a fixed time (``[task] gripper_time``, default 0.
 from __future__ import annotations
 
 from spidp.planner.robot import Attachment
-from spidp.signatures import default_table
-from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold
+from spidp.params.signatures import default_table
+from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold
 
 _TABLE = default_table()
 def _peg() -> Attachment:
@@ -20,7 +20,7 @@ def task_object(ctx: SkillContext) -> tuple[str, Attachment]:
     """The object a grasp picks up: ``[task] object`` names a standard one (cup, wine_glass, peg)."""
     name = str(ctx.task.get("object", "cup"))
     if name not in OBJECTS:
-        from spidp.diagnostics import ConfigError
+        from spidp.lang.diagnostics import ConfigError
         raise ConfigError(f"unknown task object {name!r}", notes=[f"known objects: {', '.join(sorted(OBJECTS))}"])
     key = ("object", name)
     if key not in ctx.cache:  # fitting the object's spheres is costly; do it once per run

@@ -26,11 +26,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from spidp.ikgrad import collision_free, solve_ik
+from spidp.shadow.ikgrad import collision_free, solve_ik
 from spidp.planner.lie import so3_exp, so3_log
-from spidp.profile import trapezoid_duration, trapezoid_fraction
-from spidp.signatures import default_table
-from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
+from spidp.shadow.profile import trapezoid_duration, trapezoid_fraction
+from spidp.params.signatures import default_table
+from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
 
 _TABLE = default_table()
 
@@ -146,11 +146,11 @@ class _Motion(ShadowSkill):
         return self.plans_by_default if flag is None else bool(flag)
 
     def _stay(self, state: RobotState, ctx: SkillContext) -> SkillOutput:
-        from spidp.skill import hold
+        from spidp.shadow.skill import hold
         return hold(state, ctx, 0.0)
 
     def _planned_motion(self, stmt, state, q1, pose, v, a, ctx, args=None) -> SkillOutput:
-        from spidp.planned import plan_motion
+        from spidp.shadow.planned import plan_motion
         args = args or {}
         return plan_motion(stmt, state, q1, pose, v, a, ctx, demo=args.get("demonstration"),
                            waypoints=args.get("waypoints"), tool_space=not self.joint_space)

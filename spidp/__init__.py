@@ -11,6 +11,6 @@ try:
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+local"
 
-from .hookspecs import hookimpl  # noqa: E402  (the one import plugin authors need)
+from spidp.plugins.hookspecs import hookimpl  # noqa: E402  (the one import plugin authors need)
 
 __all__ = ["__version__", "hookimpl"]

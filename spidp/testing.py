@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .backend import emit
+from spidp.emit.values import emit
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ def run_cli(args: Sequence[str]) -> CliResult:
     Usage errors (argparse) and ``--version`` end in ``SystemExit``; their code is returned
     like any other.
     """
-    from .cli import main
+    from spidp.app.cli import main
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -99,10 +99,10 @@ def emit_with_values(program_path: str | os.PathLike[str], values: Mapping[str, 
                      frontend: str | None = None) -> str:
     """The program at ``program_path`` with the given parameter values written in, through
     the same parse -> find_parameters -> emit path as the CLI (for golden tests of edits)."""
-    from .config import load_config
-    from .params import find_parameters
-    from .plugins import frontend_for
-    from .source import SourceText
+    from spidp.params.config import load_config
+    from spidp.params.find import find_parameters
+    from spidp.plugins.manager import frontend_for
+    from spidp.lang.source import SourceText
 
     source = SourceText.read(program_path)
     program = frontend_for(program_path, frontend).parse(source.text, str(program_path))
@@ -132,7 +132,7 @@ def skill_record(skill, args: Mapping[str, Any], start_q: Sequence[float] = UR5_
     import torch
 
     from .planner.robot import Robot
-    from .skill import RobotState, SkillContext, Statement
+    from spidp.shadow.skill import RobotState, SkillContext, Statement
 
     ctx = SkillContext(robot=Robot.ur5(), task=dict(task or {}), samples=samples,
                        generator=torch.Generator().manual_seed(0))

@@ -49,7 +49,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
 @pytest.fixture
 def no_third_party_plugins(monkeypatch: pytest.MonkeyPatch):
     """Only the built-in plugins, whatever else is installed (``usefixtures`` it per module)."""
-    from spidp import plugins
+    from spidp.plugins import manager as plugins
 
     monkeypatch.setenv(plugins.AUTOLOAD_ENV, "1")
     plugins.get_plugin_manager.cache_clear()

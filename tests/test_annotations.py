@@ -1,10 +1,10 @@
 """``# spidp:`` annotations: syntax, free/fixed, bounds and their errors."""
 import pytest
 
-from spidp.annotations import KNOWN_VERBS, Delta, parse_annotations
-from spidp.diagnostics import EXIT_INFEASIBLE, ConfigError, InfeasibleError
+from spidp.params.annotations import KNOWN_VERBS, Delta, parse_annotations
+from spidp.lang.diagnostics import EXIT_INFEASIBLE, ConfigError, InfeasibleError
 from spidp.frontends import skillcode, urscript
-from spidp.params import find_parameters
+from spidp.params.find import find_parameters
 
 PROGRAM = """global Waypoint_1_p=p[.2085, -.4817, .3, 0, 3.14, 0]
 global Waypoint_3_p=p[.3, -.4, .3, 0, 3.14, 0]

@@ -7,12 +7,14 @@ from types import SimpleNamespace
 import pytest
 from hypothesis import given, strategies as st
 
-from spidp import ir
-from spidp.backend import (Edit, EditConflictError, begin_marker, emit, end_marker,
-                           replace_block, splice, value_edits)
-from spidp.diagnostics import ConfigError, SpidpError
-from spidp.numfmt import format_like
-from spidp.source import SourceText, Span
+from spidp.lang import ir
+from spidp.lang.splice import Edit, EditConflictError, splice
+from spidp.lang.generated import begin_marker, end_marker
+from spidp.emit.values import emit, value_edits
+from spidp.emit.blocks import replace_block
+from spidp.lang.diagnostics import ConfigError, SpidpError
+from spidp.lang.numfmt import format_like
+from spidp.lang.source import SourceText, Span
 
 
 # ---------------------------------------------------------------- numfmt: examples
@@ -247,7 +249,7 @@ def test_replace_block_reports_broken_markers() -> None:
 
 def test_write_atomic_gives_new_files_the_umask_mode(tmp_path) -> None:
     import os
-    from spidp.source import write_atomic
+    from spidp.lang.source import write_atomic
 
     umask = os.umask(0o022)
     try:

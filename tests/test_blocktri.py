@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from spidp.diagnostics import InfeasibleError
+from spidp.lang.diagnostics import InfeasibleError
 from spidp.planner.blocktri import blocktri_solve, dense_from_blocks, factor, solve
 
 B, T, N = 3, 7, 4

@@ -8,9 +8,10 @@ import pluggy
 import pytest
 
 import spidp
-from spidp import hookimpl, hookspecs, plugins
-from spidp.cli import default_output_path
-from spidp.diagnostics import ConfigError
+from spidp import hookimpl
+from spidp.plugins import hookspecs, manager as plugins
+from spidp.app.cli import default_output_path
+from spidp.lang.diagnostics import ConfigError
 from spidp.testing import run_cli
 
 PROGRAM = (
@@ -211,7 +212,7 @@ def test_builtin_frontends_are_registered_as_plugins() -> None:
     found = plugins.frontends()
     assert list(found) == ["urscript", "skillcode"]
     assert ".script" in found["urscript"].extensions and found["skillcode"].extensions == (".spi",)
-    assert found["urscript"].plugin == "spidp.builtin_frontends"
+    assert found["urscript"].plugin == "spidp.plugins.builtin_frontends"
     assert plugins.frontend_for("x/y.SCRIPT").name == "urscript"
     assert plugins.frontend_for("y.urp.script").name == "urscript"
     assert plugins.frontend_for("y.spi").name == "skillcode"

@@ -1,10 +1,10 @@
 """The TOML config: loading, strict [params.*] checks, error locations and precedence."""
 import pytest
 
-from spidp.config import load_config, parse_config
-from spidp.diagnostics import ConfigError, InfeasibleError
+from spidp.params.config import load_config, parse_config
+from spidp.lang.diagnostics import ConfigError, InfeasibleError
 from spidp.frontends import urscript
-from spidp.params import find_parameters
+from spidp.params.find import find_parameters
 
 PROGRAM = """global Waypoint_1_p=p[.2085, -.4817, .3, 0, 3.14, 0]
 # spidp: free Waypoint_1_p bounds=±[0.05, 0.05, 0.05, 0, 0, 0]

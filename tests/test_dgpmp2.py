@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from spidp.diagnostics import ConfigError, InfeasibleError
+from spidp.lang.diagnostics import ConfigError, InfeasibleError
 from spidp.planner.blocktri import dense_from_blocks
 from spidp.planner.checker import check_trajectory
 from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, _linearize, _prepare, plan

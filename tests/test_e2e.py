@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from spidp import plugins
-from spidp.backend import generated_spans
-from spidp.config import load_config
-from spidp.params import find_parameters
-from spidp.source import SourceText
+from spidp.plugins import manager as plugins
+from spidp.lang.generated import generated_spans
+from spidp.params.config import load_config
+from spidp.params.find import find_parameters
+from spidp.lang.source import SourceText
 from spidp.testing import run_cli
 
 GOLDEN = Path(__file__).parent / "golden"

@@ -12,7 +12,7 @@ from spidp.executor.core import default_robot
 from spidp.frontends import skillcode, urscript
 from spidp.planner.checker import check_trajectory
 from spidp.planner.scene import Obstacle, Scene, make_pose
-from spidp.rtde import COLUMNS, RTDE_COLUMNS, read_rtde_csv, write_rtde_csv
+from spidp.executor.rtde import COLUMNS, RTDE_COLUMNS, read_rtde_csv, write_rtde_csv
 
 DT = 0.008
 HOME = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)

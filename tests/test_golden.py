@@ -15,10 +15,10 @@ from pathlib import Path
 
 import pytest
 
-from spidp import plugins
-from spidp.config import load_config
-from spidp.params import find_parameters
-from spidp.source import SourceText
+from spidp.plugins import manager as plugins
+from spidp.params.config import load_config
+from spidp.params.find import find_parameters
+from spidp.lang.source import SourceText
 from spidp.testing import emit_with_values, expected_name, run_cli
 
 TESTS = Path(__file__).parent

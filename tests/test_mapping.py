@@ -6,16 +6,16 @@ from pathlib import Path
 import pytest
 import torch
 
-from spidp import plugins
-from spidp.config import load_config, parse_config
-from spidp.diagnostics import ConfigError
+from spidp.plugins import manager as plugins
+from spidp.params.config import load_config, parse_config
+from spidp.lang.diagnostics import ConfigError
 from spidp.frontends import urscript
-from spidp.mapping import MappedSkill, mapped_skills
-from spidp.params import find_parameters
+from spidp.shadow.mapping import MappedSkill, mapped_skills
+from spidp.params.find import find_parameters
 from spidp.planner.robot import Robot
-from spidp.shadow import ShadowProgram
-from spidp.signatures import REQUIRED
-from spidp.skill import RobotState, SkillContext, Statement
+from spidp.shadow.program import ShadowProgram
+from spidp.params.signatures import REQUIRED
+from spidp.shadow.skill import RobotState, SkillContext, Statement
 from spidp.skills.contact import SpiralSearch
 from spidp.skills.gripper import Grasp, Release
 from spidp.skills.opaque import Opaque

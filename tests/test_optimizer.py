@@ -4,8 +4,8 @@ from __future__ import annotations
 import pytest
 
 from spidp.frontends import urscript
-from spidp.optimizer import OptimizerConfig, optimize
-from spidp.pipeline import prepare
+from spidp.optimize.optimizer import OptimizerConfig, optimize
+from spidp.app.job import prepare
 
 TINY = """# spidp: free movel[1].v bounds=[0.05, 0.8]
 movej([0, -1.5708, 1.5708, -1.5708, -1.5708, 0], a=1.4, v=1.05)

@@ -1,11 +1,11 @@
 """The signature table, bind() and the parameter finder, on programs parsed by the real frontends."""
 import pytest
 
-from spidp import ir
-from spidp.diagnostics import SpidpError
+from spidp.lang import ir
+from spidp.lang.diagnostics import SpidpError
 from spidp.frontends import skillcode, urscript
-from spidp.params import find_parameters, scan_parameters
-from spidp.signatures import CallSignatureError, Signature, Slot, bind, default_table
+from spidp.params.find import find_parameters, scan_parameters
+from spidp.params.signatures import CallSignatureError, Signature, Slot, bind, default_table
 
 POLYSCOPE = """def prog():
   global Waypoint_1_p=p[.2085, -.4817, .3, 0, 3.14, 0]

@@ -4,10 +4,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from spidp.config import parse_config
-from spidp.diagnostics import ConfigError
+from spidp.params.config import parse_config
+from spidp.lang.diagnostics import ConfigError
 from spidp.frontends import urscript
-from spidp.pipeline import prepare, tool_offset
+from spidp.app.job import prepare, tool_offset
 
 PROGRAM = """def prog():
   set_tcp(p[0.0, 0.0, .150000, 0.0, 0.0, 0.0])
@@ -36,10 +36,10 @@ def test_config_tcp_overrides_the_program_and_is_checked() -> None:
 
 
 def test_config_residual_models_attach_to_this_jobs_skills_only(tmp_path) -> None:
-    from spidp import plugins
-    from spidp.config import load_config
-    from spidp.pipeline import skill_tables
-    from spidp.residual import ResidualModel, save_model
+    from spidp.plugins import manager as plugins
+    from spidp.params.config import load_config
+    from spidp.app.job import skill_tables
+    from spidp.shadow.residual import ResidualModel, save_model
 
     save_model(ResidualModel({"skill": "Insert", "args": [["depth", 1], ["pushing_force", 1], ["speed", 1]]}),
                tmp_path / "insert.pt")

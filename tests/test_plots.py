@@ -13,13 +13,13 @@ import pytest
 import torch
 import trimesh
 
-from spidp.config import load_config
+from spidp.params.config import load_config
 from spidp.frontends import skillcode
-from spidp.optimizer import optimize
-from spidp.pipeline import prepare
+from spidp.optimize.optimizer import optimize
+from spidp.app.job import prepare
 from spidp.planner.scene import Obstacle, Scene, make_pose, rotvec_to_matrix
-from spidp.plots import DPI, PLANNED_HIGHLIGHT, before_after, skill_colours, write_plots
-from spidp.viz import Z_UP_TO_Y_UP, obstacle_mesh, write_viz
+from spidp.app.plots import DPI, PLANNED_HIGHLIGHT, before_after, skill_colours, write_plots
+from spidp.app.viz import Z_UP_TO_Y_UP, obstacle_mesh, write_viz
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "peg_in_hole.spi"

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from spidp import hookspecs, plugins
+from spidp.plugins import hookspecs, manager as plugins
 from spidp.testing import run_cli
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -93,7 +93,7 @@ def test_list_plugins_shows_the_plugin_its_version_skill_and_objective(installed
     assert rows[PLUGIN] == {"plugin": PLUGIN, "distribution": DIST, "version": "0.3.1",
                             "frontends": [], "skills": ["Dispense"], "objectives": ["dispense_time"]}
     # the built-ins are still there (row order is not asserted: plugin_listing iterates a set)
-    assert {"spidp.builtin_frontends", "spidp.skills.builtin", "spidp.objectives"} < set(rows)
+    assert {"spidp.plugins.builtin_frontends", "spidp.skills.builtin", "spidp.shadow.objectives"} < set(rows)
     text = run_cli(["--list-plugins"]).stdout
     assert f"{PLUGIN} ({DIST} 0.3.1)\n  skills: Dispense\n  objectives: dispense_time" in text
 

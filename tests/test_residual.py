@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 
 from spidp.planner.robot import Robot
-from spidp.skill import RobotState, SkillContext, Statement
+from spidp.shadow.skill import RobotState, SkillContext, Statement
 from spidp.skills.contact import Insert
 
 

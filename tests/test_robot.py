@@ -7,7 +7,7 @@ import pytest
 import torch
 import trimesh
 
-from spidp.diagnostics import ConfigError
+from spidp.lang.diagnostics import ConfigError
 from spidp.planner.robot import Attachment, Robot, _ur5_urdf_path
 from spidp.planner.spheres import collision_meshes, fit_spheres
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from spidp.diagnostics import ConfigError
+from spidp.lang.diagnostics import ConfigError
 from spidp.planner.scene import load_scene, quaternion_to_matrix, rotvec_to_matrix
 
 SCENES = Path(__file__).resolve().parents[1] / "examples" / "scenes"

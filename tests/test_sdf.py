@@ -6,7 +6,7 @@ import pytest
 import torch
 import trimesh
 
-from spidp.diagnostics import ConfigError
+from spidp.lang.diagnostics import ConfigError
 from spidp.planner.checker import obstacle_distance
 from spidp.planner.scene import Obstacle, Scene, frame_with_z, make_pose, rotvec_to_matrix
 from spidp.planner.sdf import FAR, SDF, content_key

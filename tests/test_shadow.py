@@ -6,11 +6,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from spidp.diagnostics import InfeasibleError
+from spidp.lang.diagnostics import InfeasibleError
 from spidp.frontends import skillcode, urscript
-from spidp.optimizer import OptimizerConfig, optimize
-from spidp.pipeline import prepare
-from spidp.shadow import executed_calls
+from spidp.optimize.optimizer import OptimizerConfig, optimize
+from spidp.app.job import prepare
+from spidp.shadow.program import executed_calls
 
 FIXTURES = Path(__file__).parent / "fixtures"
 

@@ -8,10 +8,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from spidp import ir
-from spidp.diagnostics import ParseError
+from spidp.lang import ir
+from spidp.lang.diagnostics import ParseError
 from spidp.frontends.skillcode import EXTENSIONS, parse
-from spidp.source import SourceText, Span
+from spidp.lang.source import SourceText, Span
 
 FIXTURES = Path(__file__).parent / "fixtures" / "skillcode"
 FIXTURE_FILES = sorted(FIXTURES.glob("*.spi"))

@@ -14,8 +14,8 @@ from spidp.planner.lie import vec_to_pose
 from spidp.planner.robot import Attachment, Robot
 from spidp.planner.scene import load_scene
 from spidp.planner.sdf import SDF
-from spidp.profile import trapezoid_duration
-from spidp.skill import RobotState, SkillContext, Statement
+from spidp.shadow.profile import trapezoid_duration
+from spidp.shadow.skill import RobotState, SkillContext, Statement
 from spidp.skills.contact import TASK_DEFAULTS, Insert, Place, SpiralSearch
 from spidp.skills.gripper import Grasp, Release
 from spidp.skills.motion import Approach, Depart, MoveArm, MoveJ, MoveL, Transfer
@@ -221,7 +221,7 @@ def test_move_arm_speed_is_a_joint_speed_with_movej_defaults():
 
 
 def test_demonstration_and_waypoints_arguments_reach_the_planner(tmp_path, monkeypatch):
-    import spidp.planned as planned
+    import spidp.shadow.planned as planned
     seen = []
     real = planned.plan
 
@@ -423,7 +423,7 @@ def test_grasp_attaches_and_release_detaches():
     assert glass.end.holding == "wine_glass" and glass.duration.tolist() == [0.5, 0.5]
     rel = Release()(stmt("Release"), {}, out.end, c)
     assert rel.end.attachment is None and rel.end.holding is None and rel.duration.tolist() == [0.3, 0.3]
-    from spidp.diagnostics import ConfigError
+    from spidp.lang.diagnostics import ConfigError
     with pytest.raises(ConfigError):
         Grasp()(stmt("Grasp"), {"width": T([0.05, 0.05])}, RobotState(start()), ctx(object="anvil"))
 

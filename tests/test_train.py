@@ -9,15 +9,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from spidp.config import parse_config
-from spidp.diagnostics import ConfigError
+from spidp.params.config import parse_config
+from spidp.lang.diagnostics import ConfigError
 from spidp.planner.robot import Robot
 from spidp.planner.scene import load_scene
-from spidp.residual import ResidualModel, load_model, load_residuals, load_samples, save_model
-from spidp.rtde import read_rtde_csv
-from spidp.skill import RobotState, SkillContext, Statement
+from spidp.shadow.residual import ResidualModel, load_model, load_residuals, load_samples, save_model
+from spidp.executor.rtde import read_rtde_csv
+from spidp.shadow.skill import RobotState, SkillContext, Statement
 from spidp.skills.contact import Insert, SpiralSearch
-from spidp.train import main, record_dataset, train
+from spidp.app.train import main, record_dataset, train
 
 ROOT = Path(__file__).resolve().parents[1]
 # The TCP 1 cm above the 10 mm hole of the engine block, tool pointing down.

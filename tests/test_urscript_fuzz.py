@@ -7,10 +7,10 @@ from pathlib import Path
 
 from hypothesis import HealthCheck, Phase, find, given, settings, strategies as st
 
-from spidp import ir
-from spidp.diagnostics import ParseError
+from spidp.lang import ir
+from spidp.lang.diagnostics import ParseError
 from spidp.frontends.urscript import parse
-from spidp.source import SourceText
+from spidp.lang.source import SourceText
 
 FIXTURES = sorted((Path(__file__).parent / "fixtures" / "urscript").glob("*.script"))
 SETTINGS = settings(max_examples=300, deadline=None,

@@ -5,10 +5,10 @@ from pathlib import Path
 
 import pytest
 
-from spidp import ir
-from spidp.diagnostics import ParseError
+from spidp.lang import ir
+from spidp.lang.diagnostics import ParseError
 from spidp.frontends.urscript import EXTENSIONS, parse
-from spidp.source import SourceText, Span
+from spidp.lang.source import SourceText, Span
 
 FIXTURES = sorted((Path(__file__).parent / "fixtures" / "urscript").glob("*.script"))
 

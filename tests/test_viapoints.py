@@ -10,15 +10,17 @@ import numpy as np
 import pytest
 import torch
 
-from spidp import plugins, viapoints
-from spidp.backend import begin_marker, end_marker, generated_spans
+from spidp.plugins import manager as plugins
+from spidp.emit import viapoints
+from spidp.emit.blocks import Block, apply_blocks
+from spidp.lang.generated import begin_marker, end_marker, generated_spans
 from spidp.frontends import urscript
-from spidp.params import scan_parameters
-from spidp.pipeline import statement_refs
+from spidp.params.find import scan_parameters
+from spidp.app.job import statement_refs
 from spidp.planner.checker import check_trajectory
 from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, make_pose
-from spidp.shadow import executed_calls
+from spidp.shadow.program import executed_calls
 
 QA = np.array([2.4208, -1.231, 2.0539, -2.3937, -1.5708, 0.85])
 QB = np.array([3.435, -1.231, 2.0539, -2.3937, -1.5708, 1.8642])
@@ -126,7 +128,7 @@ def _block(robot, scene, v: float = 0.8) -> str:
 def test_block_inserted_once_and_replaced_on_a_rerun(robot, scene) -> None:
     at = PROGRAM.index("movej([3.435")
     body = _block(robot, scene)
-    once = viapoints.insert_blocks(PROGRAM, [(viapoints.marker("movej[3]"), body, at)])
+    once = apply_blocks(PROGRAM, [Block(viapoints.marker("movej[3]"), body, at)])
     assert once.count(begin_marker("plan:movej[3]")) == 1 and once.count(end_marker("plan:movej[3]")) == 1
     lines = once.splitlines()
     i = lines.index("  " + begin_marker("plan:movej[3]"))
@@ -134,38 +136,38 @@ def test_block_inserted_once_and_replaced_on_a_rerun(robot, scene) -> None:
     assert once.index(begin_marker("plan:movej[3]")) < once.index("movej([3.435")
     # a re-run: the statement moved down by the block; the block is replaced, not added
     at2 = once.index("movej([3.435")
-    assert viapoints.insert_blocks(once, [(viapoints.marker("movej[3]"), body, at2)]) == once
+    assert apply_blocks(once, [Block(viapoints.marker("movej[3]"), body, at2)]) == once
     other = viapoints.urscript_body(viapoints.via_points(robot, scene, detour(lift=0.4)), 1.2, 0.9)
     assert other != body
-    third = viapoints.insert_blocks(once, [(viapoints.marker("movej[3]"), other, at2)])
+    third = apply_blocks(once, [Block(viapoints.marker("movej[3]"), other, at2)])
     assert third.count(begin_marker("plan:movej[3]")) == 1
-    assert third == viapoints.insert_blocks(PROGRAM, [(viapoints.marker("movej[3]"), other, at)])
+    assert third == apply_blocks(PROGRAM, [Block(viapoints.marker("movej[3]"), other, at)])
 
 
 def test_hand_edited_block_is_still_replaced_and_ignored(robot, scene) -> None:
     at = PROGRAM.index("movej([3.435")
     body = _block(robot, scene)
-    once = viapoints.insert_blocks(PROGRAM, [(viapoints.marker("movej[3]"), body, at)])
+    once = apply_blocks(PROGRAM, [Block(viapoints.marker("movej[3]"), body, at)])
     edited = once.replace(body.splitlines()[0], "movej([1, 2, 3, 4, 5, 6], a=9, v=9, r=0.5)\n  movej([0, 0, 0, 0, 0, 0])")
     program = urscript.parse(edited, "edited.script")
     assert [p.name for p in scan_parameters(program)] == [p.name for p in scan_parameters(urscript.parse(PROGRAM, "p"))]
-    again = viapoints.insert_blocks(edited, [(viapoints.marker("movej[3]"), body, edited.index("movej([3.435"))])
+    again = apply_blocks(edited, [Block(viapoints.marker("movej[3]"), body, edited.index("movej([3.435"))])
     assert again == once
 
 
 def test_crlf_files_keep_crlf(robot, scene) -> None:
     crlf = PROGRAM.replace("\n", "\r\n")
     body = _block(robot, scene)
-    out = viapoints.insert_blocks(crlf, [(viapoints.marker("movej[3]"), body, crlf.index("movej([3.435"))])
+    out = apply_blocks(crlf, [Block(viapoints.marker("movej[3]"), body, crlf.index("movej([3.435"))])
     assert out.count("\n") == out.count("\r\n") == crlf.count("\r\n") + len(body.splitlines()) + 2
-    again = viapoints.insert_blocks(out, [(viapoints.marker("movej[3]"), body, out.index("movej([3.435"))])
+    again = apply_blocks(out, [Block(viapoints.marker("movej[3]"), body, out.index("movej([3.435"))])
     assert again == out
 
 
 def test_parameters_refs_and_executed_calls_ignore_the_block(robot, scene) -> None:
     plain = urscript.parse(PROGRAM, "p.script")
     at = PROGRAM.index("movej([3.435")
-    text = viapoints.insert_blocks(PROGRAM, [(viapoints.marker("movej[3]"), _block(robot, scene), at)])
+    text = apply_blocks(PROGRAM, [Block(viapoints.marker("movej[3]"), _block(robot, scene), at)])
     out = urscript.parse(text, "o.script")
     assert len(generated_spans(text)) == 1
     assert len(list(out.calls())) > len(list(plain.calls()))
@@ -186,7 +188,7 @@ def test_skillcode_block_holds_via_comments(robot, scene) -> None:
     assert all(re.fullmatch(r"# via joints\((-?\d+\.\d{6}, ){5}-?\d+\.\d{6}\) r=\d+\.\d{6}", line)
                for line in body.splitlines())
     src = "MoveArm(joints(0.1, 0.2, 0.3, 0.4, 0.5, 0.6))\n"
-    out = viapoints.insert_blocks(src, [("plan:MoveArm[1]", body, 0)])
+    out = apply_blocks(src, [Block("plan:MoveArm[1]", body, 0)])
     program = plugins.frontend_for("x.spi").parse(out, "x.spi")
     assert [p.name for p in scan_parameters(program)] == \
         [p.name for p in scan_parameters(plugins.frontend_for("x.spi").parse(src, "x.spi"))]

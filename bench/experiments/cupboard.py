@@ -53,13 +53,12 @@ import tempfile
 import time
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parents[2]
+_HERE = Path(__file__).resolve().parent
 DATA = _HERE / "data" / "cupboard"
 SCENE = ROOT / "examples" / "scenes" / "table_cupboard.toml"
 DOC = ROOT / "docs" / "results-cupboard.md"
@@ -214,13 +213,13 @@ def path_length(p: np.ndarray) -> float:
 
 def run_trial(obj: str, t: int, d: int, seed: int, free_target: bool, iterations: int, waypoints: int,
               workdir: Path) -> dict:
-    from spidp import cli
+    from spidp.app import cli
     from spidp.executor import execute
     from spidp.frontends import skillcode  # noqa: F401  (registered frontend)
     from spidp.planner.lie import vec_to_pose
     from spidp.planner.robot import Robot
-    from spidp.plugins import frontend_for
-    from spidp.source import SourceText
+    from spidp.plugins.manager import frontend_for
+    from spidp.lang.source import SourceText
 
     ps = poses_for(obj, t)
     demo = np.loadtxt(demo_path(obj, t, d), delimiter=",", skiprows=1)

@@ -45,23 +45,22 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+
+import numpy as np
+import torch
+
+from spidp.emit.values import emit
+from spidp.emit.writer import render
+from spidp.params.config import load_config
+from spidp.executor import ExecutorConfig, execute
+from spidp.shadow.objectives import evaluate
+from spidp.optimize.optimizer import _bounds, optimize
+from spidp.app.job import prepare
+from spidp.planner.dgpmp2 import cpu_threads
+from spidp.plugins.manager import frontend_for
+from spidp.app.run import check_planned, planned_blocks, rounded
+
 _HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from spidp.backend import emit  # noqa: E402
-from spidp.cli import write_result  # noqa: E402
-from spidp.config import load_config  # noqa: E402
-from spidp.executor import ExecutorConfig, execute  # noqa: E402
-from spidp.objectives import evaluate  # noqa: E402
-from spidp.optimizer import _bounds, optimize  # noqa: E402
-from spidp.pipeline import prepare  # noqa: E402
-from spidp.planner.dgpmp2 import cpu_threads  # noqa: E402
-from spidp.plugins import frontend_for  # noqa: E402
-from spidp.run import check_planned, planned_blocks, rounded  # noqa: E402
-
 ROOT = _HERE.parents[1]
 DATA = _HERE / "data"
 PROGRAM = DATA / "engine_block.spi"
@@ -120,7 +119,7 @@ class Experiment:
             traj = job.shadow.forward(t, job.start_q[None])
             checks = check_planned(job, res, traj)
             blocks = planned_blocks(job, res, traj, checks) if all(c["collision_free"] for c in checks) else []
-        return write_result(job.program, values, job.params, blocks)
+        return render(job.program, job.params, values, blocks)
 
     def execute(self, text: str, seed: int) -> dict:
         # one torch thread: the executor's small IK batches ran 6-20x faster so on the loaded 2-core machine

@@ -16,14 +16,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from .. import ir
-from ..backend import generated_spans
+from spidp.lang import ir
 from ..planner.checker import Contact, check_trajectory, obstacle_distance
 from ..planner.dgpmp2 import cpu_threads
 from ..planner.lie import pose_to_vec, so3_exp, so3_log, vec_to_pose
 from ..planner.robot import Attachment
-from ..shadow import executed_calls
-from ..signatures import REQUIRED, default_table
+from spidp.shadow.program import executed_calls
+from spidp.params.signatures import REQUIRED, default_table
 from . import contact as cm
 from .profiles import Trapezoid, control_times
 
@@ -233,7 +232,7 @@ class _Runner:
         out = Args()
         if sig is None:
             return out
-        from ..signatures import bind
+        from spidp.params.signatures import bind
         for slot, arg in bind(sig, call, self.program.source).items():
             try:
                 out[slot] = self.eval(arg.value)
@@ -355,7 +354,7 @@ class _Runner:
         ``# via joints(...) r=...``)."""
         text = self.program.source.text
         out: dict[int, list[dict]] = {}
-        for s, e in generated_spans(text):
+        for s, e in self.program.generated.spans:
             block = text[s:e]
             rest = text[e:]
             after = e + (len(rest) - len(rest.lstrip()))

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..diagnostics import InfeasibleError
+from spidp.lang.diagnostics import InfeasibleError
 
 __all__ = ["BlockTriFactor", "factor", "solve", "blocktri_solve", "dense_from_blocks", "damp"]
 

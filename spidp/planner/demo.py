@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..diagnostics import ConfigError
+from spidp.lang.diagnostics import ConfigError
 from .lie import so3_exp, so3_log, vec_to_pose
 
 __all__ = ["as_poses", "quat_to_matrix", "resample_poses", "load_demo_csv"]

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from ..diagnostics import ConfigError, InfeasibleError
+from spidp.lang.diagnostics import ConfigError, InfeasibleError
 from .blocktri import _BlockTriSolve, damp, factor, solve
 from .factors import NormalEquations, collision_error, gp_matrices, gp_prior_error, limit_error, pose_error, \
     collision_normal

@@ -20,7 +20,7 @@ import torch
 import trimesh
 from torch import Tensor
 
-from ..diagnostics import ConfigError
+from spidp.lang.diagnostics import ConfigError
 from .lie import hat, pose_to_vec, rotation_error, so3_exp, so3_log, vec_to_pose
 from .spheres import SphereSet, fit_link_spheres, fit_spheres, load_sphere_toml
 

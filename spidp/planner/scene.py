@@ -18,8 +18,8 @@ import numpy as np
 import torch
 import trimesh
 
-from ..diagnostics import ConfigError
-from ..source import SourceText, Span
+from spidp.lang.diagnostics import ConfigError
+from spidp.lang.source import SourceText, Span
 
 KINDS = ("box", "sphere", "cylinder", "plane", "mesh")
 DEFAULT_RESOLUTION = 0.01

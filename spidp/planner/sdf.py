@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from ..diagnostics import ConfigError
+from spidp.lang.diagnostics import ConfigError
 from .checker import primitive_distance_xyz, triangle_distance, winding_number
 from .scene import Obstacle, Scene
 

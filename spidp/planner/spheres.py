@@ -27,7 +27,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
-from ..diagnostics import ConfigError
+from spidp.lang.diagnostics import ConfigError
 
 __all__ = ["SphereSet", "fit_spheres", "fit_points", "inside_mesh", "load_sphere_toml", "dump_sphere_toml", "fit_link_spheres",
            "collision_meshes"]

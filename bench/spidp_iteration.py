@@ -1,0 +1,195 @@
+"""SPI-DP benchmark: the cost of one outer iteration and of full optimizations.
+
+(1) A 15-skill program with 5 planned motions in the table_cupboard scene
+    (bench/data/spidp/cupboard_15.spi): its targets are checked for IK reachability and
+    collision-freeness (exact checker), then it is prepared with ``spidp.pipeline.prepare`` and
+    one outer iteration (shadow forward + objectives, then backward) is timed: median of several
+    after a warm-up, forward and backward separately.
+(2) ``spidp.optimizer.optimize`` on each example program (examples/peg_in_hole.script,
+    examples/pick_and_place.spi) with the configs under bench/data/spidp/ (free parameters and
+    the scene), printing objective before/after and wall time.
+
+Prints a table and ends with one JSON line.
+
+    .venv/bin/python bench/spidp.py [--quick] [--iterations N] [--repeats N] [--profile]
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import math
+import pstats
+import statistics
+import sys
+import time
+from pathlib import Path
+
+
+import torch
+
+from spidp.lang import ir
+from spidp.params.config import load_config
+from spidp.shadow.objectives import evaluate
+from spidp.optimize.optimizer import optimize
+from spidp.app.job import UR5_HOME, prepare
+from spidp.planner.checker import check_trajectory
+from spidp.planner.lie import so3_exp
+from spidp.planner.robot import Attachment, Robot
+from spidp.planner.scene import load_scene
+from spidp.plugins.manager import frontend_for
+from spidp.lang.source import SourceText
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "bench" / "data" / "spidp"
+SCENE = ROOT / "examples" / "scenes" / "table_cupboard.toml"
+PROGRAM = DATA / "cupboard_15.spi"
+EXAMPLES = {
+    "peg_in_hole": (ROOT / "examples" / "peg_in_hole.script", DATA / "peg_in_hole.toml"),
+    "pick_and_place": (ROOT / "examples" / "pick_and_place.spi", DATA / "pick_and_place.toml"),
+}
+TARGET_S = 1.0
+
+
+def parse(path: Path) -> ir.Program:
+    return frontend_for(path, None).parse(SourceText.read(path).text, str(path))
+
+
+def pose_matrix(values) -> torch.Tensor:
+    t = torch.eye(4, dtype=torch.float64)
+    t[:3, :3] = so3_exp(torch.tensor(values[3:], dtype=torch.float64))
+    t[:3, 3] = torch.tensor(values[:3], dtype=torch.float64)
+    return t
+
+
+def check_targets(program: ir.Program, job) -> list[tuple[str, bool, bool, bool]]:
+    """Every pose declared in the program, in source order, solved by IK seeded from the previous
+    one (starting at the UR5 home pose): (name, reachable, free without object, free holding
+    the cup). Grasp/place poses touch the table with the cup, which is expected."""
+    robot = Robot.ur5()
+    scene = load_scene(str(SCENE))
+    rows = []
+    q = torch.tensor(UR5_HOME, dtype=torch.float64)
+    for p in job.params:
+        if p.kind != "pose" or p.value is None:
+            continue
+        sol, ok = robot.inverse_kinematics(pose_matrix(p.value)[None], q[None])
+        free = check_trajectory(robot, scene, sol).collision_free
+        held = check_trajectory(robot, scene, sol, attachment=Attachment.cup()).collision_free
+        rows.append((p.name, bool(ok), free, held))
+        if bool(ok):
+            q = sol[0]
+    return rows
+
+
+def free_values(job) -> dict[str, torch.Tensor]:
+    return {p.name: torch.as_tensor(p.initial(), dtype=torch.float64)[None].clone().requires_grad_(True)
+            for p in job.free}
+
+
+def time_iteration(job, repeats: int, warmup: int) -> tuple[list[float], list[float], float]:
+    """(forward times, backward times, last objective) of outer iterations on the initial values."""
+    fwd, bwd = [], []
+    total = None
+    q0 = job.start_q.expand(1, -1)
+    for i in range(warmup + repeats):
+        values = free_values(job)
+        t0 = time.perf_counter()
+        traj = job.shadow.forward(values, q0)
+        total, _ = evaluate(traj, job.shadow.ctx, job.weights, job.objectives)
+        t1 = time.perf_counter()
+        total.sum().backward()
+        t2 = time.perf_counter()
+        grads = [v.grad for v in values.values() if v.grad is not None]   # grip_force has no effect
+        if not grads or any(not bool(torch.isfinite(g).all()) for g in grads):
+            raise RuntimeError("the backward pass gave no or non-finite gradients")
+        if i >= warmup:
+            fwd.append(t1 - t0)
+            bwd.append(t2 - t1)
+    return fwd, bwd, float(total.detach()[0])
+
+
+def profile_iteration(job, top: int = 25) -> str:
+    values = free_values(job)
+    prof = cProfile.Profile()
+    prof.enable()
+    traj = job.shadow.forward(values, job.start_q.expand(1, -1))
+    total, _ = evaluate(traj, job.shadow.ctx, job.weights, job.objectives)
+    total.sum().backward()
+    prof.disable()
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats("cumulative").print_stats(top)
+    return out.getvalue()
+
+
+def run_example(name: str, program_path: Path, config_path: Path, iterations: int) -> dict:
+    program = parse(program_path)
+    config = load_config(config_path)
+    job = prepare(program, config=config, optimizer_overrides={"iterations": iterations, "progress": False})
+    t0 = time.perf_counter()
+    result = optimize(job.shadow, job.free, job.start_q, job.weights, job.objectives, job.optimizer)
+    wall = time.perf_counter() - t0
+    return {"objective_before": result.objective_before, "objective_after": result.objective_after,
+            "wall_s": wall, "iterations": result.iterations, "stop": result.stop_reason,
+            "free": len(job.free), "cycle_time_before": result.cycle_time_before,
+            "cycle_time_after": result.cycle_time_after}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and iterations")
+    ap.add_argument("--repeats", type=int, default=None, help="timed outer iterations (default 7, quick 3)")
+    ap.add_argument("--iterations", type=int, default=None, help="optimizer iterations (default 30, quick 10)")
+    ap.add_argument("--profile", action="store_true", help="print a cProfile of one outer iteration")
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    repeats = args.repeats or (3 if args.quick else 7)
+    iterations = args.iterations if args.iterations is not None else (10 if args.quick else 30)
+
+    program = parse(PROGRAM)
+    t0 = time.perf_counter()
+    job = prepare(program, config=None, scene_path=str(SCENE))
+    prep_s = time.perf_counter() - t0
+    with torch.no_grad():
+        traj = job.shadow.forward(free_values(job), job.start_q.expand(1, -1))
+    planned = sum(1 for s in traj.segments if "clearance" in s.terms)
+    print(f"program {PROGRAM.relative_to(ROOT)}: {len(traj.segments)} statements, {planned} planned; free: "
+          f"{', '.join(p.name for p in job.free)}; prepare {prep_s:.2f} s")
+    print(f"{'pose':<10} {'IK':>4} {'free':>5} {'w/ cup':>7}")
+    for name, ok, free, held in check_targets(program, job):
+        print(f"{name:<10} {'ok' if ok else 'FAIL':>4} {'yes' if free else 'NO':>5} {'yes' if held else 'no':>7}")
+
+    fwd, bwd, obj = time_iteration(job, repeats, warmup=1)
+    f_med, b_med = statistics.median(fwd), statistics.median(bwd)
+    outer = statistics.median([f + b for f, b in zip(fwd, bwd)])
+    print()
+    print(f"outer iteration ({repeats} timed after 1 warm-up, torch threads {torch.get_num_threads()}):")
+    print(f"  {'':<10} {'median s':>9} {'min s':>7} {'max s':>7}")
+    for label, xs in (("forward", fwd), ("backward", bwd), ("total", [f + b for f, b in zip(fwd, bwd)])):
+        print(f"  {label:<10} {statistics.median(xs):9.3f} {min(xs):7.3f} {max(xs):7.3f}")
+    print(f"  objective {obj:.4f}; target outer <= {TARGET_S} s: {'met' if outer <= TARGET_S else 'MISSED'}")
+    if args.profile:
+        print(profile_iteration(job))
+
+    examples = {}
+    print()
+    print(f"{'example':<16} {'free':>4} {'iters':>5} {'stop':>10} {'obj before':>11} {'obj after':>10} "
+          f"{'cycle s':>15} {'wall s':>7}")
+    for name, (prog, cfg) in EXAMPLES.items():
+        r = run_example(name, prog, cfg, iterations)
+        examples[name] = r
+        print(f"{name:<16} {r['free']:>4} {r['iterations']:>5} {r['stop']:>10} {r['objective_before']:11.4f} "
+              f"{r['objective_after']:10.4f} {r['cycle_time_before']:6.2f} -> {r['cycle_time_after']:5.2f} "
+              f"{r['wall_s']:7.2f}")
+    out = {"outer_iteration_s": round(outer, 4), "forward_s": round(f_med, 4), "backward_s": round(b_med, 4),
+           "examples": {n: {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v)
+                            for k, v in r.items() if k in ("objective_before", "objective_after", "wall_s")}
+                        for n, r in examples.items()}}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Writing results back: value edits, generated via-point blocks, the output text."""

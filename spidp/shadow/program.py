@@ -1,0 +1,234 @@
+"""The shadow program: the executed statements of a program, each bound to its shadow skill.
+
+``ShadowProgram.build`` walks the program as the controller would run one cycle of it: the
+entry body in order, calls of user functions inlined, ``while`` bodies once, the first branch
+of an ``if``; ``def``/``thread``/``sec`` bodies run only where they are called, threads never
+(they run beside the program and cannot be predicted). Each executed call gets its skill from
+the registry (or the opaque step) and the sources of its arguments: a program parameter, a
+literal constant, or unknown (computed at run time). ``forward`` chains the skills from a start
+state and returns the whole predicted trajectory.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Collection, Mapping
+
+import torch
+from torch import Tensor
+
+from spidp.lang import ir
+from spidp.lang.diagnostics import SpidpError
+from spidp.params.find import Parameter
+from spidp.planner.lie import vec_to_pose
+from spidp.params.signatures import SignatureTable, bind
+from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
+
+MAX_CALL_DEPTH = 32
+
+
+@dataclass
+class BoundStatement:
+    stmt: Statement
+    skill: ShadowSkill
+    params: dict[str, Parameter]     # slot -> parameter
+    constants: dict[str, Any]        # slot -> literal Python value
+    opaque: bool
+
+
+@dataclass
+class ProgramTrajectory:
+    """The predicted trajectory of one program cycle, batched over K parameter sets."""
+
+    segments: list[SkillOutput]
+    statements: list[BoundStatement]
+    starts: Tensor       # (K, S) start time of each statement (s)
+    durations: Tensor    # (K, S)
+
+    @property
+    def cycle_time(self) -> Tensor:
+        return self.durations.sum(-1)
+
+    @property
+    def success(self) -> Tensor:
+        """Probability that every statement succeeds (K,)."""
+        return torch.stack([s.success for s in self.segments], -1).prod(-1)
+
+    def times(self) -> list[Tensor]:
+        """Per segment, the time stamps (K, N) of its samples."""
+        out = []
+        for j, seg in enumerate(self.segments):
+            n = seg.q.shape[1]
+            s = torch.linspace(0.0, 1.0, n, dtype=seg.q.dtype, device=seg.q.device)
+            out.append(self.starts[:, j:j + 1] + s[None] * self.durations[:, j:j + 1])
+        return out
+
+
+def executed_calls(program: ir.Program, mapped: frozenset[str] = frozenset(),
+                   known: Collection[str] | None = None) -> list[tuple[int, ir.Call]]:
+    """The statement calls of one program cycle, in execution order, with their index in
+    ``program.calls()``.
+
+    ``mapped`` names functions that stand for a skill (config mappings of user functions):
+    they are executed as one statement, never inlined, even where the program defines them.
+    An assignment whose value is a call of a known skill (``known``, default the registered
+    skills) or of a mapped function (``found = spiral_search(...)``) is an executed statement
+    too. Calls inside spidp's generated blocks (``Program.generated``) are skipped."""
+    index = {id(c): i for i, c in enumerate(program.calls())}
+    if known is None:
+        from spidp.plugins.manager import skills as registered
+        known = set(registered())
+    generated = program.generated
+    funcs: dict[str, ir.FuncDef] = {}
+    for node in program.walk():
+        if isinstance(node, ir.FuncDef) and node.kind in ("def", "sub"):
+            funcs.setdefault(node.name, node)
+    out: list[tuple[int, ir.Call]] = []
+
+    def statement_call(stmt) -> ir.Call | None:
+        if isinstance(stmt, ir.ExprStmt) and isinstance(stmt.expr, ir.Call):
+            return stmt.expr
+        if isinstance(stmt, ir.Assign) and isinstance(stmt.value, ir.Call) \
+                and (stmt.value.name in mapped or stmt.value.name in known):
+            return stmt.value
+        return None
+
+    def run(body: list, depth: int) -> None:
+        for stmt in body:
+            if generated and generated.contains(stmt.span.start):
+                continue
+            call = statement_call(stmt)
+            if call is not None:
+                target = None if call.name in mapped else funcs.get(call.name)
+                if target is not None and depth < MAX_CALL_DEPTH:
+                    run(target.body, depth + 1)
+                else:
+                    out.append((index[id(call)], call))
+            elif isinstance(stmt, ir.While):
+                run(stmt.body, depth)
+            elif isinstance(stmt, ir.If) and stmt.branches:
+                run(stmt.branches[0].body, depth)
+
+    top_runs = any(isinstance(s, (ir.ExprStmt, ir.While, ir.If)) or statement_call(s) is not None
+                   for s in program.body if not (generated and generated.contains(s.span.start)))
+    if top_runs:
+        run(program.body, 0)
+    else:
+        defs = [s for s in program.body if isinstance(s, ir.FuncDef) and s.kind in ("def", "sub")]
+        if defs:
+            run(defs[-1].body, 1)
+    return out
+
+
+def _ik_seed(expr: ir.Node, calls_index: dict[int, int], by_use: dict) -> "Parameter | list | None":
+    """The ``qnear`` of a ``get_inverse_kin(x, qnear=...)`` target: a parameter, a literal list,
+    or None when there is none (or it is computed)."""
+    if not (isinstance(expr, ir.Call) and expr.name == "get_inverse_kin"):
+        return None
+    use = (calls_index[id(expr)], "qnear")
+    if use in by_use:
+        return by_use[use]
+    arg = next((a for a in expr.args if a.keyword == "qnear"), expr.args[1] if len(expr.args) > 1 and
+               expr.args[1].keyword is None else None)
+    if arg is None:
+        return None
+    try:
+        return ir.literal_value(arg.value)
+    except ValueError:
+        return None
+
+
+def tensor_value(param: Parameter, flat: Tensor) -> Tensor:
+    """Turn a parameter's flat values (K, size) into what skills take: a pose (K, 4, 4), a vector
+    (K, n) or a scalar (K,)."""
+    if param.kind == "pose":
+        return vec_to_pose(flat)
+    if param.kind in ("scalar", "int") or param.size == 1:
+        return flat[:, 0]
+    return flat
+
+
+class ShadowProgram:
+    """A program's executed statements bound to shadow skills, ready for ``forward``."""
+
+    def __init__(self, program: ir.Program, params: list[Parameter], statements: list[BoundStatement],
+                 ctx: SkillContext) -> None:
+        self.program = program
+        self.params = params
+        self.statements = statements
+        self.ctx = ctx
+
+    @classmethod
+    def build(cls, program: ir.Program, params: list[Parameter], skills: Mapping[str, ShadowSkill],
+              table: SignatureTable, ctx: SkillContext, opaque: ShadowSkill,
+              options: Mapping[int, dict] | None = None,
+              mapped: frozenset[str] = frozenset()) -> "ShadowProgram":
+        """Bind every executed call. ``options`` maps call indices to statement options
+        (``planned``, ``demo``) from annotations or the config; ``mapped`` names user functions
+        that stand for a skill (not inlined, see ``executed_calls``)."""
+        by_use = {use: p for p in params for use in p.uses}
+        calls_index = {id(c): i for i, c in enumerate(program.calls())}
+        base_dir = str(Path(program.source.name).parent)  # relative file arguments (a demonstration CSV)
+        bound = []
+        for index, call in executed_calls(program, frozenset(mapped), known=set(skills)):
+            line = program.source.line_col(call.span.start)[0]
+            stmt = Statement(index, call.name, line,
+                             {"base_dir": base_dir, **(options or {}).get(index, {})})
+            skill = skills.get(call.name)
+            sig = table.lookup(call.name)
+            if skill is None or sig is None:
+                bound.append(BoundStatement(stmt, opaque, {}, {}, True))
+                continue
+            slots = bind(sig, call, program.source)
+            ps, consts = {}, {}
+            for slot, arg in slots.items():
+                if (index, slot) in by_use:
+                    ps[slot] = by_use[(index, slot)]
+                else:
+                    try:
+                        consts[slot] = ir.literal_value(arg.value)
+                    except ValueError:
+                        pass
+                seed = _ik_seed(arg.value, calls_index, by_use)
+                if seed is not None:  # movej(get_inverse_kin(X_p, qnear=X_q)): the controller's branch choice
+                    (ps if isinstance(seed, Parameter) else consts)["qnear"] = seed
+            bound.append(BoundStatement(stmt, skill, ps, consts, False))
+        return cls(program, params, bound, ctx)
+
+    def arguments(self, b: BoundStatement, values: Mapping[str, Tensor]) -> dict[str, Any]:
+        args: dict[str, Any] = dict(b.constants)
+        for slot, p in b.params.items():
+            if p.name in values:
+                args[slot] = tensor_value(p, values[p.name])
+            elif p.value is not None and p.literals:
+                args[slot] = tensor_value(p, self.ctx.tensor(p.initial()).unsqueeze(0))
+            elif p.value is not None and not p.literals:
+                args[slot] = p.value  # a fixed non-numeric or nested value (string, bool, demonstration)
+            else:
+                args[slot] = None
+        for slot, value in list(args.items()):
+            if isinstance(value, list) and value and all(isinstance(v, (int, float)) for v in value):
+                t = self.ctx.tensor(value).unsqueeze(0)
+                args[slot] = vec_to_pose(t) if len(value) == 6 and self._is_pose_slot(b, slot) else t
+        return args
+
+    @staticmethod
+    def _is_pose_slot(b: BoundStatement, slot: str) -> bool:
+        return slot in ("pose", "target", "pose_to", "pose_via")
+
+    def forward(self, values: Mapping[str, Tensor], start_q: Tensor) -> ProgramTrajectory:
+        """Chain every statement from ``start_q`` (K, dof); ``values`` maps free parameter names
+        to their flat values (K, size)."""
+        state = RobotState(start_q)
+        segments = []
+        for b in self.statements:
+            try:
+                out = b.skill(b.stmt, self.arguments(b, values), state, self.ctx)
+            except SpidpError:
+                raise
+            segments.append(out)
+            state = out.end
+        durations = torch.stack([s.duration.expand(start_q.shape[0]) for s in segments], -1) if segments \
+            else start_q.new_zeros(start_q.shape[0], 0)
+        starts = torch.cumsum(durations, -1) - durations
+        return ProgramTrajectory(segments, self.statements, starts, durations)
