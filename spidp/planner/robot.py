@@ -257,6 +257,8 @@ class Attachment:
                           self.radii.to(device=device, dtype=dtype))
 
 
+TOOL_LINK = "tool"  # the link name of the spheres of the flange-mounted tool
+
 UR5_DH = (0.089159, -0.425, -0.39225, 0.10915, 0.09465, 0.0823)  # d1, a2, a3, d4, d5, d6 (m), UR CB3
 
 
@@ -336,7 +338,7 @@ class Robot:
     def __init__(self, name: str, joint_names: list[str], lower: Tensor, upper: Tensor, max_velocity: Tensor,
                  fused: _FusedChain, spheres: SphereSet, tcp_offset: Tensor, chain=None,
                  end_link: str = "", analytic_dh: tuple[float, ...] | None = None,
-                 urdf: tuple[Path, str | None] | None = None) -> None:
+                 urdf: tuple[Path, str | None] | None = None, tool=None) -> None:
         self.name = name
         self.joint_names = list(joint_names)
         self.dof = len(joint_names)
@@ -361,6 +363,17 @@ class Robot:
             local.append(off[:3, :3] @ center + off[:3, 3])
             radii.append(radius)
             names.append(link)
+        # Tool spheres are given in the flange frame: they ride on the last joint's frame, placed
+        # there through the chain's end offset (last joint -> flange), like any link sphere.
+        self.tool = tool
+        if tool is not None:
+            post = fused.post.to(tcp_offset)
+            centers = torch.as_tensor(tool.centers).to(tcp_offset).reshape(-1, 3)
+            for center, radius in zip(centers, torch.as_tensor(tool.radii).to(tcp_offset).reshape(-1)):
+                frame_idx.append(self.dof - 1)
+                local.append(post[:3, :3] @ center + post[:3, 3])
+                radii.append(radius)
+                names.append(TOOL_LINK)
         self.sphere_link_names = names
         self.n_spheres = len(names)
         ref = tcp_offset
@@ -426,7 +439,7 @@ class Robot:
         args = dict(name=self.name, joint_names=self.joint_names, lower=self.lower, upper=self.upper,
                     max_velocity=self.max_velocity, fused=self._fused, spheres=self._sphere_set,
                     tcp_offset=self.tcp_offset, chain=self._chain, end_link=self.end_link,
-                    analytic_dh=self.analytic_dh, urdf=self._urdf)
+                    analytic_dh=self.analytic_dh, urdf=self._urdf, tool=self.tool)
         args.update(changes)
         return Robot(**args)
 
@@ -442,6 +455,13 @@ class Robot:
     def with_tcp(self, tcp_offset: Tensor) -> "Robot":
         """A copy whose TCP is ``flange @ tcp_offset`` (4x4, e.g. from URScript set_tcp)."""
         return self._copy(tcp_offset=tcp_offset.to(self.tcp_offset))
+
+    def with_tool(self, tool) -> "Robot":
+        """A copy carrying ``tool`` on its flange: an object with ``centers`` (A, 3, flange frame)
+        and ``radii`` (A,) of spheres covering it (``spidp.planner.tool.Tool``). Its spheres join
+        the robot's own under the link name ``"tool"``, so the planner and every check see them;
+        ``robot.tool`` keeps the object for checks of its exact geometry. ``None`` removes it."""
+        return self._copy(tool=tool)
 
     # ----------------------------------------------------------------------------- kinematics
     def _consts(self, q: Tensor) -> _FusedChain:
