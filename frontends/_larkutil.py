@@ -4,6 +4,8 @@ exceptions into spidp ``ParseError``s that point at the offending text.
 The API is small on purpose:
 
 - ``load_grammar(filename)``: the text of ``spidp/grammars/<filename>``;
+- ``parser_cache(filename)``: where Lark keeps the analysed grammar between runs (building the
+  LALR tables is most of the time of a short run);
 - ``terminal_names(lark, overrides)``: a map from Lark terminal names (``RPAR``, ``__ANON_3``)
   to what a user reads (``')'``, ``a name``);
 - ``to_parse_error(exc, source, names, block_openers)``: the ``ParseError`` for a Lark
@@ -12,7 +14,9 @@ The API is small on purpose:
 """
 from __future__ import annotations
 
+import os
 from importlib import resources
+from pathlib import Path
 from typing import Iterable, Mapping
 
 from lark import Lark, Token
@@ -28,6 +32,19 @@ _MAX_SHOWN = 30  # characters of an offending token quoted in a message
 def load_grammar(filename: str) -> str:
     """Read a grammar shipped as package data in ``spidp.grammars``."""
     return resources.files("spidp.grammars").joinpath(filename).read_text(encoding="utf-8")
+
+
+def parser_cache(filename: str) -> str | bool:
+    """A cache file for Lark's ``cache=`` option (``$SPIDP_CACHE_DIR/lark`` or
+    ``~/.cache/spidp/lark``); Lark checks the grammar's hash in it and rebuilds a stale one.
+    ``False`` (no cache) when that folder cannot be made."""
+    env = os.environ.get("SPIDP_CACHE_DIR")
+    folder = (Path(env) if env else Path.home() / ".cache" / "spidp") / "lark"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return str(folder / f"{filename}.cache")
 
 
 def terminal_names(lark: Lark, overrides: Mapping[str, str]) -> dict[str, str]:

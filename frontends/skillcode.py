@@ -18,6 +18,8 @@ from spidp.lang import ir
 from spidp.lang.diagnostics import ParseError
 from spidp.lang.source import SourceText, Span
 
+from ._larkutil import parser_cache
+
 LANGUAGE = "skillcode"
 EXTENSIONS = (".spi",)
 MAX_NESTING = 32  # brackets deeper than this are refused instead of exhausting the stack
@@ -66,7 +68,7 @@ def _collect_comment(token: Token) -> Token:
 @functools.lru_cache(maxsize=1)
 def _parser() -> Lark:
     grammar = resources.files("spidp.grammars").joinpath("skillcode.lark").read_text("utf-8")
-    return Lark(grammar, parser="lalr", lexer="basic", propagate_positions=True,
+    return Lark(grammar, parser="lalr", lexer="basic", propagate_positions=True, cache=parser_cache("skillcode.lark"),
                 maybe_placeholders=False, postlex=_BracketNewlines(),
                 lexer_callbacks={"COMMENT": _collect_comment})
 

@@ -34,7 +34,7 @@ from spidp.lang import ir
 from spidp.lang.diagnostics import ParseError
 from spidp.lang.source import SourceText, Span
 
-from ._larkutil import load_grammar, terminal_names, to_parse_error
+from ._larkutil import load_grammar, parser_cache, terminal_names, to_parse_error
 
 EXTENSIONS = (".script", ".urscript", ".urp.script")
 LANGUAGE = "urscript"
@@ -351,7 +351,7 @@ def _get_parser() -> Lark:
         with _lock:
             if _parser is None:
                 lark = Lark(load_grammar("urscript.lark"), parser="lalr", lexer="contextual",
-                            keep_all_tokens=True, maybe_placeholders=True,
+                            keep_all_tokens=True, maybe_placeholders=True, cache=parser_cache("urscript.lark"),
                             transformer=_builder,
                             lexer_callbacks={"COMMENT": _builder.on_comment})
                 _names = terminal_names(lark, _FRIENDLY)

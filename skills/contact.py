@@ -33,26 +33,12 @@ from torch import Tensor
 from spidp.shadow.ikgrad import solve_ik
 from spidp.shadow.profile import trapezoid_duration
 from spidp.params.signatures import default_table
+from spidp.params.task import SKILL_TASK_DEFAULTS
 from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
 
 _TABLE = default_table()
 
-TASK_DEFAULTS = {
-    "hole_sigma": 0.001,          # m, isotropic in-plane std. dev. of the hole position
-    "position_uncertainty": 0.0,  # m, the part is offset uniformly by up to +- this along
-    "uncertainty_axis": [1.0, 0.0, 0.0],  # ... this axis (a linear axis)
-    "capture_clearance": 0.001,   # m, the peg drops in when it passes this close to the hole
-    "search_force_min": 5.0,      # N, below this the peg slides over the hole
-    "search_force_per_speed": 400.0,  # N per m/s: a faster search needs more force to drop in
-    "search_force_max": 40.0,     # N, above this stick-slip stalls the search
-    "insert_force_min": 8.0,      # N
-    "insert_force_max": 45.0,     # N, jamming above
-    "insert_speed_max": 0.03,     # m/s
-    "place_force_min": 2.0,       # N
-    "place_force_max": 25.0,      # N, damage above (a wine glass wants less)
-    "place_settle": 0.2,          # s
-    "monte_carlo_samples": 64,
-}
+TASK_DEFAULTS = SKILL_TASK_DEFAULTS  # the shadow skills' task defaults (spidp.params.task)
 
 
 def task_value(ctx: SkillContext, key: str):
@@ -68,10 +54,7 @@ def _scalar(args, name: str, ctx: SkillContext, k: int) -> Tensor:
 
 
 class SpiralSearch(ShadowSkill):
-    names = ("SpiralSearch",)
     signatures = (_TABLE.lookup("SpiralSearch"),)
-    bounds = {"spiral_extents": (0.001, 0.02), "contact_force": (1.0, 60.0), "pitch": (0.0002, 0.005),
-              "speed": (0.001, 0.05)}
     doc = "Archimedean spiral search under hole-position uncertainty"
 
     def hole_samples(self, ctx: SkillContext, centre: Tensor, index: int = 0) -> Tensor:
@@ -141,9 +124,7 @@ class SpiralSearch(ShadowSkill):
 
 
 class Insert(ShadowSkill):
-    names = ("Insert",)
     signatures = (_TABLE.lookup("Insert"),)
-    bounds = {"depth": ("rel", 0.0), "pushing_force": (1.0, 80.0), "speed": (0.001, 0.05)}
     doc = "force-controlled insertion along the tool axis"
 
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
@@ -169,9 +150,7 @@ class Insert(ShadowSkill):
 
 
 class Place(ShadowSkill):
-    names = ("Place",)
     signatures = (_TABLE.lookup("Place"),)
-    bounds = {"force": (0.5, 40.0), "speed": (0.005, 0.1)}
     doc = "move to the target, then descend under force control until contact"
 
     def support_gap(self, pose: Tensor, state: RobotState, ctx: SkillContext) -> Tensor:

@@ -29,9 +29,7 @@ def task_object(ctx: SkillContext) -> tuple[str, Attachment]:
 
 
 class Grasp(ShadowSkill):
-    names = ("Grasp",)
     signatures = (_TABLE.lookup("Grasp"),)
-    bounds = {"width": ("rel", 0.0), "force": (5.0, 100.0)}
     doc = "close the gripper and attach the task object"
 
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
@@ -41,7 +39,6 @@ class Grasp(ShadowSkill):
 
 
 class Release(ShadowSkill):
-    names = ("Release",)
     signatures = (_TABLE.lookup("Release"),)
     doc = "open the gripper and detach the held object"
 

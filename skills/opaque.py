@@ -18,9 +18,7 @@ class Opaque(ShadowSkill):
 
 
 class Sleep(ShadowSkill):
-    names = ("sleep",)
     signatures = (_TABLE.lookup("sleep"),)
-    bounds = {"t": ("rel", 0.0)}
     doc = "wait t seconds"
 
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:

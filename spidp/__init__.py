@@ -3,6 +3,16 @@
 A program is parsed into an IR whose literals know their source spans, its parameters are
 optimized through a differentiable shadow program, and the optimized numbers are spliced back
 into the original text.
+
+The public API does what ``spidp-transpile`` does::
+
+    import spidp
+    job = spidp.load_job("prog.script", spidp.JobOptions(config="prog.toml"))
+    result = job.optimize()
+    result.write()            # the program, report, plots and 3D view, together
+
+Plugin authors need ``spidp.hookimpl`` and the modules ``spidp.skill``, ``spidp.signatures``
+and ``spidp.ir``. Names are imported on first use, so ``import spidp`` stays fast.
 """
 from importlib.metadata import PackageNotFoundError, version as _version
 
@@ -13,4 +23,16 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 from spidp.plugins.hookspecs import hookimpl  # noqa: E402  (the one import plugin authors need)
 
-__all__ = ["__version__", "hookimpl"]
+_LAZY = {
+    "load_job": "spidp.app.job", "JobOptions": "spidp.app.job", "Job": "spidp.app.job",
+    "JobResult": "spidp.app.run",
+}
+
+__all__ = ["__version__", "hookimpl", *_LAZY]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'spidp' has no attribute {name!r}")

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from spidp.emit.values import emit
+from spidp.params.defaults import HOME_Q
 
 
 @dataclass(frozen=True)
@@ -111,7 +112,6 @@ def emit_with_values(program_path: str | os.PathLike[str], values: Mapping[str, 
 
 
 # ---------------------------------------------------------------- golden tests of a shadow skill
-UR5_HOME = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 
 
 def pose(x: float, y: float, z: float, rx: float, ry: float, rz: float):
@@ -122,7 +122,7 @@ def pose(x: float, y: float, z: float, rx: float, ry: float, rz: float):
     return vec_to_pose(torch.tensor([[x, y, z, rx, ry, rz]], dtype=torch.float64))
 
 
-def skill_record(skill, args: Mapping[str, Any], start_q: Sequence[float] = UR5_HOME,
+def skill_record(skill, args: Mapping[str, Any], start_q: Sequence[float] = HOME_Q,
                  task: Mapping[str, Any] | None = None, samples: int = 8, decimals: int = 6) -> bytes:
     """Run ``skill`` once on the shipped UR5 and return a stable JSON record of its prediction:
     duration, success, end configuration and the TCP positions of ``samples`` steps, rounded to
@@ -139,7 +139,7 @@ def skill_record(skill, args: Mapping[str, Any], start_q: Sequence[float] = UR5_
     tensors = {k: (v if isinstance(v, torch.Tensor) or isinstance(v, (str, bool))
                    else torch.as_tensor(v, dtype=torch.float64)) for k, v in args.items()}
     state = RobotState(torch.as_tensor([list(start_q)], dtype=torch.float64))
-    name = skill.names[0] if skill.names else "statement"
+    name = (skill.statement_names() or ("statement",))[0]
     with torch.no_grad():
         out = skill(Statement(0, name, 1), tensors, state, ctx)
     r = lambda t: [round(float(v), decimals) + 0.0 for v in t.reshape(-1)]  # noqa: E731  (+0.0: no -0.0)

@@ -10,7 +10,7 @@ import pytest
 import spidp
 from spidp import hookimpl
 from spidp.plugins import hookspecs, manager as plugins
-from spidp.app.cli import default_output_path
+from spidp.app.job import default_output_path
 from spidp.lang.diagnostics import ConfigError
 from spidp.testing import run_cli
 
@@ -46,7 +46,9 @@ def test_version() -> None:
 
 def test_default_output_is_next_to_the_input_and_byte_identical(prog: Path) -> None:
     result = run_cli([str(prog)])
-    assert (result.exit_code, result.stderr) == (0, "")
+    assert result.exit_code == 0
+    assert result.stderr == ("nothing to optimize (no free parameters, no planned motions)\n"
+                             "no collision check was made: no scene was given\n")
     out = prog.with_name("prog.optimized.script")
     assert out.read_bytes() == prog.read_bytes() == PROGRAM.encode()
 
@@ -101,7 +103,8 @@ def test_config_makes_a_parameter_free(prog: Path, tmp_path: Path) -> None:
 
 def test_diff_of_an_unchanged_program_is_empty_and_writes_nothing(prog: Path, tmp_path: Path) -> None:
     result = run_cli([str(prog), "--diff"])
-    assert (result.exit_code, result.stdout, result.stderr) == (0, "", "")
+    assert (result.exit_code, result.stdout) == (0, "")
+    assert "no collision check was made" in result.stderr
     assert files(tmp_path) == {"prog.script"}
 
 

@@ -85,7 +85,8 @@ def test_spiral_search_signature_follows_the_def_and_the_skill_slots():
     assert all(s.default is REQUIRED for s in sig.slots)
     w = wrappers["spiral_search"]
     assert isinstance(w, MappedSkill) and w.names == ("spiral_search",) and w.signatures == (sig,)
-    assert w.bounds == {"max_radius": SpiralSearch.bounds["spiral_extents"], "pitch": SpiralSearch.bounds["pitch"]}
+    assert w.bounds == {"max_radius": SpiralSearch().default_bounds("spiral_extents"),
+                        "pitch": SpiralSearch().default_bounds("pitch")}
 
 
 def test_literal_arguments_of_the_mapped_def_become_parameters_of_the_right_kinds():
@@ -188,8 +189,8 @@ def test_gripper_io_dispatches_on_the_literal_arguments():
     assert opened.end.holding is None and opened.end.attachment is None
     other = w(Statement(5, "set_standard_digital_out", 31), {"n": 1, "b": True}, close.end, c)
     assert other.duration.tolist() == [0.0, 0.0] and other.end.holding == "cup"   # no case: opaque
-    assert isinstance(w.case_for({"n": 0, "b": True}).skill, Grasp)
-    assert isinstance(w.case_for({"n": 0, "b": False}).skill, Release)
+    assert isinstance(w.case_for({"n": 0, "b": True}).skill.impl, Grasp)
+    assert isinstance(w.case_for({"n": 0, "b": False}).skill.impl, Release)
     # through the parameter finder the pins stay fixed
     params = {p.name: p for p in find_parameters(program, None, table_with(sigs))}
     assert not params["set_standard_digital_out[1].n"].optimizable

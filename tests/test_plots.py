@@ -1,4 +1,5 @@
-"""--plot DIR (spidp.plots.write_plots) and --viz FILE.html (spidp.viz.write_viz)."""
+"""--plot DIR (spidp.app.plots.plot_files) and --viz FILE.html (spidp.app.viz.viz_html), written
+through spidp.app.outputs.commit as a job writes them."""
 from __future__ import annotations
 
 import base64
@@ -13,13 +14,12 @@ import pytest
 import torch
 import trimesh
 
-from spidp.params.config import load_config
-from spidp.frontends import skillcode
-from spidp.optimize.optimizer import optimize
-from spidp.app.job import prepare
+from spidp.app.outputs import commit
+from spidp.optimize.optimizer import OptimizerConfig, optimize
+from spidp.app.job import JobOptions, load_job
 from spidp.planner.scene import Obstacle, Scene, make_pose, rotvec_to_matrix
-from spidp.app.plots import DPI, PLANNED_HIGHLIGHT, before_after, skill_colours, write_plots
-from spidp.app.viz import Z_UP_TO_Y_UP, obstacle_mesh, write_viz
+from spidp.app.plots import DPI, PLANNED_HIGHLIGHT, before_after, plot_files, skill_colours
+from spidp.app.viz import Z_UP_TO_Y_UP, obstacle_mesh, viz_html
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "peg_in_hole.spi"
@@ -37,10 +37,10 @@ def run():
     text = EXAMPLE.read_text()
     text = text.replace("depth = 0.02", "depth = 0.02\n" + ABOVE)
     text = text.replace("MoveArm(approach_pose, planned=true)", "MoveArm(above, planned=true)\nMoveArm(approach_pose)")
-    program = skillcode.parse(text, str(EXAMPLE))
-    config = load_config(ROOT / "examples" / "peg_in_hole.toml")
-    job = prepare(program, config, optimizer_overrides={"iterations": 2, "progress": False})
-    result = optimize(job.shadow, job.free, job.start_q, job.weights, job.objectives, job.optimizer)
+    job = load_job(EXAMPLE, JobOptions(config=ROOT / "examples" / "peg_in_hole.toml", iterations=2,
+                                       write_program=False), text=text)
+    result = optimize(job.world().shadow, job.free, job.world().start_q, job.weights, job.world().objectives,
+                      OptimizerConfig(**job.optimizer))
     return job, result
 
 
@@ -59,7 +59,7 @@ def _has_colour(img: np.ndarray, hex_colour: str, tol: float = 0.06) -> int:
 def test_write_plots_writes_two_valid_pngs(run, tmp_path):
     job, result = run
     out = tmp_path / "plots" / "nested"           # created on demand
-    paths = write_plots(out, job, result)
+    paths = commit({out / name: data for name, data in plot_files(job, result).items()})
     assert [p.name for p in paths] == ["convergence.png", "tcp_path.png"]
     assert all(p.parent == out for p in paths)
     conv, tcp = (_read_png(p) for p in paths)
@@ -69,28 +69,28 @@ def test_write_plots_writes_two_valid_pngs(run, tmp_path):
     # the planned motions under their highlight
     assert _has_colour(conv, "#2a9d2a") > 500
     assert _has_colour(conv, "#9a9a9a") > 500
-    names = [b.stmt.name for b in job.shadow.statements]
+    names = [b.stmt.name for b in job.world().shadow.statements]
     assert _has_colour(tcp, skill_colours(names)["MoveArm"]) > 200
     alpha, rgb = PLANNED_HIGHLIGHT["alpha"], [int(PLANNED_HIGHLIGHT["color"][i:i + 2], 16) / 255 for i in (1, 3, 5)]
     blended = "#" + "".join(f"{round(255 * (1 - alpha * (1 - c))):02x}" for c in rgb)   # over white
     assert _has_colour(tcp, blended) > 200
     # atomic writes leave no temporary files, and a second run replaces the figures
     assert sorted(p.name for p in out.iterdir()) == ["convergence.png", "tcp_path.png"]
-    assert write_plots(out, job, result) == paths
+    assert commit({out / name: data for name, data in plot_files(job, result).items()}) == paths
     assert sorted(p.name for p in out.iterdir()) == ["convergence.png", "tcp_path.png"]
 
 
 def test_before_and_after_paths_follow_the_parameters(run):
     job, result = run
     (before, _), (after, traj) = before_after(job, result)
-    assert [s.name for s in before] == [b.stmt.name for b in job.shadow.statements]
+    assert [s.name for s in before] == [b.stmt.name for b in job.world().shadow.statements]
     assert [s.planned for s in after] == [seg.plan is not None for seg in traj.segments]
     assert any(s.planned for s in after)
-    start = job.shadow.ctx.robot.tcp_pose(job.start_q[None])[0, :3, 3].numpy()
+    start = job.world().shadow.ctx.robot.tcp_pose(job.world().start_q[None])[0, :3, 3].numpy()
     np.testing.assert_allclose(before[0].xyz[0], start, atol=1e-9)
     np.testing.assert_allclose(after[0].xyz[0], start, atol=1e-9)
     # the move to approach_pose ends on the pose given: the initial one before, the optimized one after
-    i = next(k for k, b in enumerate(job.shadow.statements)
+    i = next(k for k, b in enumerate(job.world().shadow.statements)
              if any(p.name == "approach_pose" for p in b.params.values()))
     # (a planned motion ends within a fraction of a millimetre of its goal)
     x0, x1 = (np.array(r["approach_pose"][:3]) for r in (result.initial, result.values))
@@ -108,18 +108,18 @@ def _page(path: Path):
 
 def test_write_viz_is_a_self_contained_page_with_scene_robot_and_paths(run, tmp_path):
     job, result = run
-    path = write_viz(tmp_path / "view.html", job, result)
-    assert path == tmp_path / "view.html"
+    path = tmp_path / "view.html"
+    assert commit({path: viz_html(job, result)}) == [path]
     text, data, glb = _page(path)
     assert text.lstrip().lower().startswith("<!doctype html>")
     assert "THREE" in text and "GLTFLoader" in text                  # three.js is inlined
     assert not re.search(r"<script[^>]+src=", text)                    # nothing is fetched
     assert not re.search(r"""(?:src|href)\s*=\s*["']?(?:https?:)?//""", text)
     assert not re.search(r"""(?:import|fetch|load)\(\s*["']https?://""", text)
-    for o in job.scene.obstacles:
+    for o in job.world().scene.obstacles:
         assert f'<span class="spidp-obstacle">{o.name}</span>' in text
         assert o.name in glb.geometry
-    assert [o["name"] for o in data["obstacles"]] == [o.name for o in job.scene.obstacles]
+    assert [o["name"] for o in data["obstacles"]] == [o.name for o in job.world().scene.obstacles]
     for name in ("robot_start", "robot_end", "tcp_before", "tcp_after"):
         assert name in glb.geometry
     before, after = (np.array(data["paths"][k]["points"]) for k in ("tcp_before", "tcp_after"))
@@ -128,12 +128,12 @@ def test_write_viz_is_a_self_contained_page_with_scene_robot_and_paths(run, tmp_
     assert np.abs(before - after).max() > 1e-4
     assert [s["planned"] for s in data["paths"]["tcp_after"]["segments"]].count(True) >= 1
     # the exported geometry is in the viewer's y-up frame: the engine block's bounds, mapped back
-    block = obstacle_mesh(job.scene.obstacle("engine_block"))
+    block = obstacle_mesh(job.world().scene.obstacle("engine_block"))
     back = trimesh.transform_points(glb.geometry["engine_block"].vertices, np.linalg.inv(Z_UP_TO_Y_UP))
     np.testing.assert_allclose(back.min(0), block.bounds[0], atol=1e-5)
     np.testing.assert_allclose(back.max(0), block.bounds[1], atol=1e-5)
     # the robot at start: its collision spheres surround the sphere centres of the start configuration
-    centers, radii = job.shadow.ctx.robot.spheres(job.start_q)
+    centers, radii = job.world().shadow.ctx.robot.spheres(job.world().start_q)
     lo = (centers - radii[:, None]).min(0).values.numpy()
     hi = (centers + radii[:, None]).max(0).values.numpy()
     start = trimesh.transform_points(glb.geometry["robot_start"].vertices, np.linalg.inv(Z_UP_TO_Y_UP))
@@ -143,7 +143,7 @@ def test_write_viz_is_a_self_contained_page_with_scene_robot_and_paths(run, tmp_
 
 def test_every_obstacle_kind_becomes_a_mesh_in_the_view(run, tmp_path):
     job, result = run
-    block = job.scene.obstacle("engine_block")
+    block = job.world().scene.obstacle("engine_block")
     rot = rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2]))
     obstacles = [
         Obstacle("crate", "box", make_pose((0.5, 0.0, 0.1), rot), (0.2, 0.4, 0.2)),
@@ -158,8 +158,10 @@ def test_every_obstacle_kind_becomes_a_mesh_in_the_view(run, tmp_path):
     np.testing.assert_allclose(meshes["post"].bounds, [[-0.43, 0.37, 0.0], [-0.37, 0.43, 0.5]], atol=1e-9)
     assert meshes["floor"].bounds[1][2] == pytest.approx(-0.06)  # the top face is the plane
     assert meshes["block_copy"].volume == pytest.approx(block.mesh.volume)
-    job2 = dataclasses.replace(job, scene=Scene("all_kinds", obstacles))
-    text, data, glb = _page(write_viz(tmp_path / "sub" / "kinds.html", job2, result))
+    job2 = dataclasses.replace(job, _world=dataclasses.replace(job.world(), scene=Scene("all_kinds", obstacles)))
+    path = tmp_path / "sub" / "kinds.html"
+    commit({path: viz_html(job2, result)})
+    text, data, glb = _page(path)
     for o in obstacles:
         assert f'<span class="spidp-obstacle">{o.name}</span> ({o.kind})' in text
         assert o.name in glb.geometry

@@ -93,7 +93,7 @@ def test_list_plugins_shows_the_plugin_its_version_skill_and_objective(installed
     assert rows[PLUGIN] == {"plugin": PLUGIN, "distribution": DIST, "version": "0.3.1",
                             "frontends": [], "skills": ["Dispense"], "objectives": ["dispense_time"]}
     # the built-ins are still there (row order is not asserted: plugin_listing iterates a set)
-    assert {"spidp.plugins.builtin_frontends", "spidp.skills.builtin", "spidp.shadow.objectives"} < set(rows)
+    assert {"spidp.plugins.builtin_frontends", "spidp.skills.builtin", "spidp.plugins.builtin_objectives"} < set(rows)
     text = run_cli(["--list-plugins"]).stdout
     assert f"{PLUGIN} ({DIST} 0.3.1)\n  skills: Dispense\n  objectives: dispense_time" in text
 
@@ -161,10 +161,14 @@ def test_disabled_autoload_hides_the_plugin_and_refuses_its_parameter(
         listed = run_cli([str(plain), "--list-params", "--json"])
         assert listed.exit_code == 0, listed.stderr
         assert [p["name"] for p in json.loads(listed.stdout)] == ["home", "sleep[1].t"]
-        # ... and with nothing free no optimization runs (so the then unknown objective
-        # dispense_time is not even looked up): the program is written unchanged
+        # ... Dispense is listed as an unknown function, and the plugin's objective is unknown
+        # (checked before any work, even with nothing to optimize)
         result = run_cli([str(plain), "-o", str(out), "--iterations", "5", "--objective", "dispense_time=1"])
+        assert result.exit_code == 2 and not out.exists()
+        assert "--objective: unknown objective 'dispense_time'" in result.stderr
+        result = run_cli([str(plain), "-o", str(out), "--iterations", "5"])
         assert result.exit_code == 0, result.stderr
+        assert "Dispense is not a known function: it runs as an opaque step" in result.stderr
         assert out.read_bytes() == plain.read_bytes()
     finally:
         monkeypatch.delenv(plugins.AUTOLOAD_ENV)

@@ -9,7 +9,7 @@ import torch
 from spidp.lang.diagnostics import InfeasibleError
 from spidp.frontends import skillcode, urscript
 from spidp.optimize.optimizer import OptimizerConfig, optimize
-from spidp.app.job import prepare
+from spidp.app.job import JobOptions, load_job
 from spidp.shadow.program import executed_calls
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -98,9 +98,9 @@ textmsg("done")
 
 
 def test_shadow_program_chains_each_skill_from_the_previous_end_state():
-    job = prepare(urscript.parse(CHAIN, "chain.script"))
+    job = load_job("chain.script", JobOptions(write_program=False), text=CHAIN)
     start = torch.tensor([[0.1, -1.5, 1.5, -1.5, -1.5, 0.0]] * 2, dtype=torch.float64)
-    traj = job.shadow.forward({}, start)
+    traj = job.world().shadow.forward({}, start)
     assert [b.stmt.name for b in traj.statements] == ["movej", "movel", "sleep", "movej", "textmsg"]
     assert [b.opaque for b in traj.statements] == [False, False, False, False, True]
     assert torch.allclose(traj.segments[0].q[:, 0], start)
@@ -124,9 +124,9 @@ movel(p[0.3, -0.3, 0.3, 0, 3.1416, 0], a=0.5, v=0.1)
 
 
 def run_opt(text: str = TINY, **cfg):
-    job = prepare(urscript.parse(text, "tiny.script"))
+    job = load_job("tiny.script", JobOptions(write_program=False), text=text)
     config = OptimizerConfig(**{"iterations": 25, "lr": 0.05, "progress": False, **cfg})
-    return job, optimize(job.shadow, job.free, job.start_q, job.weights, job.objectives, config)
+    return job, optimize(job.world().shadow, job.free, job.world().start_q, job.weights, job.world().objectives, config)
 
 
 def test_optimizer_shortens_the_cycle_and_stays_in_bounds():
@@ -163,18 +163,18 @@ def test_initial_value_outside_bounds_is_infeasible():
     with pytest.raises(InfeasibleError, match="exclude its initial value"):
         run_opt(text)
     # ... and by the optimizer itself for bounds set any other way
-    job = prepare(urscript.parse(TINY, "tiny.script"))
+    job = load_job("tiny.script", JobOptions(write_program=False), text=TINY)
     v = next(p for p in job.free if p.name == "movel[1].v")
     v.bounds = ([0.2], [0.8])
     with pytest.raises(InfeasibleError, match="outside its bounds"):
-        optimize(job.shadow, job.free, job.start_q, job.weights, job.objectives,
+        optimize(job.world().shadow, job.free, job.world().start_q, job.weights, job.world().objectives,
                  OptimizerConfig(iterations=2, progress=False))
 
 
 def test_a_nested_demonstration_literal_reaches_the_skill():
     from spidp.frontends import skillcode
     path = Path(__file__).parent / "fixtures" / "skillcode" / "pick_and_place.spi"
-    job = prepare(skillcode.parse(path.read_text(), str(path)))
-    transfer = next(b for b in job.shadow.statements if b.stmt.name == "Transfer")
-    demo = job.shadow.arguments(transfer, {})["demonstration"]
+    job = load_job(path, JobOptions(write_program=False))
+    transfer = next(b for b in job.world().shadow.statements if b.stmt.name == "Transfer")
+    demo = job.world().shadow.arguments(transfer, {})["demonstration"]
     assert len(demo) == 3 and all(len(q) == 6 for q in demo)

@@ -1,28 +1,24 @@
-"""``spidp-transpile``: read a robot program, find its parameters, write the program back.
+"""``spidp-transpile``: turn the command line into a job, run it, print what happened.
 
-The output always goes through parse -> find_parameters -> emit -> splice, so a run without
-changes proves the round trip: the output is byte for byte the input. Errors are rendered as
-``PROG:LINE:COL: error: ...`` on stderr; no output file is written when anything fails.
+Everything else (reading, checking, optimizing, writing) is the job's (``spidp.app.job``): the
+command line only maps options onto ``JobOptions`` and prints. Errors are rendered as
+``PROG:LINE:COL: error: ...`` on stderr; when anything fails, nothing is written. Ctrl-C while
+loading or during the first iteration exits 130 with one line; after an iteration the best
+result so far is kept, checked and written.
 """
 from __future__ import annotations
 
 import argparse
-import difflib
 import json
 import os
 import sys
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 from spidp import __version__
-from spidp.emit.blocks import Block
-from spidp.emit.writer import render
-from spidp.lang.diagnostics import ConfigError, SpidpError
-from spidp.plugins.manager import frontend_for
-from spidp.lang.source import SourceText, encode_text, write_atomic
+from spidp.lang.diagnostics import SpidpError
 
 PROG = "spidp-transpile"
+EXIT_INTERRUPTED = 130
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,22 +31,31 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-o", "--output", metavar="OUT",
                         help="where to write the result (default: PROG with an '.optimized' "
                              "infix, e.g. prog.optimized.script)")
-    parser.add_argument("--iterations", type=_non_negative_int, default=None, metavar="N",
+    parser.add_argument("--iterations", type=_int_at_least(0), default=None, metavar="N",
                         help="SPI-DP iterations (default: [optimizer] iterations of the config, else 50; "
                              "0 writes the program unchanged)")
     parser.add_argument("--objective", action="append", default=[], metavar="NAME=WEIGHT",
                         help="weight of an objective, e.g. --objective cycle_time=1 --objective success=2 "
                              "(repeatable; see --list-plugins for the names)")
     parser.add_argument("--scene", metavar="FILE", help="scene file (TOML); default: [scene] file of the config")
-    parser.add_argument("--starts", type=_non_negative_int, default=None, metavar="K",
+    parser.add_argument("--robot", metavar="MODEL",
+                        help="the arm: ur3, ur5, ur10, ur3e, ur5e, ur10e, ur16e, ur20, ur30 "
+                             "(default: [robot] model of the config or the scene, else ur5)")
+    parser.add_argument("--starts", type=_int_at_least(1), default=None, metavar="K",
                         help="multi-start: optimize K initializations as one batch, keep the best")
     parser.add_argument("--seed", type=int, default=None, help="random seed (multi-start, task samples)")
-    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate in normalized units")
-    parser.add_argument("--device", default="cpu", help="torch device for the shadow program (cpu or cuda)")
+    parser.add_argument("--lr", type=_positive_float, default=None, help="Adam learning rate in normalized units")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"),
+                        help="torch device for the shadow program")
     parser.add_argument("--report", metavar="FILE.json", help="write a JSON report of the optimization")
     parser.add_argument("--plot", metavar="DIR", help="write PNG plots (convergence, TCP path) into DIR")
     parser.add_argument("--viz", metavar="FILE.html",
                         help="write a 3D view (scene, robot, TCP paths before and after) that opens in a browser")
+    parser.add_argument("--accept-collision", action="append", default=[], metavar="STATEMENT",
+                        help="write the result even though STATEMENT (e.g. movej[4]) is not collision-free; "
+                             "the report and the summary say so (repeatable)")
+    parser.add_argument("--strict", action="store_true",
+                        help="calls of unknown functions are errors instead of notes")
     parser.add_argument("--list-plugins", action="store_true",
                         help="list the loaded plugins with their frontends, skills and objectives")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -69,14 +74,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _non_negative_int(text: str) -> int:
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"must be {lo} or more, got {value}")
+        return value
+    return parse
+
+
+def _positive_float(text: str) -> float:
     try:
-        value = int(text)
+        value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
+
+
+def _weights(items: list[str]) -> dict[str, float]:
+    weights = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            weights[name.strip()] = float(value) if sep else 1.0
+        except ValueError:
+            raise SpidpError(f"--objective {item!r}: the weight must be a number (NAME=WEIGHT)") from None
+    return weights
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -92,17 +120,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SpidpError as err:
         print(err.render(), file=sys.stderr)
         return err.exit_code
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; nothing was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except BrokenPipeError:  # `spidp-transpile ... | head`: the reader left; stop quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
-
-
-@dataclass
-class _Loaded:
-    source: SourceText
-    program: Any
-    params: list[Any]
-    config: Any = None
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -111,108 +134,43 @@ def _run(args: argparse.Namespace) -> int:
         rows = plugin_listing()
         print(json.dumps(rows, indent=2) if args.json else _plugins_table(rows))
         return 0
-    prog = Path(args.program)
-    out = _output_path(prog, args)
-    loaded = _load(prog, args)
+    from spidp.app.job import JobOptions, load_job
+
+    only_print = args.list_params or (args.diff and args.output is None and not args.in_place)
+    options = JobOptions(
+        config=args.config, frontend=args.frontend, scene=args.scene, robot=args.robot,
+        iterations=0 if args.list_params else args.iterations, starts=args.starts, seed=args.seed, lr=args.lr,
+        objective=_weights(args.objective), device=args.device, strict=args.strict,
+        accept=tuple(args.accept_collision), output=args.output, in_place=args.in_place,
+        write_program=not only_print, report=args.report, plot=args.plot, viz=args.viz,
+        progress=not args.no_progress and sys.stderr.isatty())
+    job = load_job(args.program, options)
     if args.list_params:
-        print(_params_json(loaded) if args.json else _params_table(loaded))
+        print(_params_json(job) if args.json else _params_table(job))
         return 0
-    values: dict[str, Any] = {}
-    blocks: list[Block] = []
-    if args.iterations != 0 and any(p.free for p in loaded.params):
-        from spidp.app.run import optimize_program
-        values, blocks = optimize_program(loaded.program, loaded.config, args, loaded.params)
-    text = render(loaded.program, loaded.params, values, blocks)
+    result = job.optimize()
+    if result.summary:
+        print(result.summary, file=sys.stderr)
     if args.diff:
-        sys.stdout.write(_diff(loaded.source.text, text, str(prog), str(out or prog)))
-    if out is not None:
-        try:
-            write_atomic(out, encode_text(text))
-        except OSError as exc:
-            raise SpidpError(f"cannot write {out}: {exc.strerror or exc}", path=str(out)) from exc
+        sys.stdout.write(result.diff())
+    result.write()
     return 0
 
 
-def _output_path(prog: Path, args: argparse.Namespace) -> Path | None:
-    """Where to write, or None for a run that only prints (--diff without -o)."""
-    if args.in_place:
-        if args.output is not None and not _same_file(Path(args.output), prog):
-            raise ConfigError("--in-place and -o name different files; give only one")
-        return prog
-    if args.output is not None:
-        out = Path(args.output)
-        if _same_file(out, prog):
-            raise ConfigError(f"-o {args.output} is the input file; refusing to overwrite it",
-                              notes=["pass --in-place to overwrite the input"])
-        return out
-    if args.diff or args.list_params:
-        return None
-    return default_output_path(prog)
-
-
-def default_output_path(prog: Path) -> Path:
-    """``prog.script`` -> ``prog.optimized.script`` (``prog`` -> ``prog.optimized``)."""
-    return prog.with_name(f"{prog.stem}.optimized{prog.suffix}")
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    if a.exists() and b.exists():
-        return os.path.samefile(a, b)
-    return a.resolve() == b.resolve()
-
-
-def _load(prog: Path, args: argparse.Namespace) -> _Loaded:
-    from spidp.params.config import load_config
-    from spidp.params.find import find_parameters
-
-    if not prog.exists():
-        raise SpidpError("no such file", path=str(prog))
-    if not prog.is_file():
-        raise SpidpError("not a file", path=str(prog))
-    frontend = frontend_for(prog, args.frontend)
-    try:
-        source = SourceText.read(prog)
-    except OSError as exc:
-        raise SpidpError(f"cannot read: {exc.strerror or exc}", path=str(prog)) from exc
-    program = frontend.parse(source.text, str(prog))
-    config = load_config(args.config) if args.config else None
-    from spidp.app.job import skill_tables
-    table = skill_tables(program, config)[0]
-    return _Loaded(source, program, list(find_parameters(program, config, table)), config)
-
-
 # ---------------------------------------------------------------- output formats
-def _param_record(source: SourceText, param: Any) -> dict[str, Any]:
-    line, col = source.line_col(param.span.start)
-    return {
-        "name": param.name,
-        "kind": param.kind,
-        "value": param.value,
-        "unit": param.unit,
-        "line": line,
-        "col": col,
-        "free": bool(param.free),
-        "reason": param.reason,
-        "bounds": param.bounds,
-    }
+def _params_json(job) -> str:
+    from spidp.app.job import param_record
+    from spidp.app.report import finite
+    records = [finite(param_record(job, p)) for p in job.params]
+    return json.dumps(records, indent=2, ensure_ascii=False)
 
 
-def _params_json(loaded: _Loaded) -> str:
-    records = [_param_record(loaded.source, p) for p in loaded.params]
-    return json.dumps(records, indent=2, ensure_ascii=False, default=_json_default)
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, tuple):
-        return list(value)
-    raise TypeError(f"cannot write {type(value).__name__} as JSON")
-
-
-def _params_table(loaded: _Loaded) -> str:
+def _params_table(job) -> str:
+    from spidp.app.job import param_record
     header = ("NAME", "KIND", "VALUE", "AT", "STATUS", "REASON")
     rows = [header]
-    for p in loaded.params:
-        r = _param_record(loaded.source, p)
+    for p in job.params:
+        r = param_record(job, p)
         rows.append((r["name"], str(r["kind"]), _short_value(r["value"], r["unit"]),
                      f"{r['line']}:{r['col']}", "free" if r["free"] else "fixed",
                      str(r["reason"] or "")))
@@ -223,7 +181,7 @@ def _params_table(loaded: _Loaded) -> str:
                      for row in rows).rstrip()
 
 
-def _short_value(value: Any, unit: Any) -> str:
+def _short_value(value, unit) -> str:
     if isinstance(value, (list, tuple)):
         text = "[" + ", ".join(_short_value(v, None) for v in value) + "]"
     elif isinstance(value, float):
@@ -241,14 +199,6 @@ def _plugins_table(rows: list[dict]) -> str:
             if r[kind]:
                 lines.append(f"  {kind}: {', '.join(r[kind])}")
     return "\n".join(lines)
-
-
-def _diff(old: str, new: str, old_name: str, new_name: str) -> str:
-    lines = difflib.unified_diff(old.splitlines(keepends=True), new.splitlines(keepends=True),
-                                 fromfile=old_name, tofile=new_name)
-    text = "".join(line if line.endswith("\n") else line + "\n" for line in lines)
-    # Undecodable input bytes are kept as surrogates; show them as U+FFFD on the terminal.
-    return encode_text(text).decode("utf-8", "replace")
 
 
 if __name__ == "__main__":  # pragma: no cover

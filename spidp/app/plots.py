@@ -20,7 +20,6 @@ import torch
 
 from spidp.optimize.optimizer import OptimizationResult
 from spidp.app.job import Job
-from spidp.lang.source import write_atomic
 
 DPI = 110
 BEFORE_STYLE = {"linestyle": "--", "alpha": 0.55, "linewidth": 1.2}
@@ -42,10 +41,10 @@ class PathSegment:
 
 def program_trajectory(job: Job, values: dict[str, list[float]]):
     """One forward pass of the shadow program (no gradient) for the given free-parameter values."""
-    dev = job.start_q.device
+    dev = job.world().start_q.device
     vals = {name: torch.as_tensor(v, dtype=torch.float64, device=dev).reshape(1, -1) for name, v in values.items()}
     with torch.no_grad():
-        return job.shadow.forward(vals, job.start_q[None])
+        return job.world().shadow.forward(vals, job.world().start_q[None])
 
 
 def tcp_segments(job: Job, values: dict[str, list[float]]) -> tuple[list[PathSegment], object]:
@@ -133,11 +132,11 @@ def convergence_figure(job: Job, result: OptimizationResult):
 
 def _obstacle_rects(job: Job):
     """(name, lo (3,), hi (3,)) axis-aligned bounds of every bounded obstacle of the scene."""
-    if job.scene is None:
+    if job.world().scene is None:
         return []
     from spidp.app.viz import obstacle_mesh
     out = []
-    for o in job.scene.obstacles:
+    for o in job.world().scene.obstacles:
         if o.kind == "plane":
             continue
         lo, hi = obstacle_mesh(o).bounds
@@ -187,15 +186,8 @@ def tcp_path_figure(job: Job, result: OptimizationResult, before=None, after=Non
     return fig
 
 
-def write_plots(out_dir: Path, job: Job, result: OptimizationResult) -> list[Path]:
-    """Write ``convergence.png`` and ``tcp_path.png`` into ``out_dir`` (created if missing);
-    return their paths."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, fig in (("convergence.png", convergence_figure(job, result)),
-                      ("tcp_path.png", tcp_path_figure(job, result))):
-        path = out_dir / name
-        write_atomic(path, _png(fig))
-        written.append(path)
-    return written
+def plot_files(job: Job, result: OptimizationResult) -> dict[str, bytes]:
+    """``convergence.png`` and ``tcp_path.png`` as PNG bytes by file name (written by the job's
+    result together with its other outputs)."""
+    return {"convergence.png": _png(convergence_figure(job, result)),
+            "tcp_path.png": _png(tcp_path_figure(job, result))}

@@ -24,7 +24,7 @@ import trimesh
 
 from spidp.optimize.optimizer import OptimizationResult
 from spidp.app.job import Job
-from spidp.lang.source import encode_text, write_atomic
+from spidp.lang.source import encode_text
 
 PATH_RADIUS = 0.003          # m, the tubes drawn for TCP paths
 PLANE_HALF_EXTENT = 1.0      # m, an (unbounded) plane is drawn as a 2 x 2 m slab
@@ -104,8 +104,8 @@ def tube_mesh(points: np.ndarray, radius: float = PATH_RADIUS, sections: int = 8
 
 def _robot_spheres(job: Job, q: np.ndarray, attachment=None) -> tuple[np.ndarray, np.ndarray]:
     import torch
-    robot = job.shadow.ctx.robot
-    qt = torch.as_tensor(q, dtype=torch.float64, device=job.start_q.device)
+    robot = job.world().shadow.ctx.robot
+    qt = torch.as_tensor(q, dtype=torch.float64, device=job.world().start_q.device)
     with torch.no_grad():
         centers, radii = robot.spheres(qt, attachment)
     return centers.detach().cpu().numpy(), radii.detach().cpu().numpy()
@@ -118,12 +118,12 @@ def build_scene(job: Job, result: OptimizationResult) -> tuple[trimesh.Scene, di
     (seg_b, _), (seg_a, traj_a) = before_after(job, result)
     scene = trimesh.Scene()
     obstacles = []
-    if job.scene is not None:
-        for o in job.scene.obstacles:
+    if job.world().scene is not None:
+        for o in job.world().scene.obstacles:
             colour = COLOURS["movable"] if o.movable else COLOURS["obstacle"]
             scene.add_geometry(_coloured(obstacle_mesh(o), o.name, colour), geom_name=o.name, node_name=o.name)
             obstacles.append({"name": o.name, "kind": o.kind, "movable": bool(o.movable)})
-    q_start = job.start_q.detach().cpu().numpy()
+    q_start = job.world().start_q.detach().cpu().numpy()
     scene.add_geometry(_coloured(spheres_mesh(*_robot_spheres(job, q_start)), "robot_start", COLOURS["robot_start"]),
                        geom_name="robot_start", node_name="robot_start")
     if traj_a.segments:
@@ -149,7 +149,7 @@ def build_scene(job: Job, result: OptimizationResult) -> tuple[trimesh.Scene, di
             if tube is not None:
                 name = f"planned_{s.name}@{s.line}"
                 scene.add_geometry(_coloured(tube, name, COLOURS["planned_after"]), geom_name=name, node_name=name)
-    meta = {"program": job.program.source.name, "scene": getattr(job.scene, "name", None),
+    meta = {"program": job.program.source.name, "scene": getattr(job.world().scene, "name", None),
             "obstacles": obstacles, "paths": paths,
             "start_q": np.round(q_start, 6).tolist(), "end_q": np.round(q_end, 6).tolist(),
             "objective": {"before": result.objective_before, "after": result.objective_after},
@@ -214,11 +214,7 @@ def scene_html(scene: trimesh.Scene, meta: dict) -> str:
     return page
 
 
-def write_viz(path: Path, job: Job, result: OptimizationResult) -> Path:
-    """Write the HTML view of ``job``/``result`` to ``path`` atomically and return the path."""
-    path = Path(path)
-    if path.parent != Path(""):
-        path.parent.mkdir(parents=True, exist_ok=True)
+def viz_html(job: Job, result: OptimizationResult) -> bytes:
+    """The HTML view of ``job``/``result`` (UTF-8), written by the job's result with its other outputs."""
     scene, meta = build_scene(job, result)
-    write_atomic(path, encode_text(scene_html(scene, meta)))
-    return path
+    return encode_text(scene_html(scene, meta))

@@ -1,10 +1,13 @@
 """SPI-DP's outer loop: Adam over the free program parameters through the shadow program.
 
-Each free parameter element is normalized by its bounds, u = (x - lo) / (hi - lo), so one learning
-rate fits metres, radians and newtons alike; after each step u is projected back into [0, 1].
-K starts are optimized as one batch: start 0 is the program's own values, the others are drawn
-uniformly inside the bounds with the seeded generator. The best (start, iteration) seen is kept,
-so an interrupt (Ctrl-C) or a diverging start never loses a good result.
+Each free parameter element is normalized by its bounds, x = lo + u * (hi - lo), so one learning
+rate fits metres, radians and newtons alike; after each step u is projected back into [0, 1]. An
+element bounded on one side only (or not at all) is scaled by ``unbounded_scale`` times the size of
+its initial value (at least ``unbounded_scale`` itself) around that value, and projected onto its
+one bound. K starts are optimized as one batch: start 0 is the program's own values, the others
+are drawn uniformly inside finite bounds (an unbounded element starts at its value) with the
+seeded generator. The best (start, iteration) seen is kept, so an interrupt (Ctrl-C) after the
+first iteration or a diverging start never loses a good result; an interrupt before it raises.
 """
 from __future__ import annotations
 
@@ -31,6 +34,7 @@ class OptimizerConfig:
     starts: int = 1
     seed: int = 0
     progress: bool = True
+    unbounded_scale: float = 1.0  # width of the normalized unit of an element without two finite bounds
     cpu_threads: int | None = 1  # torch intra-op threads on CPU while optimizing (None: leave as is):
     # the shadow program's ops are small; one thread ran an outer iteration of bench/spidp_iteration.py in
     # 0.17 s against 0.60 s with two on the 2-core machine
@@ -55,13 +59,13 @@ class OptimizationResult:
     history: list[float] = field(default_factory=list)   # best objective after each iteration
 
 
-def _bounds(params: list[Parameter], ctx) -> tuple[Tensor, Tensor, Tensor]:
+def bounds_of(params: list[Parameter], ctx) -> tuple[Tensor, Tensor, Tensor]:
+    """Lower bounds, upper bounds and initial values of every free element, flat (-inf/inf where
+    a parameter has no bound on that side)."""
     lo, hi, x0 = [], [], []
     for p in params:
         init = p.initial()
-        if p.bounds is None:
-            raise InfeasibleError(f"free parameter '{p.name}' has no bounds; give them in an annotation or the config")
-        lo_p, hi_p = p.bounds
+        lo_p, hi_p = p.bounds if p.bounds is not None else ([-math.inf] * len(init), [math.inf] * len(init))
         for value, a, b in zip(init, lo_p, hi_p):
             if not a <= value <= b:
                 raise InfeasibleError(f"the initial value {value} of '{p.name}' lies outside its bounds [{a}, {b}]")
@@ -83,14 +87,19 @@ def _optimize(shadow: ShadowProgram, free: list[Parameter], start_q: Tensor, wei
               objectives: dict[str, Objective], config: OptimizerConfig) -> OptimizationResult:
     ctx = shadow.ctx
     t0 = time.perf_counter()
-    lo, hi, x0 = _bounds(free, ctx)
-    width = hi - lo
+    lo, hi, x0 = bounds_of(free, ctx)
+    bounded = torch.isfinite(lo) & torch.isfinite(hi)
+    scale = config.unbounded_scale * torch.clamp(x0.abs(), min=1.0)
+    origin = torch.where(bounded, lo, x0)             # x = origin + u * width
+    width = torch.where(bounded, hi - lo, scale)
+    u_lo = torch.where(bounded, 0.0, (lo - x0) / scale)   # -inf where unbounded below
+    u_hi = torch.where(bounded, 1.0, (hi - x0) / scale)
     active = width > 0
     gen = torch.Generator().manual_seed(config.seed)
     k = max(1, config.starts)
-    u0 = torch.where(active, (x0 - lo) / torch.where(active, width, 1.0), 0.0)
+    u0 = torch.where(bounded & active, (x0 - origin) / torch.where(active, width, 1.0), 0.0)
     u = torch.rand(k, x0.numel(), generator=gen, dtype=torch.float64).to(ctx.device, ctx.dtype)
-    u = torch.where(active, u, u0)
+    u = torch.where(active & bounded, u, u0)
     u[0] = u0
     u.requires_grad_(True)
     adam = torch.optim.Adam([u], lr=config.lr)
@@ -98,7 +107,7 @@ def _optimize(shadow: ShadowProgram, free: list[Parameter], start_q: Tensor, wei
     q_start = start_q.expand(k, -1)
 
     def values_of(uu: Tensor) -> dict[str, Tensor]:
-        x = lo + uu * width
+        x = origin + uu * width
         return {p.name: chunk for p, chunk in zip(free, torch.split(x, sizes, dim=-1))}
 
     def run(uu: Tensor):
@@ -136,12 +145,13 @@ def _optimize(shadow: ShadowProgram, free: list[Parameter], start_q: Tensor, wei
             total[finite].sum().backward()
             adam.step()
             with torch.no_grad():
-                u.clamp_(0.0, 1.0)
-                u.copy_(torch.where(active, u, u0))
+                u.copy_(torch.where(active, torch.maximum(torch.minimum(u, u_hi), u_lo), u0))
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix({n: f"{float(v.min()):.3g}" for n, v in terms.items()})
     except KeyboardInterrupt:
+        if it == 0:
+            raise       # no iteration finished: nothing to keep (the caller exits cleanly)
         stop = "interrupted"
     finally:
         if bar is not None:

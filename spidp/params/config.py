@@ -49,11 +49,20 @@ class ParamSetting:
 
 @dataclass
 class Config:
-    """A loaded config file: parameter settings plus every other top-level key, raw."""
+    """A loaded config file: parameter settings plus every other top-level table, checked
+    against ``spidp.params.schema`` and otherwise kept raw for the code that reads it."""
 
     path: str | None
     params: dict[str, ParamSetting] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    source: SourceText | None = None
+
+    def error(self, message: str, *key: str, notes: list[str] | None = None) -> ConfigError:
+        """A ConfigError at the key ``key`` (a path such as ``"objective", "sucess"``)."""
+        from spidp.params.schema import Where
+        if self.source is None:
+            return ConfigError(message, path=self.path, notes=notes or [])
+        return Where(self.source).error(message, tuple(key), notes)
 
     def settings(self) -> list[ParamSetting]:
         return list(self.params.values())
@@ -86,11 +95,10 @@ def parse_config(text: str, name: str = "<config>") -> Config:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise _toml_error(exc, source) from None
+    from spidp.params.schema import Where, check_tables
+    check_tables(raw, Where(source))
     params = raw.pop("params", {})
-    if not isinstance(params, dict):
-        raise ConfigError("'params' must be a table of [params.\"NAME\"] tables", source=source,
-                          span=_find_key(text, "params"), path=name)
-    config = Config(name, extra=raw)
+    config = Config(name, extra=raw, source=source)
     for pname, entry in params.items():
         config.params[pname] = _param_setting(pname, entry, source)
     return config
@@ -118,6 +126,9 @@ def _param_setting(name: str, entry: Any, source: SourceText) -> ParamSetting:
             values = _numbers(entry[key])
             if values is None:
                 raise fail(f"'{key}' must be a number or a list of numbers, got {entry[key]!r}", key)
+            if key == "delta" and not all(math.isfinite(v) for v in values):
+                raise fail(f"'delta' must be finite, got {entry[key]!r}", key,
+                           ["for a one-sided or unbounded range give 'lower'/'upper' (inf is allowed there)"])
             setattr(setting, key, values)
     has_bounds = setting.lower is not None or setting.upper is not None
     if setting.delta is not None and has_bounds:
@@ -130,6 +141,8 @@ def _param_setting(name: str, entry: Any, source: SourceText) -> ParamSetting:
 def _numbers(value: Any) -> list[float] | None:
     items = value if isinstance(value, list) else [value]
     if not items or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items):
+        return None
+    if any(math.isnan(v) for v in items):
         return None
     return [float(v) for v in items]
 
@@ -199,6 +212,11 @@ def _apply(param: "Parameter", setting: ParamSetting) -> None:
         raise setting.error(ConfigError, f"{param.name} cannot be free: {param.reason}")
     initial = param.initial()
     lower, upper = _bounds(param, setting, initial)
+    for i, (lo, hi) in enumerate(zip(lower, upper)):
+        if lo > hi:
+            where = f" (element {i + 1})" if len(initial) > 1 else ""
+            raise setting.error(ConfigError, f"the bounds of {param.name} are reversed{where}: "
+                                             f"lower {lo:g} > upper {hi:g}", ["swap lower and upper"])
     for i, (lo, v, hi) in enumerate(zip(lower, initial, upper)):
         if not lo <= v <= hi:
             where = f" element {i + 1}" if len(initial) > 1 else ""

@@ -14,12 +14,12 @@ from typing import Iterator, Union
 from spidp.lang import ir
 from spidp.params.annotations import annotation_settings
 from spidp.params.config import Config, apply_settings
+from spidp.params.defaults import IK_FUNCTION
 from spidp.params.signatures import Signature, SignatureTable, Slot, bind, default_table
 from spidp.lang.source import Span
 
 Value = Union[float, int, list, str, bool, None]
 
-IK_FUNCTION = "get_inverse_kin"
 _TARGET_KINDS = ("pose", "joints", "pose_or_joints")
 
 

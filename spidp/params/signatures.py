@@ -43,6 +43,7 @@ class Slot:
     doc: str = ""
     neutral: bool = False  # an operand of a computed value: using a parameter here does not fix it
     aliases: tuple[str, ...] = ()  # other keywords accepted for this slot
+    bounds: tuple | None = None  # default bounds of a free parameter here: (lo, hi) or ("rel", delta)
 
     def __post_init__(self) -> None:
         if self.kind not in SLOT_KINDS:
@@ -60,6 +61,7 @@ class Signature:
     name: str
     slots: tuple[Slot, ...]
     doc: str = ""
+    motion: bool = False  # the call moves the robot through free space (it can be planned and is checked)
 
     def slot(self, name: str) -> Slot | None:
         for s in self.slots:
@@ -94,20 +96,26 @@ class SignatureTable:
 
 
 # ---------------------------------------------------------------- slot helpers
-def _accel(default: object, unit: str = "m/s^2") -> Slot:
-    return Slot("a", "scalar", unit, default, True, "acceleration")
+ACCEL_BOUNDS = (0.05, 3.0)           # rad/s^2 or m/s^2
+JOINT_SPEED_BOUNDS = (0.01, 3.14)    # rad/s of the leading joint
+TOOL_SPEED_BOUNDS = (0.005, 1.0)     # m/s
+BLEND_BOUNDS = (0.0, 0.05)           # m
 
 
-def _speed(default: object, unit: str = "m/s") -> Slot:
-    return Slot("v", "scalar", unit, default, True, "speed")
+def _accel(default: object, unit: str = "m/s^2", bounds: tuple | None = None) -> Slot:
+    return Slot("a", "scalar", unit, default, True, "acceleration", bounds=bounds)
 
 
-def _time(default: object = 0) -> Slot:
-    return Slot("t", "scalar", "s", default, True, "duration")
+def _speed(default: object, unit: str = "m/s", bounds: tuple | None = None) -> Slot:
+    return Slot("v", "scalar", unit, default, True, "speed", bounds=bounds)
 
 
-def _blend(default: object = 0) -> Slot:
-    return Slot("r", "scalar", "m", default, True, "blend radius")
+def _time(default: object = 0, bounds: tuple | None = None) -> Slot:
+    return Slot("t", "scalar", "s", default, True, "duration", bounds=bounds)
+
+
+def _blend(default: object = 0, bounds: tuple | None = None) -> Slot:
+    return Slot("r", "scalar", "m", default, True, "blend radius", bounds=bounds)
 
 
 def _pin(name: str = "n") -> Slot:
@@ -118,23 +126,26 @@ def _operand(name: str) -> Slot:
     return Slot(name, "pose", None, REQUIRED, False, "operand of a computed pose", neutral=True)
 
 
-def _sig(name: str, *slots: Slot, doc: str = "") -> Signature:
-    return Signature(name, tuple(slots), doc)
+def _sig(name: str, *slots: Slot, doc: str = "", motion: bool = False) -> Signature:
+    return Signature(name, tuple(slots), doc, motion)
 
 
 # ---------------------------------------------------------------- URScript built-ins
 URSCRIPT_SIGNATURES: tuple[Signature, ...] = (
     # motion
     _sig("movej", Slot("q", "pose_or_joints", None, REQUIRED, True, "joint target (a pose is solved by IK)"),
-         _accel(1.4, "rad/s^2"), _speed(1.05, "rad/s"), _time(), _blend(), doc="move in joint space"),
+         _accel(1.4, "rad/s^2", ACCEL_BOUNDS), _speed(1.05, "rad/s", JOINT_SPEED_BOUNDS), _time(0, (0.0, 10.0)),
+         _blend(0, BLEND_BOUNDS), doc="move in joint space", motion=True),
     _sig("movel", Slot("pose", "pose_or_joints", None, REQUIRED, True, "tool target"),
-         _accel(1.2), _speed(0.25), _time(), _blend(), doc="move linearly in tool space"),
+         _accel(1.2, bounds=ACCEL_BOUNDS), _speed(0.25, bounds=TOOL_SPEED_BOUNDS), _time(0, (0.0, 10.0)),
+         _blend(0, BLEND_BOUNDS), doc="move linearly in tool space", motion=True),
     _sig("movep", Slot("pose", "pose", None, REQUIRED, True, "tool target"),
-         _accel(1.2), _speed(0.25), _blend(), doc="process move: constant tool speed with blends"),
+         _accel(1.2, bounds=ACCEL_BOUNDS), _speed(0.25, bounds=TOOL_SPEED_BOUNDS), _blend(0, BLEND_BOUNDS),
+         doc="process move: constant tool speed with blends", motion=True),
     _sig("movec", Slot("pose_via", "pose_or_joints", None, REQUIRED, True, "via point of the arc"),
          Slot("pose_to", "pose_or_joints", None, REQUIRED, True, "end point of the arc"),
          _accel(1.2), _speed(0.25), _blend(),
-         Slot("mode", "int", None, 0, False, "orientation mode"), doc="circular move"),
+         Slot("mode", "int", None, 0, False, "orientation mode"), doc="circular move", motion=True),
     _sig("servoj", Slot("q", "joints", None, REQUIRED, True, "joint target"),
          Slot("a", "scalar", "rad/s^2", 0, False, "unused by the controller"),
          Slot("v", "scalar", "rad/s", 0, False, "unused by the controller"),
@@ -177,7 +188,7 @@ URSCRIPT_SIGNATURES: tuple[Signature, ...] = (
     _sig("set_analog_out", _pin(), Slot("f", "scalar", None, REQUIRED, False, "IO value")),
     _sig("set_standard_analog_out", _pin(), Slot("f", "scalar", None, REQUIRED, False, "IO value")),
     # flow and setup
-    _sig("sleep", Slot("t", "scalar", "s", REQUIRED, True, "waiting time"), doc="wait"),
+    _sig("sleep", Slot("t", "scalar", "s", REQUIRED, True, "waiting time", bounds=("rel", 0.0)), doc="wait"),
     _sig("textmsg", Slot("s1", "string", None, REQUIRED, False, "message"),
          Slot("s2", "string", None, "", False, "message suffix")),
     _sig("popup", Slot("s", "string", None, REQUIRED, False, "message"),
@@ -206,16 +217,17 @@ def _motion_skill(name: str, doc: str, target: object = REQUIRED, joint_space: b
     """The MoveArm family. MoveArm moves in joint space: its ``v``/``a`` are the leading joint's
     speed and acceleration (rad/s, rad/s^2, movej's defaults); the others move the tool (m/s)."""
     v, a = ((1.05, "rad/s"), (1.4, "rad/s^2")) if joint_space else ((0.25, "m/s"), (1.2, "m/s^2"))
+    v_bounds = JOINT_SPEED_BOUNDS if joint_space else TOOL_SPEED_BOUNDS
     return _sig(name, Slot("target", "pose_or_joints", None, target, True, "target"),
-                Slot("v", "scalar", v[1], v[0], True, "speed", aliases=("speed",)),
-                Slot("a", "scalar", a[1], a[0], True, "acceleration"),
+                Slot("v", "scalar", v[1], v[0], True, "speed", aliases=("speed",), bounds=v_bounds),
+                Slot("a", "scalar", a[1], a[0], True, "acceleration", bounds=ACCEL_BOUNDS),
                 Slot("planned", "bool", None, False, False, "plan a collision-free motion"),
                 Slot("offset", "scalar", "m", 0.0, True,
-                     "stop this far back from the target along the tool z axis"),
-                Slot("blend", "scalar", "m", 0.0, True, "blend radius (as URScript r)"),
+                     "stop this far back from the target along the tool z axis", bounds=("rel", 0.0)),
+                Slot("blend", "scalar", "m", 0.0, True, "blend radius (as URScript r)", bounds=BLEND_BOUNDS),
                 Slot("demonstration", "vector", None, None, False,
                      "demonstration for the planner: a CSV file of TCP poses, or joint configurations"),
-                Slot("waypoints", "int", None, None, False, "number of planner waypoints"), doc=doc)
+                Slot("waypoints", "int", None, None, False, "number of planner waypoints"), doc=doc, motion=True)
 
 
 SKILL_SIGNATURES: tuple[Signature, ...] = (
@@ -223,20 +235,23 @@ SKILL_SIGNATURES: tuple[Signature, ...] = (
     _motion_skill("Approach", "move towards an object"),
     _motion_skill("Transfer", "carry an object"),
     _motion_skill("Depart", "move away: to the target, or without one back by offset along the tool z axis", target=None),
-    _sig("SpiralSearch", Slot("spiral_extents", "vector", "m", REQUIRED, True, "extent of the search spiral"),
-         Slot("contact_force", "scalar", "N", REQUIRED, True, "pressing force"),
-         Slot("pitch", "scalar", "m", 0.001, True, "distance between spiral turns"),
-         Slot("speed", "scalar", "m/s", 0.01, True, "search speed"), doc="force-controlled hole search"),
-    _sig("Insert", Slot("depth", "scalar", "m", REQUIRED, True, "insertion depth"),
-         Slot("pushing_force", "scalar", "N", REQUIRED, True, "pushing force"),
-         Slot("speed", "scalar", "m/s", 0.01, True, "insertion speed"), doc="force-controlled insertion"),
-    _sig("Grasp", Slot("width", "scalar", "m", REQUIRED, True, "gripper opening"),
-         Slot("force", "scalar", "N", 20.0, True, "gripping force"), doc="close the gripper"),
+    _sig("SpiralSearch",
+         Slot("spiral_extents", "vector", "m", REQUIRED, True, "extent of the search spiral", bounds=(0.001, 0.02)),
+         Slot("contact_force", "scalar", "N", REQUIRED, True, "pressing force", bounds=(1.0, 60.0)),
+         Slot("pitch", "scalar", "m", 0.001, True, "distance between spiral turns", bounds=(0.0002, 0.005)),
+         Slot("speed", "scalar", "m/s", 0.01, True, "search speed", bounds=(0.001, 0.05)),
+         doc="force-controlled hole search"),
+    _sig("Insert", Slot("depth", "scalar", "m", REQUIRED, True, "insertion depth", bounds=("rel", 0.0)),
+         Slot("pushing_force", "scalar", "N", REQUIRED, True, "pushing force", bounds=(1.0, 80.0)),
+         Slot("speed", "scalar", "m/s", 0.01, True, "insertion speed", bounds=(0.001, 0.05)),
+         doc="force-controlled insertion"),
+    _sig("Grasp", Slot("width", "scalar", "m", REQUIRED, True, "gripper opening", bounds=("rel", 0.0)),
+         Slot("force", "scalar", "N", 20.0, True, "gripping force", bounds=(5.0, 100.0)), doc="close the gripper"),
     _sig("Release", Slot("width", "scalar", "m", None, True, "opening width (default: fully open)"),
          doc="open the gripper"),
     _sig("Place", Slot("target", "pose", None, REQUIRED, True, "placing pose"),
-         Slot("force", "scalar", "N", 10.0, True, "contact force"),
-         Slot("speed", "scalar", "m/s", 0.05, True, "placing speed"), doc="put an object down"),
+         Slot("force", "scalar", "N", 10.0, True, "contact force", bounds=(0.5, 40.0)),
+         Slot("speed", "scalar", "m/s", 0.05, True, "placing speed", bounds=(0.005, 0.1)), doc="put an object down"),
 )
 
 

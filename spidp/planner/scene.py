@@ -325,6 +325,10 @@ def load_mesh(path: Path, name: str, scale: float = 1.0, error=None) -> trimesh.
     return mesh
 
 
+#: tables a scene may hold besides name, grid and obstacles (kept in ``Scene.meta``)
+SCENE_TABLES = ("task", "robot")
+
+
 def load_scene(path: str | Path) -> Scene:
     """Parse and validate a scene TOML; every mistake is a ConfigError naming file and line."""
     path = Path(path)
@@ -353,6 +357,18 @@ def load_scene(path: str | Path) -> Scene:
     if not isinstance(tables, list):
         raise loader.error("obstacles must be written as [[obstacle]] tables", None)
     obstacles = [loader.obstacle(i, t) for i, t in enumerate(tables)]
+    for key, value in data.items():   # what remains is the scene's description of the cell
+        if key not in SCENE_TABLES:
+            from spidp.params.schema import locate, nearest
+            raise loader.error(f"unknown table [{key}] in the scene", locate(source.text, (key,)),
+                               [nearest(key, ["name", "grid", "obstacle", *SCENE_TABLES])])
+        if not isinstance(value, dict):
+            raise loader.error(f"[{key}] must be a table", None)
+    for key in data.get("robot", {}):
+        if key not in ("model", "tool"):
+            from spidp.params.schema import locate, nearest
+            raise loader.error(f"[robot] of a scene has no key {key!r}", locate(source.text, ("robot", key)),
+                               [nearest(key, ["model", "tool"])])
     seen: set[str] = set()
     for i, o in enumerate(obstacles):
         if o.name in seen:

@@ -14,8 +14,7 @@ from typing import Sequence
 
 import pluggy
 
-from spidp.plugins import builtin_frontends, hookspecs
-from spidp.shadow import objectives as builtin_objectives
+from spidp.plugins import builtin_frontends, builtin_objectives, hookspecs
 from spidp.lang.diagnostics import ConfigError, SpidpError
 from spidp.plugins.hookspecs import ParseFunction
 
@@ -137,22 +136,40 @@ class RegisteredSkill:
 
 def skills(pm: pluggy.PluginManager | None = None) -> dict[str, RegisteredSkill]:
     """Every registered shadow skill by the statement name it handles."""
-    from spidp.shadow.skill import ShadowSkill
-
     pm = pm or get_plugin_manager()
     found: dict[str, RegisteredSkill] = {}
     for plugin_name, function in _each_impl(pm.hook.spidp_register_skills):
         def register(skill, _plugin: str = plugin_name) -> None:
-            if not isinstance(skill, ShadowSkill) or not skill.names:
-                raise PluginError(f"plugin {_plugin} registered {skill!r}, which is not a ShadowSkill "
-                                  f"instance with at least one statement name")
-            for name in skill.names:
+            names = _checked_skill_names(skill, _plugin)
+            for name in names:
                 if name in found:
                     raise PluginError(f"skill {name!r} registered twice "
                                       f"(by {found[name].plugin} and by {_plugin})")
                 found[name] = RegisteredSkill(skill, _plugin)
         function(register=register)
     return found
+
+
+def _checked_skill_names(skill, plugin: str) -> tuple[str, ...]:
+    """The statement names of a registered skill: those of its signatures. A skill without
+    signatures, or whose ``names`` disagree with its signatures, is refused: its calls would
+    silently run as opaque steps."""
+    from spidp.shadow.skill import ShadowSkill
+
+    if not isinstance(skill, ShadowSkill):
+        raise PluginError(f"plugin {plugin} registered {skill!r}, which is not a ShadowSkill instance")
+    names = skill.statement_names()
+    label = f"{type(skill).__name__} of plugin {plugin}"
+    if not names:
+        raise PluginError(f"skill {label} has no signatures: give one spidp.signatures.Signature per "
+                          f"statement it handles")
+    if len(set(names)) != len(names):
+        raise PluginError(f"skill {label} has two signatures of the same name: {', '.join(names)}")
+    declared = tuple(skill.names)
+    if declared and set(declared) != set(names):
+        raise PluginError(f"skill {label}: names {declared} disagree with its signatures {names}",
+                          notes=["leave names out (they are the signatures' names) or make them equal"])
+    return names
 
 
 @dataclass(frozen=True)

@@ -75,9 +75,7 @@ def solve_ik(robot, pose: Tensor, seed: Tensor, what: str = "target pose", tol: 
             q_star = torch.where(ok[..., None], q_star, q_any)  # not strict: the nearest one, valid or not
             ok = ok | ok_any
         if not bool(ok.all()):
-            err = (robot.tcp_pose(q_star)[..., :3, 3] - p[..., :3, 3]).norm(dim=-1).max()
-            raise InfeasibleError(f"{what} is out of reach of {robot.name}: inverse kinematics left "
-                                  f"{float(err) * 1000:.1f} mm of position error")
+            raise _unreachable(robot, p[~ok][0], q_star[~ok][0], what)
         if cache is not None:
             cache[key] = q_star
     if not pose.requires_grad:
@@ -86,6 +84,37 @@ def solve_ik(robot, pose: Tensor, seed: Tensor, what: str = "target pose", tol: 
     e = torch.cat((pose[..., :3, 3] - tcp[..., :3, 3], rotation_error(tcp[..., :3, :3], pose[..., :3, :3])), -1)
     step = torch.linalg.lstsq(jac, e.unsqueeze(-1)).solution.squeeze(-1)
     return q_star + step
+
+
+def reach(robot) -> tuple[Tensor, float]:
+    """The centre of the arm's workspace (the shoulder joint's origin) and the largest distance
+    of the TCP from it over the joint ranges (sampled densely; cached on the robot)."""
+    cached = robot.__dict__.get("_reach")
+    if cached is None:
+        gen = torch.Generator().manual_seed(0)
+        lo, hi = robot.lower.double().cpu(), robot.upper.double().cpu()
+        q = lo + torch.rand(20000, robot.dof, generator=gen, dtype=torch.float64) * (hi - lo)
+        frames = robot.to(device="cpu", dtype=torch.float64).fk(q)
+        centre = frames[0, 1, :3, 3]       # joint 2 (shoulder lift) turns about this point
+        cached = (centre, float((frames[:, -1, :3, 3] - centre).norm(dim=-1).max()))
+        robot.__dict__["_reach"] = cached
+    return cached
+
+
+def _unreachable(robot, pose: Tensor, q: Tensor, what: str) -> InfeasibleError:
+    """Why a pose has no IK solution: out of reach (by how far), or reachable in position but
+    not in that orientation (with the residual error)."""
+    centre, radius = reach(robot)
+    target = pose[:3, 3].detach().double().cpu()
+    beyond = float((target - centre).norm()) - radius
+    if beyond > 0:
+        return InfeasibleError(f"{what} is out of reach of {robot.name}: {beyond * 1000:.0f} mm beyond its "
+                               f"workspace ({radius:.3f} m from the shoulder)",
+                               notes=[f"target position {[round(float(v), 4) for v in target]} (base frame, m)"])
+    err = float((robot.tcp_pose(q)[:3, 3] - pose[:3, 3]).norm())
+    return InfeasibleError(f"{what} is not reachable by {robot.name} in that orientation: inverse kinematics "
+                           f"left {err * 1000:.1f} mm of position error",
+                           notes=["the position is inside the workspace; try another tool orientation"])
 
 
 def collision_free(ctx, attachment=None, margin: float = 0.0) -> Callable[[Tensor], Tensor] | None:

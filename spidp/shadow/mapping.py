@@ -37,10 +37,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Mapping
-
-from torch import Tensor
 
 from spidp.lang import ir
 from spidp.params.config import Config
@@ -78,7 +75,7 @@ class MappedSkill(ShadowSkill):
         bounds: dict[str, tuple] = {}
         for case in cases:
             for param, slot in case.rename.items():
-                spec = getattr(case.skill, "bounds", {}).get(slot)
+                spec = case.skill.default_bounds(slot)
                 if spec is not None and param not in bounds:
                     bounds[param] = spec
         self.bounds = bounds
@@ -147,7 +144,7 @@ def mapped_skills(program: ir.Program, config: Config | None, skills: Mapping[st
     for node in program.walk():
         if isinstance(node, ir.FuncDef) and node.kind in ("def", "sub"):
             funcs.setdefault(node.name, node)
-    source = _config_source(config)
+    source = config.source
     signatures, wrappers = [], {}
     for fn, entry in table.items():
         err = _Errors(fn, config, source)
@@ -184,15 +181,6 @@ class _Errors:
                 span = Span(m.start(), m.end())
         return ConfigError(f"[skills.map.{self.fn}]: {message}", source=self.source if span else None,
                            span=span, path=self.config.path, notes=notes or [])
-
-
-def _config_source(config: Config) -> SourceText | None:
-    if not config.path:
-        return None
-    try:
-        return SourceText(Path(config.path).read_text(encoding="utf-8"), config.path)
-    except (OSError, UnicodeDecodeError):
-        return None
 
 
 def _formals(fn: str, func: ir.FuncDef | None, cases: list[dict], err: _Errors
@@ -332,7 +320,7 @@ def _fixed_value(value: Any, slot: Slot | None, ctx: SkillContext) -> Any:
 def _matches(value: Any, want: Any) -> bool:
     if value is None:
         return False
-    if isinstance(value, Tensor):
+    if hasattr(value, "numel"):  # a tensor argument
         if value.numel() == 0:
             return False
         value = value.detach().flatten()[0].item()

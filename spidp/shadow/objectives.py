@@ -1,11 +1,14 @@
 """Task objectives over a predicted program trajectory; each returns one loss per start (K,).
 
-The paper's three: cycle time and success are binary cross-entropies of the per-sample
-end-of-sequence and success flags toward 1, path length is the summed TCP displacement. The
-EOS flag of a sample at time t in a program that ends at T is sigmoid((t - T) / tau), so the
-cross-entropy shrinks as the program gets shorter. Constraint penalties (contact force over a
-limit, clearance under a margin, distance to a demonstration) are squared hinges. Plugins add
-objectives through the ``spidp_register_objectives`` hook.
+The paper's three: cycle time is the binary cross-entropy of the per-sample end-of-sequence
+flags toward 1 (the EOS flag of a sample at time t in a program that ends at T is
+sigmoid((t - T) / tau), so the cross-entropy shrinks as the program gets shorter); success is
+the cross-entropy of the program's success toward 1, -log prod_s p_s, so each statement's
+success counts once, however many trajectory samples its segment has; path length is the summed
+TCP displacement. Constraint penalties (contact force over a limit, clearance under a margin,
+distance to a demonstration) are squared hinges. They are registered, with their descriptions
+and default weights, by ``spidp.plugins.builtin_objectives``; plugins add objectives through
+the ``spidp_register_objectives`` hook.
 """
 from __future__ import annotations
 
@@ -15,7 +18,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from spidp.plugins.hookspecs import hookimpl
 from spidp.shadow.program import ProgramTrajectory
 from spidp.shadow.skill import SkillContext
 
@@ -32,9 +34,11 @@ def cycle_time(traj: ProgramTrajectory, ctx: SkillContext) -> Tensor:
 
 
 def success(traj: ProgramTrajectory, ctx: SkillContext) -> Tensor:
-    """BCE of every sample's success flag toward 1 (a sample carries its statement's success)."""
-    flags = torch.cat([s.success[:, None].expand(-1, s.q.shape[1]) for s in traj.segments], -1)
-    return -torch.log(flags.clamp_min(1e-12)).mean(-1)
+    """BCE of the program's success toward 1: -sum over statements of log p_s (each once)."""
+    if not traj.segments:
+        return traj.durations.new_zeros(traj.durations.shape[0])
+    p = torch.stack([s.success for s in traj.segments], -1)
+    return -torch.log(p.clamp_min(1e-12)).sum(-1)
 
 
 def path_length(traj: ProgramTrajectory, ctx: SkillContext) -> Tensor:
@@ -72,38 +76,9 @@ def demonstration(traj: ProgramTrajectory, ctx: SkillContext) -> Tensor:
     return out
 
 
-BUILTIN_OBJECTIVES: dict[str, Objective] = {
-    "cycle_time": cycle_time,
-    "success": success,
-    "path_length": path_length,
-    "force_limit": force_limit,
-    "clearance": clearance,
-    "demonstration": demonstration,
-}
-
-DEFAULT_WEIGHTS = {"cycle_time": 1.0, "success": 1.0, "force_limit": 0.01, "clearance": 1e4}
-
-
 def evaluate(traj: ProgramTrajectory, ctx: SkillContext, weights: dict[str, float],
              objectives: dict[str, Objective]) -> tuple[Tensor, dict[str, Tensor]]:
     """Weighted total (K,) and every weighted term (K,) by name."""
     terms = {name: w * objectives[name](traj, ctx) for name, w in weights.items() if w}
     total = sum(terms.values()) if terms else traj.durations.new_zeros(traj.durations.shape[0])
     return total, terms
-
-
-DESCRIPTIONS = {
-    "cycle_time": "BCE of the end-of-sequence flags toward 1 (shorter program)",
-    "success": "BCE of the success flags toward 1 (more likely to succeed)",
-    "path_length": "summed TCP displacement (m)",
-    "force_limit": "squared excess of contact forces over [task] force_limit",
-    "clearance": "squared shortfall of planned clearance under [task] clearance_margin",
-    "demonstration": "squared TCP distance of planned motions from their demonstration",
-}
-
-
-@hookimpl
-def spidp_register_objectives(register) -> None:
-    """Register the built-in objectives (this module is a default plugin)."""
-    for name, fn in BUILTIN_OBJECTIVES.items():
-        register(name, fn, DESCRIPTIONS[name])

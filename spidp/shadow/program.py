@@ -19,6 +19,7 @@ from torch import Tensor
 
 from spidp.lang import ir
 from spidp.lang.diagnostics import SpidpError
+from spidp.params.defaults import IK_FUNCTION
 from spidp.params.find import Parameter
 from spidp.planner.lie import vec_to_pose
 from spidp.params.signatures import SignatureTable, bind
@@ -123,7 +124,7 @@ def executed_calls(program: ir.Program, mapped: frozenset[str] = frozenset(),
 def _ik_seed(expr: ir.Node, calls_index: dict[int, int], by_use: dict) -> "Parameter | list | None":
     """The ``qnear`` of a ``get_inverse_kin(x, qnear=...)`` target: a parameter, a literal list,
     or None when there is none (or it is computed)."""
-    if not (isinstance(expr, ir.Call) and expr.name == "get_inverse_kin"):
+    if not (isinstance(expr, ir.Call) and expr.name == IK_FUNCTION):
         return None
     use = (calls_index[id(expr)], "qnear")
     if use in by_use:

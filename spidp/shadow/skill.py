@@ -11,16 +11,21 @@ the ``end`` state of the one before.
 
 An optional learned residual (``ShadowSkill.residual``) corrects the analytic prior; it sees the
 prior's output and the arguments and returns a corrected output.
+
+This module does not import torch until a skill runs, so that listing a program's parameters
+(which needs every skill's signature and default bounds, not its maths) stays fast.
 """
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Mapping
-
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 from spidp.params.signatures import Signature
+
+if TYPE_CHECKING:
+    import torch
+    from torch import Tensor
 
 
 @dataclass
@@ -59,12 +64,18 @@ class SkillContext:
     planner_config: Any = None                   # spidp.planner.dgpmp2.PlannerConfig or None
     task: Mapping[str, Any] = field(default_factory=dict)  # task/scene meta (hole uncertainty, ...)
     samples: int = 16                            # trajectory samples per statement
-    dtype: torch.dtype = torch.float64
-    device: torch.device = torch.device("cpu")
+    dtype: torch.dtype | None = None             # default torch.float64
+    device: torch.device | str = "cpu"
     cache: dict[Any, Any] = field(default_factory=dict)   # per-statement caches (warm starts)
     generator: torch.Generator | None = None     # seeded randomness (Monte-Carlo task samples)
 
+    def __post_init__(self) -> None:
+        import torch
+        self.dtype = torch.float64 if self.dtype is None else self.dtype
+        self.device = torch.device(self.device)
+
     def tensor(self, value: Any) -> Tensor:
+        import torch
         return torch.as_tensor(value, dtype=self.dtype, device=self.device)
 
 
@@ -82,15 +93,33 @@ Args = dict[str, Any]  # slot name -> Tensor (K, ...) for numeric slots, Python 
 
 
 class ShadowSkill:
-    """Base class of shadow skills. Subclasses set ``names`` and ``signatures`` and implement
-    ``forward``; ``bounds`` gives default bounds per slot as ``(lo, hi)`` absolute values or as
-    ``("rel", delta)`` around the initial value."""
+    """Base class of shadow skills. Subclasses set ``signatures`` (one per statement name the skill
+    handles) and implement ``forward``. ``bounds`` gives default bounds per slot as ``(lo, hi)``
+    absolute values or as ``("rel", delta)`` around the initial value; a slot not named there
+    takes the bounds of its signature's ``Slot.bounds``. ``names`` may be left out: the statement
+    names are the signatures' names, and the plugin registry refuses a skill whose ``names``
+    disagree with them."""
 
     names: tuple[str, ...] = ()
     signatures: tuple[Signature, ...] = ()
     bounds: Mapping[str, tuple] = {}
+    task_keys: Mapping[str, str] = {}   # ``[task]`` keys the skill reads (key -> meaning), for the config check
     doc: str = ""
     residual: Callable[[SkillOutput, Args, RobotState], SkillOutput] | None = None
+
+    def statement_names(self) -> tuple[str, ...]:
+        """The statement names the skill handles (those of its signatures)."""
+        return tuple(sig.name for sig in self.signatures)
+
+    def default_bounds(self, slot: str) -> tuple | None:
+        """The skill's default bounds for ``slot``: its ``bounds`` entry, else the slot's own."""
+        spec = self.bounds.get(slot)
+        if spec is None:
+            for sig in self.signatures:
+                found = sig.slot(slot)
+                if found is not None and found.bounds is not None:
+                    return found.bounds
+        return spec
 
     def forward(self, stmt: Statement, args: Args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         raise NotImplementedError
@@ -109,9 +138,47 @@ class ShadowSkill:
         return out
 
 
+class LazySkill(ShadowSkill):
+    """A skill known by its signatures whose implementation (``"module:Class"``) is imported on
+    first use: the built-in skills are registered this way, so that finding parameters never
+    imports torch. Attributes the implementation defines (``joint_space``, ...) pass through."""
+
+    def __init__(self, target: str, signatures: tuple[Signature, ...]) -> None:
+        self.target = target
+        self.signatures = tuple(signatures)
+        self.names = self.statement_names()
+        self._impl: ShadowSkill | None = None
+
+    @property
+    def impl(self) -> ShadowSkill:
+        if self._impl is None:
+            module, _, name = self.target.partition(":")
+            skill = getattr(importlib.import_module(module), name)()
+            if skill.statement_names() != self.names:
+                raise TypeError(f"{self.target} handles {skill.statement_names()}, registered as {self.names}")
+            self._impl = skill
+        return self._impl
+
+    @property
+    def doc(self) -> str:  # type: ignore[override]
+        return self.impl.doc
+
+    def default_bounds(self, slot: str) -> tuple | None:
+        return super().default_bounds(slot) if self._impl is None else self._impl.default_bounds(slot)
+
+    def forward(self, stmt: Statement, args: Args, state: RobotState, ctx: SkillContext) -> SkillOutput:
+        return self.impl.forward(stmt, args, state, ctx)
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self.impl, name)
+
+
 def hold(state: RobotState, ctx: SkillContext, duration: Tensor | float, success: Tensor | float = 1.0,
          wrench: Tensor | None = None, end: RobotState | None = None) -> SkillOutput:
     """A segment in which the robot stays where it is (waits, IO, gripper actions)."""
+    import torch
     k, dof = state.q.shape
     n = 2
     q = state.q.unsqueeze(1).expand(k, n, dof)

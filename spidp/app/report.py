@@ -1,0 +1,101 @@
+"""What a run tells its user: the JSON report and the before/after summary table."""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from spidp.app.job import Job
+
+
+def _checks_for_report(checks: list[dict]) -> list[dict]:
+    return [{k: v for k, v in c.items() if k != "span"} for c in checks]
+
+
+def report(job: Job, result, checks: list[dict]) -> dict[str, Any]:
+    """The ``--report`` document (docs/report.md); every number finite (None where not)."""
+    world = job.world()
+    params = []
+    for p in job.params:
+        after = result.values.get(p.name)
+        before = p.initial() if p.literals else p.value
+        params.append({"name": p.name, "kind": p.kind, "unit": p.unit, "free": p.free,
+                       "before": before, "after": after if after is not None else before,
+                       "bounds": [list(p.bounds[0]), list(p.bounds[1])] if p.bounds else None})
+    doc = {
+        "status": "accepted-collisions" if any(c.get("accepted") for c in checks) else "ok",
+        "program": job.program.source.name,
+        "robot": {"model": world.robot.name, "named": job.robot_named,
+                  "tool": world.tool.describe() if world.tool is not None else None},
+        "scene": world.scene.name if world.scene is not None else None,
+        "collision_check": collision_check_line(job),
+        "objective": {"weights": job.weights, "before": result.objective_before, "after": result.objective_after,
+                      "terms_before": result.terms_before, "terms_after": result.terms_after},
+        "predicted_cycle_time_s": {"before": result.cycle_time_before, "after": result.cycle_time_after},
+        "predicted_success": {"before": result.success_before, "after": result.success_after},
+        "planned_motions": _checks_for_report(checks),
+        "min_clearance_m": min((c["min_distance_m"] for c in checks), default=None),
+        "iterations": result.iterations, "best_start": result.best_start,
+        "stop_reason": result.stop_reason, "wall_s": result.wall_s,
+        "history": result.history, "parameters": params,
+        "notes": job.notes + world.notes,
+    }
+    return finite(doc)
+
+
+def collision_check_line(job: Job) -> str:
+    world = job.world()
+    if world.scene is None:
+        return "no collision check was made: no scene was given (--scene or [scene] file)"
+    return f"planned motions checked against {world.scene.name} by the exact checker"
+
+
+def summary(job: Job, result, checks: list[dict]) -> str:
+    world = job.world()
+    rows = [("", "before", "after"),
+            ("objective", f"{result.objective_before:.4g}", f"{result.objective_after:.4g}"),
+            ("cycle time (s)", f"{result.cycle_time_before:.3f}", f"{result.cycle_time_after:.3f}"),
+            ("success", f"{result.success_before:.3f}", f"{result.success_after:.3f}")]
+    for name in result.terms_before:
+        rows.append((f"  {name}", f"{result.terms_before[name]:.4g}", f"{result.terms_after[name]:.4g}"))
+    for name, after in result.values.items():
+        before = result.initial[name]
+        fmt = lambda v: ", ".join(f"{x:.5g}" for x in v)  # noqa: E731
+        rows.append((name, fmt(before), fmt(after)))
+    for c in checks:
+        flag = " (ACCEPTED COLLISION)" if c.get("accepted") else ""
+        rows.append((f"clearance {c['label']}@{c['line']} (m)", "", f"{c['min_distance_m']:.4f}{flag}"))
+        vp = c.get("via_points")
+        if vp is not None:
+            rows.append((f"  via-points ({vp['planned_waypoints']} planned)", "", f"{vp['count']}, "
+                         f"blended clearance {vp['blended_min_distance_m']:.4f}"))
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = ["  ".join(cell.ljust(w[i]) for i, cell in enumerate(r)).rstrip() for r in rows]
+    lines.append(f"{result.iterations} iterations, stop: {result.stop_reason}, {result.wall_s:.1f} s, "
+                 f"best start {result.best_start}")
+    tool = world.tool.describe() if world.tool is not None else "none"
+    lines.append(f"robot: {world.robot.name}{'' if job.robot_named else ' (default)'}, tool: {tool}")
+    lines.append(collision_check_line(job))
+    lines += [f"note: {n}" for n in job.notes + world.notes]
+    return "\n".join(lines)
+
+
+def unchanged_summary(job: Job) -> str:
+    """The summary of a job that writes its program back unchanged (no world is built)."""
+    if job.iterations == 0:
+        why = "--iterations 0: the program is written back unchanged"
+    else:
+        why = "nothing to optimize (no free parameters, no planned motions)"
+    lines = [why, "no collision check was made" + ("" if job.scene_path else ": no scene was given")]
+    lines += [f"note: {n}" for n in job.notes]
+    return "\n".join(lines)
+
+
+def finite(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON has no inf or NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite(v) for v in value]
+    return value

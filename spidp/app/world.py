@@ -1,0 +1,155 @@
+"""The heavy half of a job: scene, robot with its tool, start state and shadow program.
+
+Built once per job (``Job.world()``), before the first iteration, so that a bad scene, an
+unloadable tool mesh, an unknown arm or a start in collision is reported before any work.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from spidp.lang.diagnostics import ConfigError, InfeasibleError
+from spidp.params.defaults import HOME_Q
+from spidp.plugins import manager as plugins
+from spidp.shadow.program import ShadowProgram
+from spidp.shadow.skill import SkillContext
+
+if TYPE_CHECKING:
+    from spidp.app.job import Job
+
+
+
+@dataclass
+class World:
+    robot: Any                      # spidp.planner.robot.Robot with TCP and tool
+    scene: Any                      # spidp.planner.scene.Scene or None
+    sdf: Any
+    start_q: torch.Tensor
+    shadow: ShadowProgram
+    objectives: dict[str, Any]
+    task: dict[str, Any]
+    skills: dict[str, Any]          # the job's skills, with this job's residual models
+    tool: Any = None                # spidp.planner.tool.Tool or None
+    notes: list[str] = field(default_factory=list)
+
+
+def build_world(job: "Job") -> World:
+    dev = torch.device(job.options.device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was given, but torch sees no CUDA device")
+    skills = _with_residuals(job)
+    scene, sdf = _scene(job)
+    task = dict(scene.meta.get("task", {})) if scene is not None else {}
+    if job.config is not None:
+        task.update(job.config.section("task"))
+    robot, tool, notes = _robot(job)
+    robot = robot.to(device=dev)
+    start = job.start if job.start is not None else HOME_Q
+    if len(start) != robot.dof:
+        raise job.config.error(f"[robot] start must list {robot.dof} joint values, got {len(start)}", "robot", "start")
+    start_q = torch.as_tensor(start, dtype=torch.float64, device=dev)
+    lo, hi = robot.lower.to(start_q), robot.upper.to(start_q)
+    if bool(((start_q < lo) | (start_q > hi)).any()):
+        j = int(((start_q < lo) | (start_q > hi)).nonzero()[0])
+        raise InfeasibleError(f"the start configuration is outside the joint limits of {robot.name}: joint {j + 1} "
+                              f"is {float(start_q[j]):.4f} rad, limits [{float(lo[j]):.4f}, {float(hi[j]):.4f}]")
+    if sdf is not None:
+        sdf = sdf.to(device=dev)
+        centers, radii = robot.spheres(start_q)
+        clearance = sdf.query(centers)[0] - radii
+        worst = int(clearance.argmin())
+        if float(clearance[worst]) < 0:
+            raise InfeasibleError(f"the start configuration is in collision: a sphere on "
+                                  f"{robot.sphere_link_names[worst]} is {-float(clearance[worst]) * 1000:.1f} mm "
+                                  f"inside an obstacle of {scene.name}")
+    ctx = SkillContext(robot=robot, scene=scene, sdf=sdf, task=task, device=dev,
+                       planner_config=_planner_config(job), generator=torch.Generator().manual_seed(0))
+    from spidp.skills.opaque import Opaque
+    shadow = ShadowProgram.build(job.program, job.params, skills, job.table, ctx, Opaque(), job.plan,
+                                 mapped=job.mapped)
+    objectives = {n: o.function for n, o in plugins.objectives().items()}
+    return World(robot, scene, sdf, start_q, shadow, objectives, task, skills, tool, notes)
+
+
+def _with_residuals(job: "Job") -> dict[str, Any]:
+    """The job's skills, with copies carrying the config's ``[skills.residual]`` models (a model
+    belongs to this job, not to the shared skill object)."""
+    from spidp.shadow.residual import load_residuals
+
+    skills = dict(job.skills)
+    residuals = job.config.section("skills").get("residual", {}) if job.config is not None else {}
+    for name in residuals:
+        if name in skills:
+            skills[name] = copy.copy(skills[name])
+    load_residuals(job.config, skills)
+    return skills
+
+
+def _scene(job: "Job"):
+    if job.scene_path is None:
+        return None, None
+    from spidp.planner.scene import load_scene
+    from spidp.planner.sdf import SDF
+
+    from spidp.params.schema import locate, nearest
+    from spidp.params.task import known_task_keys, unknown_task_keys
+
+    scene = load_scene(job.scene_path)
+    extra = {k for s in job.skills.values() for k in getattr(s, "task_keys", {})}
+    for key in unknown_task_keys(scene.meta.get("task", {}), extra):
+        text = job.scene_path.read_text(encoding="utf-8")
+        span = locate(text, ("task", key))
+        from spidp.lang.source import SourceText
+        raise ConfigError(f"[task] of the scene has no key {key!r}: no skill or executor reads it",
+                          source=SourceText(text, str(job.scene_path)) if span else None, span=span,
+                          path=str(job.scene_path), notes=[nearest(key, known_task_keys(extra))])
+    return scene, SDF.build(scene)
+
+
+def _robot(job: "Job"):
+    """The arm (``Robot.ur(model)``, elbow limited to +-pi as UR recommends, so IK stays on the
+    usual elbow branches) with the program's TCP and the tool on its flange."""
+    from spidp.planner.lie import vec_to_pose
+    from spidp.planner.robot import Robot
+
+    robot = Robot.ur(job.robot_model, elbow_limit=math.pi)
+    tcp = None
+    if job.tcp is not None:
+        tcp = vec_to_pose(torch.tensor(job.tcp, dtype=torch.float64))
+        robot = robot.with_tcp(tcp)
+    tool, notes = _tool(job, tcp)
+    if tool is not None:
+        robot = robot.with_tool(tool)
+    return robot, tool, notes
+
+
+def _tool(job: "Job", tcp: torch.Tensor | None):
+    """The tool fixed to the flange: ``[robot.tool]`` of the config (or the scene); without one,
+    a TCP offset stands for a tool of unknown shape, modelled as a capsule (and said so)."""
+    from spidp.planner.tool import Tool
+
+    if job.tool_table is not None:
+        def error(message: str, key: str | None = None) -> ConfigError:
+            path = ("robot", "tool") + ((key,) if key else ())
+            if job.config is not None and "tool" in job.config.section("robot"):
+                return job.config.error(f"[robot.tool] {message}", *path)
+            return ConfigError(f"[robot.tool] {message}", path=str(job.scene_path))
+        return Tool.from_table(job.tool_table, job.tool_base or Path.cwd(), error), []
+    if tcp is not None and float(tcp[:3, 3].norm()) > 1e-6:
+        tool = Tool.assumed_capsule(tcp)
+        return tool, [tool.describe()]
+    return None, []
+
+
+def _planner_config(job: "Job"):
+    from dataclasses import fields
+
+    from spidp.planner.dgpmp2 import PlannerConfig
+
+    known = {f.name for f in fields(PlannerConfig)}
+    return PlannerConfig(**{k: v for k, v in job.planner.items() if k in known})

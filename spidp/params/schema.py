@@ -1,0 +1,193 @@
+"""What a config file may hold: every table and key, checked before any work starts.
+
+A typo must not silently change a run (``[robot] strat = [...]`` would otherwise leave the
+default start pose in place), so every key is known here with a check of its value; an unknown
+one is an error at its line with the nearest known name. Tables whose keys are names chosen by
+the user (``[objective]`` weights, ``[plan]`` statements, ``[params.*]``, ``[skills.map.*]``) get
+their names checked where the names are known (the job, the mapping layer).
+"""
+from __future__ import annotations
+
+import difflib
+import math
+import re
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from spidp.lang.diagnostics import ConfigError
+from spidp.lang.source import SourceText, Span
+
+Check = Callable[[Any], str | None]   # value -> what is wrong with it, or None
+
+
+def _number(lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False) -> Check:
+    def check(v: Any) -> str | None:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return f"must be a number, got {v!r}"
+        if not math.isfinite(v):
+            return f"must be finite, got {v!r}"
+        if v < lo or (lo_open and v <= lo) or v > hi:
+            left = "(" if lo_open else "["
+            return f"must be in {left}{lo:g}, {hi:g}], got {v!r}"
+        return None
+    return check
+
+
+def _integer(lo: int = -2**63, hi: int = 2**63) -> Check:
+    def check(v: Any) -> str | None:
+        if isinstance(v, bool) or not isinstance(v, int):
+            return f"must be an integer, got {v!r}"
+        if not lo <= v <= hi:
+            return f"must be at least {lo}, got {v!r}" if v < lo else f"must be at most {hi}, got {v!r}"
+        return None
+    return check
+
+
+def _string(v: Any) -> str | None:
+    return None if isinstance(v, str) and v else f"must be a non-empty string, got {v!r}"
+
+
+def _numbers(n: int | None = None) -> Check:
+    def check(v: Any) -> str | None:
+        if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            return f"must be a list of numbers, got {v!r}"
+        if not all(math.isfinite(x) for x in v):
+            return f"must hold finite numbers, got {v!r}"
+        if n is not None and len(v) != n:
+            return f"must hold {n} numbers, got {len(v)}"
+        return None
+    return check
+
+
+def _table(v: Any) -> str | None:
+    return None if isinstance(v, dict) else f"must be a table, got {v!r}"
+
+
+def _strings(v: Any) -> str | None:
+    if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        return f"must be a list of strings, got {v!r}"
+    return None
+
+
+def _anything(v: Any) -> str | None:
+    return None
+
+
+#: table -> key -> check (``None`` for a table with user-chosen keys, checked elsewhere)
+SCHEMA: dict[str, dict[str, Check] | None] = {
+    "scene": {"file": _string},
+    "robot": {"model": _string, "start": _numbers(), "tcp": _numbers(6), "tool": _table},
+    "optimizer": {"iterations": _integer(0), "lr": _number(0.0, lo_open=True), "patience": _integer(1),
+                  "starts": _integer(1), "seed": _integer(), "min_improvement": _number(0.0),
+                  "cpu_threads": _integer(1)},
+    "planner": {"qc": _number(0.0, lo_open=True), "sigma_obs": _number(0.0, lo_open=True),
+                "epsilon": _number(0.0), "waypoints": _integer(2, 1000), "sigma_demo": _number(0.0, lo_open=True),
+                "r0": _number(0.0, 1.0, lo_open=True), "j_max": _integer(1)},
+    "check": {"accept": _strings, "tolerance": _number(0.0, lo_open=True)},
+    "objective": None,
+    "plan": None,
+    "task": None,
+    "skills": {"map": _table, "residual": _table},
+    "params": None,
+}
+
+PLAN_KEYS: dict[str, Check] = {"demo": _string, "waypoints": _integer(2, 1000), "tolerance": _number(0.0, lo_open=True)}
+
+
+@dataclass
+class Where:
+    """Turns a key path of the config into a location in its text, for messages."""
+
+    source: SourceText
+
+    def span(self, path: tuple[str, ...]) -> Span | None:
+        return locate(self.source.text, path)
+
+    def error(self, message: str, path: tuple[str, ...], notes: list[str] | None = None) -> ConfigError:
+        span = self.span(path)
+        return ConfigError(message, source=self.source if span else None, span=span, path=self.source.name,
+                           notes=notes or [])
+
+
+def nearest(name: str, known: list[str] | tuple[str, ...] | set[str]) -> str:
+    """A ``did you mean`` note, or the list of known names."""
+    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
+    if close:
+        return f"did you mean {close[0]!r}?"
+    return "known: " + ", ".join(sorted(known))
+
+
+def check_tables(raw: dict[str, Any], where: Where) -> None:
+    """Every top-level table and every key of the fixed-key tables is known and well-formed."""
+    for table, value in raw.items():
+        if table not in SCHEMA:
+            raise where.error(f"unknown table [{table}]", (table,), [nearest(table, SCHEMA)])
+        if not isinstance(value, dict):
+            raise where.error(f"[{table}] must be a table, got {value!r}", (table,))
+        keys = SCHEMA[table]
+        if keys is None:
+            continue
+        for key, v in value.items():
+            if key not in keys:
+                raise where.error(f"[{table}] has no key {key!r}", (table, key), [nearest(key, keys)])
+            problem = keys[key](v)
+            if problem:
+                raise where.error(f"[{table}] {key} {problem}", (table, key))
+    for weight_name, w in raw.get("objective", {}).items():
+        problem = _number()(w)
+        if problem:
+            raise where.error(f"[objective] {weight_name} {problem}", ("objective", weight_name))
+    for ref, opts in raw.get("plan", {}).items():
+        if not isinstance(opts, dict):
+            raise where.error(f"[plan] {ref!r} must be a table like {{ demo = \"demo.csv\" }}", ("plan", ref))
+        for key, v in opts.items():
+            if key not in PLAN_KEYS:
+                raise where.error(f"[plan] {ref!r} has no option {key!r}", ("plan", ref), [nearest(key, PLAN_KEYS)])
+            problem = PLAN_KEYS[key](v)
+            if problem:
+                raise where.error(f"[plan] {ref!r}: {key} {problem}", ("plan", ref))
+
+
+# ---------------------------------------------------------------- locating keys in TOML text
+_HEADER = re.compile(r"""^[ \t]*(\[\[?)[ \t]*((?:"[^"\n]*"|'[^'\n]*'|[^\]\n"'])+?)[ \t]*\]\]?""", re.M)
+_PART = re.compile(r'\s*(?:"((?:[^"\\]|\\.)*)"|\'([^\']*)\'|([A-Za-z0-9_-]+))\s*')
+
+
+def _split_key(text: str) -> tuple[str, ...]:
+    parts, pos = [], 0
+    while pos < len(text):
+        m = _PART.match(text, pos)
+        if m is None:
+            return tuple(parts)
+        parts.append(next(g for g in m.groups() if g is not None))
+        pos = m.end()
+        if pos < len(text) and text[pos] == ".":
+            pos += 1
+    return tuple(parts)
+
+
+def locate(text: str, path: tuple[str, ...]) -> Span | None:
+    """Best-effort span of the key ``path`` (e.g. ``("robot", "strat")``) in TOML ``text``: a
+    ``key =`` line inside its table, a dotted key in a parent table, or the table header."""
+    headers = [(m.start(), m.end(), _split_key(m.group(2))) for m in _HEADER.finditer(text)]
+    best: Span | None = None
+    bounds = [(0, 0, ())] + headers
+    for k, (start, end, name) in enumerate(bounds):
+        if name == path:
+            best = best or Span(start, end)
+        if len(name) > len(path) or tuple(path[:len(name)]) != name:
+            continue
+        rest = path[len(name):]
+        if not rest:
+            continue
+        stop = bounds[k + 1][0] if k + 1 < len(bounds) else len(text)
+        key = r"[ \t]*\.?[ \t]*".join(rf"(?:\"{re.escape(p)}\"|'{re.escape(p)}'|{re.escape(p)})" for p in rest)
+        m = re.compile(rf"^[ \t]*({key})[ \t]*=", re.M).search(text, end, stop)
+        if m is not None:
+            return Span(m.start(1), m.end(1))
+        first = rest[0]
+        m = re.compile(rf"^[ \t]*(\"{re.escape(first)}\"|'{re.escape(first)}'|{re.escape(first)})[ \t]*=",
+                       re.M).search(text, end, stop)
+        if m is not None:
+            best = Span(m.start(1), m.end(1))
+    return best
