@@ -2,16 +2,16 @@
 
 (1) A 15-skill program with 5 planned motions in the table_cupboard scene
     (bench/data/spidp/cupboard_15.spi): its targets are checked for IK reachability and
-    collision-freeness (exact checker), then it is prepared with ``spidp.pipeline.prepare`` and
+    collision-freeness (exact checker), then it is loaded with ``spidp.load_job`` and
     one outer iteration (shadow forward + objectives, then backward) is timed: median of several
     after a warm-up, forward and backward separately.
-(2) ``spidp.optimizer.optimize`` on each example program (examples/peg_in_hole.script,
+(2) ``Job.optimize`` on each example program (examples/peg_in_hole.script,
     examples/pick_and_place.spi) with the configs under bench/data/spidp/ (free parameters and
     the scene), printing objective before/after and wall time.
 
 Prints a table and ends with one JSON line.
 
-    .venv/bin/python bench/spidp.py [--quick] [--iterations N] [--repeats N] [--profile]
+    .venv/bin/python bench/spidp_iteration.py [--quick] [--iterations N] [--repeats N] [--profile]
 """
 from __future__ import annotations
 
@@ -29,17 +29,13 @@ from pathlib import Path
 
 import torch
 
-from spidp.lang import ir
-from spidp.params.config import load_config
-from spidp.shadow.objectives import evaluate
-from spidp.optimize.optimizer import optimize
-from spidp.app.job import UR5_HOME, prepare
+import spidp
+from spidp.params.defaults import HOME_Q
 from spidp.planner.checker import check_trajectory
 from spidp.planner.lie import so3_exp
 from spidp.planner.robot import Attachment, Robot
 from spidp.planner.scene import load_scene
-from spidp.plugins.manager import frontend_for
-from spidp.lang.source import SourceText
+from spidp.shadow.objectives import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "bench" / "data" / "spidp"
@@ -52,10 +48,6 @@ EXAMPLES = {
 TARGET_S = 1.0
 
 
-def parse(path: Path) -> ir.Program:
-    return frontend_for(path, None).parse(SourceText.read(path).text, str(path))
-
-
 def pose_matrix(values) -> torch.Tensor:
     t = torch.eye(4, dtype=torch.float64)
     t[:3, :3] = so3_exp(torch.tensor(values[3:], dtype=torch.float64))
@@ -63,14 +55,14 @@ def pose_matrix(values) -> torch.Tensor:
     return t
 
 
-def check_targets(program: ir.Program, job) -> list[tuple[str, bool, bool, bool]]:
+def check_targets(job) -> list[tuple[str, bool, bool, bool]]:
     """Every pose declared in the program, in source order, solved by IK seeded from the previous
     one (starting at the UR5 home pose): (name, reachable, free without object, free holding
     the cup). Grasp/place poses touch the table with the cup, which is expected."""
     robot = Robot.ur5()
     scene = load_scene(str(SCENE))
     rows = []
-    q = torch.tensor(UR5_HOME, dtype=torch.float64)
+    q = torch.tensor(HOME_Q, dtype=torch.float64)
     for p in job.params:
         if p.kind != "pose" or p.value is None:
             continue
@@ -92,12 +84,13 @@ def time_iteration(job, repeats: int, warmup: int) -> tuple[list[float], list[fl
     """(forward times, backward times, last objective) of outer iterations on the initial values."""
     fwd, bwd = [], []
     total = None
-    q0 = job.start_q.expand(1, -1)
+    world = job.world()
+    q0 = world.start_q.expand(1, -1)
     for i in range(warmup + repeats):
         values = free_values(job)
         t0 = time.perf_counter()
-        traj = job.shadow.forward(values, q0)
-        total, _ = evaluate(traj, job.shadow.ctx, job.weights, job.objectives)
+        traj = world.shadow.forward(values, q0)
+        total, _ = evaluate(traj, world.shadow.ctx, job.weights, world.objectives)
         t1 = time.perf_counter()
         total.sum().backward()
         t2 = time.perf_counter()
@@ -112,10 +105,11 @@ def time_iteration(job, repeats: int, warmup: int) -> tuple[list[float], list[fl
 
 def profile_iteration(job, top: int = 25) -> str:
     values = free_values(job)
+    world = job.world()
     prof = cProfile.Profile()
     prof.enable()
-    traj = job.shadow.forward(values, job.start_q.expand(1, -1))
-    total, _ = evaluate(traj, job.shadow.ctx, job.weights, job.objectives)
+    traj = world.shadow.forward(values, world.start_q.expand(1, -1))
+    total, _ = evaluate(traj, world.shadow.ctx, job.weights, world.objectives)
     total.sum().backward()
     prof.disable()
     out = io.StringIO()
@@ -124,11 +118,10 @@ def profile_iteration(job, top: int = 25) -> str:
 
 
 def run_example(name: str, program_path: Path, config_path: Path, iterations: int) -> dict:
-    program = parse(program_path)
-    config = load_config(config_path)
-    job = prepare(program, config=config, optimizer_overrides={"iterations": iterations, "progress": False})
+    job = spidp.load_job(program_path, spidp.JobOptions(config=config_path, iterations=iterations,
+                                                        write_program=False))
     t0 = time.perf_counter()
-    result = optimize(job.shadow, job.free, job.start_q, job.weights, job.objectives, job.optimizer)
+    result = job.optimize().optimization
     wall = time.perf_counter() - t0
     return {"objective_before": result.objective_before, "objective_after": result.objective_after,
             "wall_s": wall, "iterations": result.iterations, "stop": result.stop_reason,
@@ -142,24 +135,23 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=None, help="timed outer iterations (default 7, quick 3)")
     ap.add_argument("--iterations", type=int, default=None, help="optimizer iterations (default 30, quick 10)")
     ap.add_argument("--profile", action="store_true", help="print a cProfile of one outer iteration")
-    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch.set_num_threads for the timed iterations (default 1, as the optimizer runs)")
     args = ap.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads)
     repeats = args.repeats or (3 if args.quick else 7)
     iterations = args.iterations if args.iterations is not None else (10 if args.quick else 30)
 
-    program = parse(PROGRAM)
     t0 = time.perf_counter()
-    job = prepare(program, config=None, scene_path=str(SCENE))
+    job = spidp.load_job(PROGRAM, spidp.JobOptions(scene=SCENE, write_program=False))
     prep_s = time.perf_counter() - t0
     with torch.no_grad():
-        traj = job.shadow.forward(free_values(job), job.start_q.expand(1, -1))
+        traj = job.world().shadow.forward(free_values(job), job.world().start_q.expand(1, -1))
     planned = sum(1 for s in traj.segments if "clearance" in s.terms)
     print(f"program {PROGRAM.relative_to(ROOT)}: {len(traj.segments)} statements, {planned} planned; free: "
           f"{', '.join(p.name for p in job.free)}; prepare {prep_s:.2f} s")
     print(f"{'pose':<10} {'IK':>4} {'free':>5} {'w/ cup':>7}")
-    for name, ok, free, held in check_targets(program, job):
+    for name, ok, free, held in check_targets(job):
         print(f"{name:<10} {'ok' if ok else 'FAIL':>4} {'yes' if free else 'NO':>5} {'yes' if held else 'no':>7}")
 
     fwd, bwd, obj = time_iteration(job, repeats, warmup=1)

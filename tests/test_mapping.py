@@ -22,7 +22,7 @@ from spidp.skills.opaque import Opaque
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "peg_in_hole.script"
-EXAMPLE_CONFIG = ROOT / "examples" / "peg_in_hole_script.toml"
+EXAMPLE_CONFIG = ROOT / "examples" / "peg_in_hole.script.toml"
 HOME = [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
 ROBOT = Robot.ur5()
 D = torch.float64

@@ -1,10 +1,12 @@
-"""``spidp-transpile``: turn the command line into a job, run it, print what happened.
+"""``spidp-transpile``: turn the command line into jobs, run them, print what happened.
 
 Everything else (reading, checking, optimizing, writing) is the job's (``spidp.app.job``): the
 command line only maps options onto ``JobOptions`` and prints. Errors are rendered as
-``PROG:LINE:COL: error: ...`` on stderr; when anything fails, nothing is written. Ctrl-C while
-loading or during the first iteration exits 130 with one line; after an iteration the best
-result so far is kept, checked and written.
+``PROG:LINE:COL: error: ...`` on stderr; when a program fails, nothing of it is written. Ctrl-C
+while loading or during the first iteration exits 130 with one line; after an iteration the
+best result so far is kept, checked and written. Several programs (files, folders, globs) are
+independent jobs (``spidp.app.batch``), run in turn or as Ray tasks with ``--jobs N``; a summary
+lists each with its exit status, and the exit code is 0 only when all succeeded.
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 from typing import Sequence
 
 from spidp import __version__
@@ -27,10 +30,16 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Optimize the numeric parameters of a robot program and write the program "
                     "back, changing only those numbers.")
-    parser.add_argument("program", metavar="PROG", nargs="?", help="the program to optimize")
+    parser.add_argument("programs", metavar="PROG", nargs="*",
+                        help="the program(s) to optimize: files, folders (their programs) or globs")
     parser.add_argument("-o", "--output", metavar="OUT",
                         help="where to write the result (default: PROG with an '.optimized' "
-                             "infix, e.g. prog.optimized.script)")
+                             "infix, e.g. prog.optimized.script); one program only")
+    parser.add_argument("--jobs", type=_int_at_least(1), default=1, metavar="N",
+                        help="run the programs as Ray tasks on N workers (default 1: in this process)")
+    parser.add_argument("--ray-address", metavar="ADDRESS", default=os.environ.get("RAY_ADDRESS"),
+                        help="run on an existing Ray cluster (default: $RAY_ADDRESS; else a local "
+                             "Ray that spidp starts and stops)")
     parser.add_argument("--iterations", type=_int_at_least(0), default=None, metavar="N",
                         help="SPI-DP iterations (default: [optimizer] iterations of the config, else 50; "
                              "0 writes the program unchanged)")
@@ -59,7 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--list-plugins", action="store_true",
                         help="list the loaded plugins with their frontends, skills and objectives")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--config", metavar="FILE", help="a spidp config file (TOML)")
+    parser.add_argument("--config", metavar="FILE",
+                        help="a spidp config file (TOML) for every program (default: PROG.toml or "
+                             "the program's stem + .toml next to it, when it exists)")
+    parser.add_argument("--no-config", action="store_true", help="use no config file, even one next to PROG")
     parser.add_argument("--frontend", metavar="NAME",
                         help="source language (default: chosen by the file extension)")
     parser.add_argument("--list-params", action="store_true",
@@ -113,8 +125,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.json and not (args.list_params or args.list_plugins):
         parser.error("--json needs --list-params or --list-plugins")
-    if args.program is None and not args.list_plugins:
+    if not args.programs and not args.list_plugins:
         parser.error("the following arguments are required: PROG")
+    if args.no_config and args.config:
+        parser.error("--config and --no-config exclude each other")
     try:
         return _run(args)
     except SpidpError as err:
@@ -134,27 +148,56 @@ def _run(args: argparse.Namespace) -> int:
         rows = plugin_listing()
         print(json.dumps(rows, indent=2) if args.json else _plugins_table(rows))
         return 0
+    from spidp.app import batch
     from spidp.app.job import JobOptions, load_job
 
+    paths = batch.expand(args.programs)
+    several = len(paths) > 1 or len(args.programs) > 1 or any(Path(p).is_dir() for p in args.programs)
+    if several and (args.output or args.in_place or args.list_params):
+        raise SpidpError("-o, --in-place and --list-params take one program",
+                         notes=[f"{len(paths)} programs were given; each output goes next to its program"])
+    if args.jobs > 1 and not several:
+        raise SpidpError("--jobs N runs several programs; give more than one")
     only_print = args.list_params or (args.diff and args.output is None and not args.in_place)
-    options = JobOptions(
+    base = JobOptions(
         config=args.config, frontend=args.frontend, scene=args.scene, robot=args.robot,
         iterations=0 if args.list_params else args.iterations, starts=args.starts, seed=args.seed, lr=args.lr,
         objective=_weights(args.objective), device=args.device, strict=args.strict,
         accept=tuple(args.accept_collision), output=args.output, in_place=args.in_place,
         write_program=not only_print, report=args.report, plot=args.plot, viz=args.viz,
-        progress=not args.no_progress and sys.stderr.isatty())
-    job = load_job(args.program, options)
+        progress=not args.no_progress and sys.stderr.isatty() and not several)
+
+    def options(path: Path) -> JobOptions:
+        return batch.options_for(path, base, several, use_found_config=not args.no_config)
+
     if args.list_params:
+        job = load_job(paths[0], options(paths[0]))
         print(_params_json(job) if args.json else _params_table(job))
         return 0
-    result = job.optimize()
-    if result.summary:
-        print(result.summary, file=sys.stderr)
-    if args.diff:
-        sys.stdout.write(result.diff())
-    result.write()
-    return 0
+    if not several:
+        outcome = batch.commit_outcome(batch.run_program(paths[0], options(paths[0]), args.diff))
+        _print_outcome(outcome, args.diff, header=False)
+        return outcome.exit_code
+    done = lambda o: _print_outcome(o, args.diff, header=True)  # noqa: E731
+    if args.jobs > 1 or args.ray_address:
+        from spidp.app.scale import run_on_ray
+        outcomes = run_on_ray(paths, options, args.diff, done, jobs=args.jobs, address=args.ray_address,
+                              device=args.device)
+    else:
+        outcomes = batch.run_serial(paths, options, args.diff, done)
+    print(batch.summary_table(outcomes), file=sys.stderr)
+    return max((o.exit_code for o in outcomes), default=0)
+
+
+def _print_outcome(outcome, diff: bool, header: bool) -> None:
+    if header:
+        print(f"== {outcome.path}", file=sys.stderr)
+    if outcome.error:
+        print(outcome.error, file=sys.stderr)
+    elif outcome.summary:
+        print(outcome.summary, file=sys.stderr)
+    if diff and outcome.diff:
+        sys.stdout.write(outcome.diff)
 
 
 # ---------------------------------------------------------------- output formats

@@ -155,9 +155,16 @@ def load_job(path: str | os.PathLike, options: JobOptions | None = None, *, text
     _check_literals(program)
     config = load_config(options.config) if options.config else None
     table, skills, mapped = skill_tables(program, config)
-    params = find_parameters(program, config, table)
+    unknown = _unknown_calls(program, table, skills, mapped, options.strict)
+    try:
+        params = find_parameters(program, config, table)
+    except ConfigError as err:
+        if unknown and "no parameter named" in err.message:
+            err.notes.append(f"{', '.join(unknown)} {'is not a known function' if len(unknown) == 1 else 'are not known functions'}: "
+                             f"unknown calls run as opaque steps and have no parameters")
+        raise
     labels = call_labels(program)
-    notes = _unknown_calls(program, table, skills, mapped, options.strict)
+    notes = [text for text in unknown.values()]
     plan = statement_options(program, config, table, labels)
     _default_bounds(program, [p for p in params if p.free], skills)
     outputs = _outputs(prog, options)
@@ -250,26 +257,26 @@ def skill_tables(program: ir.Program, config: Config | None) -> tuple[SignatureT
 
 
 def _unknown_calls(program: ir.Program, table: SignatureTable, skills: Mapping[str, Any],
-                   mapped: frozenset[str], strict: bool) -> list[str]:
-    """Notes for the calls that no skill, built-in or ``def`` knows (``movejj``): they run as
-    opaque steps, which a typo should not do silently. ``strict`` makes the first an error."""
+                   mapped: frozenset[str], strict: bool) -> dict[str, str]:
+    """Notes (by function name) for the calls that no skill, built-in or ``def`` knows
+    (``movejj``): they run as opaque steps, which a typo should not do silently. ``strict``
+    makes the first an error."""
     defs = {n.name for n in program.walk() if isinstance(n, ir.FuncDef)}
     known = set(defs) | set(mapped) | set(skills) | set(table.names())
     if program.language == "urscript":
         known |= BUILTINS
-    notes, seen = [], set()
+    notes: dict[str, str] = {}
     for call in program.calls():
         name = call.name
-        if not name or name in known or name in seen or "." in name or program.generated.contains(call.span.start):
+        if not name or name in known or name in notes or "." in name or program.generated.contains(call.span.start):
             continue
-        seen.add(name)
         message = f"{name} is not a known function: it runs as an opaque step"
         hint = nearest(name, known)
         if strict:
             raise ConfigError(message, source=program.source, span=call.func.span,
                               notes=[hint, "--strict makes unknown functions errors"])
         line, col = program.source.line_col(call.span.start)
-        notes.append(f"{program.source.name}:{line}:{col}: {message} ({hint})")
+        notes[name] = f"{program.source.name}:{line}:{col}: {message} ({hint})"
     return notes
 
 
@@ -426,6 +433,13 @@ def _check_model(model: str, config: Config | None, options: JobOptions) -> str:
             raise config.error(f"[robot] model: {message}", "robot", "model", notes=notes)
         raise ConfigError(f"the scene's [robot] model: {message}", notes=notes)
     return name
+
+
+def scene_path_of(path: str | os.PathLike, options: JobOptions) -> Path | None:
+    """The scene file a job for ``path`` would load (from the options or its config), found
+    without loading the job."""
+    config = load_config(options.config) if options.config else None
+    return _scene_path(config, options.scene)
 
 
 def _scene_path(config: Config | None, scene: str | os.PathLike | None) -> Path | None:

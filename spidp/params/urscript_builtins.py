@@ -13,7 +13,7 @@ get_target_tcp_speed_along_path movec movej movel movep path_offset_disable path
 path_offset_get path_offset_set path_offset_set_alpha_filter path_offset_set_max_offset
 pause_on_error_code position_deviation_warning reset_revolution_counter screw_driving servoc servoj
 set_conveyor_tick_count set_pos speedj speedl stop_conveyor_tracking stopj stopl teach_mode
-track_conveyor_circular track_conveyor_linear remote_control_mode direct_torque
+track_conveyor_circular track_conveyor_linear remote_control_mode direct_torque tool_pose
 """
 _INTERNALS = """
 force get_actual_joint_positions get_actual_joint_positions_history get_actual_joint_speeds
@@ -31,7 +31,7 @@ get_payload_mass get_payload_inertia get_tool_mass get_tcp_offset
 _MATH = """
 acos asin atan atan2 binary_list_to_integer ceil cos d2r floor get_list_length integer_to_binary_list
 interpolate_pose length log norm normalize point_dist pose_add pose_dist pose_inv pose_sub pose_trans
-pow r2d random rotvec2rpy rpy2rotvec sin size sqrt tan transpose wrench_trans cross dot inv get_matrix
+pow r2d random rotvec2rpy rpy2rotvec sin size sqrt tan transpose wrench_trans cross dot inv get_matrix struct
 """
 _INTERFACES = """
 enable_external_ft_sensor ft_rtde_input_enable get_analog_in get_analog_out get_configurable_digital_in

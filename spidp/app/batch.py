@@ -1,0 +1,159 @@
+"""Many programs in one command: each an independent job, in this process or as Ray tasks.
+
+``expand`` turns the command line's programs, folders and globs into program files (a folder
+gives the programs directly in it that a frontend reads, never spidp's own ``*.optimized.*``
+outputs). Each program gets its config the usual way (``config_for``: ``prog.script.toml``, else
+``prog.toml`` next to it) unless one ``--config`` is given for all. ``run_program`` runs one job
+to an ``Outcome``: its rendered error and exit code, or its summary and the bytes of every output
+file. Outputs are committed by the caller (``commit_outcome``), so a task that dies leaves
+nothing behind, and a failed program does not stop the others.
+"""
+from __future__ import annotations
+
+import glob
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Iterable
+
+from spidp.app.job import JobOptions
+from spidp.lang.diagnostics import SpidpError
+
+EXIT_OK = 0
+
+
+@dataclass
+class Outcome:
+    """What one program's job produced."""
+
+    path: Path
+    exit_code: int
+    error: str = ""                                  # the rendered SpidpError ("prog:3:5: error: ...")
+    summary: str = ""
+    diff: str = ""
+    files: dict[Path, bytes] = field(default_factory=dict)
+    seconds: float = 0.0
+    result_line: str = ""                            # one line for the batch summary table
+    worker: str = ""                                 # where it ran ("in-process", or a Ray node/pid)
+
+    @property
+    def ok(self) -> bool:
+        return self.exit_code == EXIT_OK
+
+
+def _frontend_extensions() -> set[str]:
+    from spidp.plugins.manager import frontends
+    return {ext for fe in frontends().values() for ext in fe.extensions}
+
+
+def expand(specs: Iterable[str]) -> list[Path]:
+    """Program files named by ``specs`` (files, folders, globs), each once, in the given order."""
+    extensions = _frontend_extensions()
+    out: list[Path] = []
+
+    def add(path: Path) -> None:
+        if path not in out:
+            out.append(path)
+
+    for spec in specs:
+        path = Path(spec)
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix in extensions
+                           and ".optimized" not in p.suffixes)
+            if not found:
+                raise SpidpError(f"no programs in the folder (extensions: {', '.join(sorted(extensions))})",
+                                 path=str(path))
+            for p in found:
+                add(p)
+        elif path.exists() or not glob.has_magic(spec):
+            add(path)                    # a missing file is reported by its own job
+        else:
+            matches = sorted(Path(m) for m in glob.glob(spec, recursive=True) if Path(m).is_file())
+            if not matches:
+                raise SpidpError(f"no file matches {spec!r}")
+            for p in matches:
+                add(p)
+    return out
+
+
+def config_for(program: Path) -> Path | None:
+    """The config a program uses when none is given: ``prog.script.toml``, else ``prog.toml``
+    next to it; None when neither exists."""
+    for candidate in (program.with_name(program.name + ".toml"), program.with_suffix(".toml")):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def options_for(program: Path, base: JobOptions, several: bool, use_found_config: bool = True) -> JobOptions:
+    """``base`` for one program: its own config (when none was given for all), and with several
+    programs the report, plots and 3D view named after it inside the folders given."""
+    config = base.config if base.config is not None or not use_found_config else config_for(program)
+    if not several:
+        return replace(base, config=config)
+    stem = program.name
+    return replace(base, config=config,
+                   report=Path(base.report) / f"{stem}.report.json" if base.report else None,
+                   plot=Path(base.plot) / stem if base.plot else None,
+                   viz=Path(base.viz) / f"{stem}.html" if base.viz else None)
+
+
+def run_program(path: Path, options: JobOptions, want_diff: bool = False) -> Outcome:
+    """One program's job, start to end, in this process (Ctrl-C propagates)."""
+    from spidp.app.job import load_job
+
+    t0 = time.perf_counter()
+    try:
+        job = load_job(path, options)
+        result = job.optimize()
+        files = result.files()
+        return Outcome(path, EXIT_OK, summary=result.summary, diff=result.diff() if want_diff else "",
+                       files=files, seconds=time.perf_counter() - t0, result_line=_result_line(result),
+                       worker=f"pid {os.getpid()}")
+    except SpidpError as err:
+        return Outcome(path, err.exit_code, error=err.render(), seconds=time.perf_counter() - t0,
+                       result_line=err.message, worker=f"pid {os.getpid()}")
+
+
+def _result_line(result) -> str:
+    opt = result.optimization
+    if opt is None:
+        return "written back unchanged" if not result.changed else "written"
+    return (f"cycle {opt.cycle_time_before:.2f} -> {opt.cycle_time_after:.2f} s, "
+            f"success {opt.success_before:.2f} -> {opt.success_after:.2f}")
+
+
+def commit_outcome(outcome: Outcome) -> Outcome:
+    """Write a successful outcome's files (together); a write failure becomes its error."""
+    from spidp.app.outputs import commit
+
+    if not outcome.ok or not outcome.files:
+        return outcome
+    try:
+        commit(outcome.files)
+    except SpidpError as err:
+        return replace(outcome, exit_code=err.exit_code, error=err.render(), result_line=err.message)
+    return outcome
+
+
+def run_serial(paths: list[Path], options: Callable[[Path], JobOptions], want_diff: bool,
+               done: Callable[[Outcome], None]) -> list[Outcome]:
+    """Every program in turn in this process; ``done`` sees each outcome as it is committed."""
+    out = []
+    for path in paths:
+        outcome = commit_outcome(run_program(path, options(path), want_diff))
+        done(outcome)
+        out.append(outcome)
+    return out
+
+
+def summary_table(outcomes: list[Outcome]) -> str:
+    rows = [("PROGRAM", "EXIT", "TIME", "RESULT")]
+    for o in outcomes:
+        rows.append((str(o.path), str(o.exit_code), f"{o.seconds:.1f} s", o.result_line))
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r[:3], widths)) + "  " + r[3] for r in rows]
+    failed = sum(not o.ok for o in outcomes)
+    lines.append(f"{len(outcomes) - failed} of {len(outcomes)} programs succeeded")
+    return "\n".join(lines)
