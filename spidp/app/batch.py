@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import glob
 import os
+import resource
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -36,6 +37,8 @@ class Outcome:
     seconds: float = 0.0
     result_line: str = ""                            # one line for the batch summary table
     worker: str = ""                                 # where it ran ("in-process", or a Ray node/pid)
+    metrics: dict = field(default_factory=dict)      # objective, cycle time, success, checks (see _metrics)
+    peak_rss_mb: float = 0.0                         # peak resident memory of the process that ran it
 
     @property
     def ok(self) -> bool:
@@ -110,10 +113,29 @@ def run_program(path: Path, options: JobOptions, want_diff: bool = False) -> Out
         files = result.files()
         return Outcome(path, EXIT_OK, summary=result.summary, diff=result.diff() if want_diff else "",
                        files=files, seconds=time.perf_counter() - t0, result_line=_result_line(result),
-                       worker=f"pid {os.getpid()}")
+                       worker=f"pid {os.getpid()}", metrics=_metrics(result), peak_rss_mb=_peak_rss_mb())
     except SpidpError as err:
         return Outcome(path, err.exit_code, error=err.render(), seconds=time.perf_counter() - t0,
-                       result_line=err.message, worker=f"pid {os.getpid()}")
+                       result_line=err.message, worker=f"pid {os.getpid()}", peak_rss_mb=_peak_rss_mb())
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0   # kB on Linux
+
+
+def _metrics(result) -> dict:
+    """Figures a sweep compares runs by: objective and predictions before/after, and whether
+    every checked motion was collision-free (None: nothing was checked)."""
+    opt = result.optimization
+    out: dict = {"changed": result.changed,
+                 "collision_free": all(c["collision_free"] for c in result.checks) if result.checks else None,
+                 "min_clearance_m": min((c["min_distance_m"] for c in result.checks), default=None)}
+    if opt is not None:
+        out.update(objective_before=opt.objective_before, objective_after=opt.objective_after,
+                   cycle_time_before=opt.cycle_time_before, cycle_time_after=opt.cycle_time_after,
+                   success_before=opt.success_before, success_after=opt.success_after,
+                   iterations=opt.iterations, wall_s=opt.wall_s)
+    return out
 
 
 def _result_line(result) -> str:

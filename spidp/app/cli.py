@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="a spidp config file (TOML) for every program (default: PROG.toml or "
                              "the program's stem + .toml next to it, when it exists)")
     parser.add_argument("--no-config", action="store_true", help="use no config file, even one next to PROG")
+    parser.add_argument("--settings", metavar="FILE",
+                        help="[optimizer] and [planner] settings over each config's (spidp-tune writes this file)")
     parser.add_argument("--frontend", metavar="NAME",
                         help="source language (default: chosen by the file extension)")
     parser.add_argument("--list-params", action="store_true",
@@ -160,7 +162,7 @@ def _run(args: argparse.Namespace) -> int:
         raise SpidpError("--jobs N runs several programs; give more than one")
     only_print = args.list_params or (args.diff and args.output is None and not args.in_place)
     base = JobOptions(
-        config=args.config, frontend=args.frontend, scene=args.scene, robot=args.robot,
+        config=args.config, settings=args.settings, frontend=args.frontend, scene=args.scene, robot=args.robot,
         iterations=0 if args.list_params else args.iterations, starts=args.starts, seed=args.seed, lr=args.lr,
         objective=_weights(args.objective), device=args.device, strict=args.strict,
         accept=tuple(args.accept_collision), output=args.output, in_place=args.in_place,

@@ -50,6 +50,7 @@ class JobOptions:
     """What a caller asks for (the command line's options); everything is optional."""
 
     config: str | os.PathLike | None = None
+    settings: str | os.PathLike | None = None   # [optimizer]/[planner] tables over the config's (spidp-tune writes them)
     frontend: str | None = None
     scene: str | os.PathLike | None = None
     robot: str | None = None
@@ -154,6 +155,7 @@ def load_job(path: str | os.PathLike, options: JobOptions | None = None, *, text
         raise SpidpError("the program is empty", path=str(prog))
     _check_literals(program)
     config = load_config(options.config) if options.config else None
+    settings = _settings(options)
     table, skills, mapped = skill_tables(program, config)
     unknown = _unknown_calls(program, table, skills, mapped, options.strict)
     try:
@@ -186,8 +188,8 @@ def load_job(path: str | os.PathLike, options: JobOptions | None = None, *, text
         _check_task_keys(config.section("task"), skills, config)
     job = Job(path=prog, source=source, program=program, config=config, options=options, params=params,
               table=table, skills=skills, mapped=mapped, labels=labels, plan=plan,
-              weights=_weights(config, options), optimizer=_optimizer(config, options),
-              planner=dict(config.section("planner")) if config is not None else {},
+              weights=_weights(config, options), optimizer=_optimizer(config, options, settings),
+              planner={**(config.section("planner") if config is not None else {}), **settings.get("planner", {})},
               robot_model=model, robot_named=named,
               start=tuple(float(v) for v in robot_cfg["start"]) if "start" in robot_cfg else None,
               tcp=tool_offset_vector(program, config), tool_table=tool_table, tool_base=tool_base,
@@ -384,10 +386,22 @@ def _weights(config: Config | None, options: JobOptions) -> dict[str, float]:
     return w
 
 
-def _optimizer(config: Config | None, options: JobOptions) -> dict[str, Any]:
+def _settings(options: JobOptions) -> dict[str, dict]:
+    """The ``[optimizer]`` and ``[planner]`` tables of ``--settings`` (checked like a config)."""
+    if options.settings is None:
+        return {}
+    settings = load_config(options.settings)
+    other = [t for t in settings.extra if t not in ("optimizer", "planner")] + (["params"] if settings.params else [])
+    if other:
+        raise settings.error(f"a settings file holds only [optimizer] and [planner], not [{other[0]}]", other[0])
+    return {t: dict(settings.section(t)) for t in ("optimizer", "planner")}
+
+
+def _optimizer(config: Config | None, options: JobOptions, settings: Mapping[str, dict]) -> dict[str, Any]:
     opt = dict(OPTIMIZER_DEFAULTS)
     if config is not None:
         opt.update(config.section("optimizer"))
+    opt.update(settings.get("optimizer", {}))
     for key in ("iterations", "starts", "seed", "lr"):
         if getattr(options, key) is not None:
             opt[key] = getattr(options, key)
