@@ -1,12 +1,16 @@
 """The URScript peg-in-hole example end to end: the exported program collides on the simulated
 robot (spidp.executor, independent of the shadow skills); after spidp has planned its transfer
-with the held peg in the collision model, the emitted program runs collision-free and succeeds."""
+with the held peg in the collision model, the emitted program runs collision-free and succeeds,
+and the output check certifies the planned transfer as the controller runs it."""
 from __future__ import annotations
 
 import shutil
 from pathlib import Path
 
 from spidp.executor import execute
+from spidp.executor.callmap import CallMap
+from spidp.executor.motions import check_motions
+from spidp.params.config import load_config
 from spidp.frontends.urscript import parse
 from spidp.planner.scene import load_scene
 from spidp.testing import run_cli
@@ -20,11 +24,11 @@ def _run(path: Path, scene) -> object:
 
 
 def test_planned_transfer_turns_a_colliding_export_into_a_working_program(tmp_path: Path) -> None:
-    for name in ("peg_in_hole.script", "peg_in_hole_script.toml"):
+    for name in ("peg_in_hole.script", "peg_in_hole.script.toml"):
         shutil.copy(EXAMPLES / name, tmp_path / name)
     (tmp_path / "scenes").symlink_to(EXAMPLES / "scenes")
     out = tmp_path / "out.script"
-    result = run_cli([str(tmp_path / "peg_in_hole.script"), "--config", str(tmp_path / "peg_in_hole_script.toml"),
+    result = run_cli([str(tmp_path / "peg_in_hole.script"), "--config", str(tmp_path / "peg_in_hole.script.toml"),
                       "--iterations", "5", "--no-progress", "-o", str(out)])
     assert result.exit_code == 0, result.stderr
     text = out.read_text()
@@ -33,6 +37,15 @@ def test_planned_transfer_turns_a_colliding_export_into_a_working_program(tmp_pa
     before, after = _run(EXAMPLES / "peg_in_hole.script", scene), _run(out, scene)
     assert not before.collision_free
     assert after.collision_free and after.success
+    # the output check sees the planned transfer as its via-point block, certified free, and the
+    # mapped spiral def as a contact phase
+    program = parse(text, str(out))
+    task = dict(scene.meta.get("task", {}), object="peg")
+    mapping = CallMap.from_config(program, load_config(tmp_path / "peg_in_hole.script.toml"))
+    checks = {(c.label, c.kind): c for c in check_motions(program, None, scene, task, mapping=mapping)}
+    assert checks[("movej[2]", "via-block")].ok and checks[("movej[2]", "via-block")].planned
+    assert checks[("movej[2]", "joint")].ok and checks[("movej[2]", "joint")].planned
+    assert not checks[("spiral_search[1]", "contact")].checked
 
 
 def test_pick_and_place_example_plans_its_transfer_near_the_demonstration(tmp_path: Path) -> None:

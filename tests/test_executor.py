@@ -304,3 +304,88 @@ def test_config_can_turn_off_the_collision_check(robot):
     prog = urscript.parse("def p():\n  movej([1.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])\nend\n")
     ex = execute(prog, Scene("t", [box]), {}, robot=robot, start_q=HOME, config=ExecutorConfig(check_collisions=False))
     assert ex.collision_free and ex.success and ex.cycle_time == pytest.approx(cycles(trapezoid(1.0, 1.05, 1.4)))
+
+
+# ------------------------------------------------------------------------------------------ model limits
+def test_time_laws_keep_every_joint_under_the_models_speed_limit(robot):
+    slow = robot._copy(max_velocity=torch.full((6,), 0.5, dtype=torch.float64))
+    start = tcp_of(robot, Q1)
+    goal = start.copy()
+    goal[1, 3] += 0.3
+    prog = urscript.parse(f"""def p():
+  movej([0.5, -1.5708, 1.5708, -1.5708, -1.5708, 0.0], a=1.4, v=1.05)
+  movej([0.5, -1.2, 1.2, -1.5708, -1.5708, 0.0], a=1.4, v=1.05, t=0.2)
+  movel({pose_text(goal, 'p')}, a=1.2, v=1.0, r=0.05)
+  movej([0.5, -1.2, 1.2, -1.5708, -1.5708, 0.0], a=1.4, v=1.05)
+end
+""")
+    fast, limited = (execute(prog, None, {}, robot=r, start_q=HOME) for r in (robot, slow))
+    assert fast.success and limited.success
+    speed = lambda ex: np.abs(np.diff(np.concatenate((np.array(HOME)[None], ex.q)), axis=0)).max(0) / DT  # noqa: E731
+    assert speed(fast).max() > 0.9                       # the commanded speeds are above the slow model's limit ...
+    assert np.all(speed(limited) <= 0.5 + 1e-9)          # ... which the time laws respect
+    assert limited.cycle_time > fast.cycle_time
+    assert limited.statements[1].duration >= 0.3708 / 0.5   # t=0.2 s cannot be kept at 0.5 rad/s
+    events = [e for s in limited.statements for e in s.events]
+    assert any("speed limit" in e for e in events)
+    # the paths are the same, only slower: both end where the program says
+    assert np.allclose(limited.q[-1], fast.q[-1], atol=1e-9)
+
+
+def test_the_interpreter_only_talks_to_the_backend_protocol(robot):
+    """A world that follows the commands exactly and stands still for everything else gives
+    the same joint samples as the kinematic world without a scene."""
+    from spidp.executor import ExecutorConfig, WorldBackend, run_program
+    from spidp.executor.backend import Collision, Outcome, Samples
+    from spidp.executor.kinematic import KinematicWorld
+
+    class Follower:
+        dt, world = DT, None
+
+        def __init__(self):
+            self.qs, self.st, self._q = [], [], np.array(HOME)
+
+        q = property(lambda self: self._q.copy())
+        time = property(lambda self: len(self.qs) * DT)
+        collision: Collision | None = None
+
+        def set_robot(self, robot):
+            pass
+
+        def follow(self, q, statement):
+            self.qs += list(q)
+            self.st += [statement] * len(q)
+            self._q = np.asarray(q[-1]) if len(q) else self._q
+            return Outcome(True)
+
+        def hold(self, seconds, statement):
+            return self.follow(np.tile(self._q, (math.ceil(seconds / DT - 1e-9), 1)), statement)
+
+        def gripper(self, closed, statement):
+            return self.hold(0.5, statement)
+
+        def force_mode(self, mode, statement):
+            pass
+
+        spiral_search = insert = place = lambda self, command, statement: Outcome(False, ["not modelled"])
+
+        def samples(self):
+            q = np.asarray(self.qs)
+            return Samples(DT * np.arange(1, len(q) + 1), q, np.zeros((len(q), 6)), np.zeros((len(q), 6)),
+                           np.asarray(self.st))
+
+    prog = urscript.parse(f"""def p():
+  movej([0.5, -1.5708, 1.5708, -1.5708, -1.5708, 0.0], a=1.4, v=1.05, r=0.05)
+  movel({pose_text(tcp_of(robot, Q1), 'p')}, a=1.2, v=0.25)
+  set_standard_digital_out(0, True)
+  sleep(0.2)
+end
+""")
+    follower = Follower()
+    assert isinstance(follower, WorldBackend)
+    ex, interp = run_program(prog, follower, robot, HOME, {}, config=ExecutorConfig())
+    ref = execute(prog, None, {}, robot=robot, start_q=HOME)
+    kinematic = KinematicWorld(robot, HOME, None, {})
+    assert isinstance(kinematic, WorldBackend)
+    assert ex.success and np.array_equal(ex.q, ref.q) and np.array_equal(ex.statement, ref.statement)
+    assert [m.kind for m in interp.motions] == ["joint", "linear", "gripper"]

@@ -1,5 +1,5 @@
-"""Via-points of planned motions: thinning and blend radii checked by the exact checker, the
-generated block (inserted once, replaced on a re-run, CRLF kept) and the parts of spidp that
+"""Via-points of planned motions: thinning within a TCP tolerance of the plan, blend radii
+verified on the executed path (the executor's blend) and certified, the generated block (inserted once, replaced on a re-run, CRLF kept) and the parts of spidp that
 must not see the block's calls (parameter finder, statement refs, executed calls)."""
 from __future__ import annotations
 
@@ -17,7 +17,9 @@ from spidp.lang.generated import begin_marker, end_marker, generated_spans
 from spidp.frontends import urscript
 from spidp.params.find import scan_parameters
 from spidp.app.job import statement_refs
-from spidp.planner.checker import check_trajectory
+from spidp.executor import execute
+from spidp.planner.certify import certify_path
+from spidp.planner.checker import check_trajectory, densify
 from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, make_pose
 from spidp.shadow.program import executed_calls
@@ -82,31 +84,83 @@ def test_thinning_keeps_ends_and_emitted_vias_are_collision_free(robot, scene) -
     assert np.allclose(radii, np.round(vp.radii, 6))
 
 
-def test_blend_radii_respect_chords_clearance_and_the_blended_path_is_clear(robot, scene) -> None:
+def test_blend_radii_respect_chords_clearance_and_the_executed_path_is_clear(robot, scene) -> None:
     vp = viapoints.via_points(robot, scene, detour())
-    points = np.concatenate([QA[None], vp.q, QB[None]])
+    points = detour()[vp.kept]
     tcp = viapoints._tcp_positions(robot, points)
     chords = np.linalg.norm(tcp[1:] - tcp[:-1], axis=-1)
     assert (vp.radii > 0).any()
     assert np.all(vp.radii <= 0.5 * chords[:-1] + 1e-12) and np.all(vp.radii <= 0.5 * chords[1:] + 1e-12)
     assert np.all(vp.radii <= vp.clearance - viapoints.MARGIN + 1e-12)
     assert np.all(vp.radii <= viapoints.R_MAX)
-    path, owner = viapoints.blended_path(points, vp.radii, chords)
-    assert (owner >= 0).any()                   # the blend is really sampled
-    assert check_trajectory(robot, scene, torch.tensor(path), margin=viapoints.MARGIN).collision_free
-    # the blend stays near the corner: its TCP is within r of the via-point's TCP (plus the
-    # curvature of the joint-space segment; 2 r bounds it here)
+    # the executed path (UR's blend, as the executor runs it) is certified clear by the margin
+    assert np.array_equal(vp.executed, viapoints.executed_path(robot, points, vp.radii, 1.05, 1.4))
+    cert = certify_path(robot, scene, torch.tensor(vp.executed), margin=viapoints.MARGIN)
+    assert cert.collision_free and cert.min_clearance == pytest.approx(vp.min_distance)
+    # it passes the via-points without stopping: it never reaches a blended via-point's TCP exactly
+    on = viapoints._tcp_positions(robot, vp.executed)
     for k, r in enumerate(vp.radii):
-        on = viapoints._tcp_positions(robot, path[owner == k])
-        assert np.linalg.norm(on - tcp[k + 1], axis=-1).max() <= 2 * r + 1e-9
+        d = np.linalg.norm(on - tcp[k + 1], axis=-1).min()
+        assert (d > 1e-6) == (r > 0)
 
 
 def test_small_clearance_gives_no_blend(robot, scene) -> None:
     vp = viapoints.via_points(robot, scene, detour())
     points = np.concatenate([QA[None], vp.q, QB[None]])
     tight = float(vp.clearance.min()) - 0.0005   # clearance - margin < R_MIN
-    radii, clearance, *_ = viapoints.choose_blends(robot, scene, points, margin=tight)
-    assert np.all(radii == 0.0)
+    res = viapoints.choose_blends(robot, scene, points, margin=tight)
+    assert np.all(res["radii"] == 0.0)
+
+
+def run_block(robot, scene, vp, v=1.05, a=1.4):
+    """The emitted block and the planned movej after it, run by spidp.executor from QA."""
+    body = viapoints.urscript_body(vp, a=a, v=v)
+    goal = ", ".join(f"{x:.6f}" for x in QB)
+    text = (f"def prog():\n  # >>> spidp:plan:movej[1] (generated; do not edit)\n"
+            + "".join(f"  {line}\n" for line in body.splitlines())
+            + f"  # <<< spidp:plan:movej[1]\n  movej([{goal}], a={a}, v={v})\nend\n")
+    return execute(urscript.parse(text, "block.script"), scene, {}, robot=robot, start_q=tuple(QA))
+
+
+def test_executed_block_follows_the_plan_within_the_tolerance(robot, scene) -> None:
+    q = detour()
+    vp = viapoints.via_points(robot, scene, q, tolerance=0.003)
+    ex = run_block(robot, scene, vp)
+    assert ex.success and ex.collision_free
+    # the executor's path is the one via_points predicted (the same blend code; vias written with 6 decimals)
+    assert ex.q.shape == vp.executed[1:].shape and np.abs(ex.q - vp.executed[1:]).max() < 1e-4
+    plan = viapoints._tcp_positions(robot, densify(q, 0.005)[0])
+    assert viapoints.hausdorff(ex.tcp[:, :3], plan) <= 0.003 + 1e-4
+    assert vp.max_deviation <= 0.003
+
+
+def test_a_larger_tolerance_needs_fewer_via_points(robot, scene) -> None:
+    q = detour()
+    counts = [len(viapoints.via_points(robot, scene, q, tolerance=t).q) for t in (0.001, 0.003, 0.03)]
+    assert counts[0] > counts[1] > counts[2] >= 1
+
+
+def test_a_detour_in_free_space_is_executed_as_planned(robot) -> None:
+    # a demonstration-shaped plan where the straight move is clear: the via-points keep its shape
+    empty = Scene("empty", [])
+    q = detour(lift=0.3)
+    vp = viapoints.via_points(robot, empty, q, tolerance=0.003)
+    assert len(vp.q) >= 2 and vp.max_deviation <= 0.003
+    straight = viapoints._tcp_positions(robot, densify(q[[0, -1]], 0.005)[0])
+    plan = viapoints._tcp_positions(robot, densify(q, 0.005)[0])
+    assert viapoints.hausdorff(straight, plan) > 0.05          # the straight move would be far off the plan
+
+
+def test_blend_radii_are_sized_at_the_tcp(robot, scene) -> None:
+    flange = viapoints.via_points(robot, scene, detour())
+    offset = torch.eye(4, dtype=torch.float64)
+    offset[2, 3] = 0.15
+    at_tcp = viapoints.via_points(robot, scene, detour(), tcp=offset)
+    tcp_robot = robot.with_tcp(offset)
+    points = np.concatenate([QA[None], at_tcp.q, QB[None]])
+    chords = np.linalg.norm(np.diff(viapoints._tcp_positions(tcp_robot, points), axis=0), axis=-1)
+    assert np.all(at_tcp.radii <= 0.5 * np.minimum(chords[:-1], chords[1:]) + 1e-12)
+    assert not np.array_equal(flange.kept, at_tcp.kept) or not np.allclose(flange.radii, at_tcp.radii)
 
 
 def test_goal_is_a_via_point_for_a_linear_statement(robot, scene) -> None:

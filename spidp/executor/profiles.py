@@ -2,11 +2,16 @@
 the shadow skills): a trapezoidal speed profile (accelerate at ``a``, cruise at ``v``, decelerate
 at ``a``; triangular when the distance is too short to reach ``v``), and a fixed duration ``t``
 that keeps ``a`` and lowers the cruise speed (or raises the acceleration when even a triangle
-at ``a`` would be too slow)."""
+at ``a`` would be too slow). No joint moves faster than the robot model's limit
+(``Robot.max_velocity``): ``leading_speed_cap`` bounds a joint move's speed, ``retime`` slows
+any commanded samples (a TCP line near a singularity, superposed blends) where they would be
+faster."""
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -67,3 +72,33 @@ def control_times(duration: float, dt: float) -> list[float]:
     ``duration`` (a motion ends on a cycle boundary)."""
     n = max(1, math.ceil(duration / dt - 1e-9))
     return [k * dt for k in range(1, n + 1)]
+
+
+def leading_speed_cap(dq: np.ndarray, max_velocity: np.ndarray) -> float:
+    """The largest leading-axis speed of a joint move by ``dq`` at which no joint exceeds its
+    limit: the joints are scaled to arrive together, so joint j moves at v |dq_j| / max |dq|."""
+    mag = np.abs(np.asarray(dq, dtype=float))
+    lead = float(mag.max()) if mag.size else 0.0
+    moving = mag > 0.0
+    if lead <= 0.0:
+        return math.inf
+    return float(np.min(np.asarray(max_velocity, dtype=float)[moving] * lead / mag[moving]))
+
+
+def retime(q_prev: np.ndarray, path: np.ndarray, dt: float, max_velocity: np.ndarray) -> np.ndarray:
+    """The commanded samples ``path`` (n, dof) after ``q_prev``, slowed where a joint would
+    exceed its limit: step k takes max(1, max_j |dq_kj| / (vmax_j dt)) control cycles and the
+    path is resampled at the control rate, linear in joint space between the given samples.
+    The path is the same; unchanged (the same array) when no step is too fast."""
+    path = np.asarray(path, dtype=float)
+    if not len(path):
+        return path
+    pts = np.concatenate((np.asarray(q_prev, dtype=float)[None], path))
+    ratio = (np.abs(np.diff(pts, axis=0)) / (np.asarray(max_velocity, dtype=float) * dt)).max(axis=1)
+    if ratio.max() <= 1.0 + 1e-9:
+        return path
+    tau = np.concatenate(([0.0], np.cumsum(np.maximum(1.0, ratio))))    # in control cycles
+    n = max(1, math.ceil(tau[-1] - 1e-9))
+    grid = np.arange(1, n + 1, dtype=float)
+    grid[-1] = tau[-1]                                                   # end exactly on the last sample
+    return np.stack([np.interp(grid, tau, pts[:, j]) for j in range(pts.shape[1])], -1)

@@ -1,0 +1,246 @@
+"""Every motion of a program, as the controller will run it, certified collision-free or not.
+
+``check_motions`` walks the program with the executors' statement semantics
+(``spidp.executor.interpreter``) in a nominal, noise-free kinematic world (the part where the
+task declares it, no friction or jam noise), so each executed motion is the joint path the
+controller commands at its control rate: ``movej``/``MoveArm`` and blended via-point blocks in
+joint space with the blend model, ``movel``/``movep``/``Approach``/``Transfer``/``Depart`` as
+TCP lines through IK, planned statements after their via-point block. Each free-space motion
+is certified by the certified checker (``spidp.planner.certify.certify_path``: proven clear
+between the checked configurations, not sampled) with the robot as it is then (its TCP offset,
+its tool: ``Robot.with_tool``) and the held object with the planner's geometry
+(``spidp.skills.gripper.OBJECTS``).
+
+Contact phases (spiral searches, insertions, the descent of placing) touch the part by design:
+they are listed with ``checked=False`` and the note ``contact phase: not collision-checked
+against the part``. After a contact phase the robot may still touch the part it acted on (a peg
+in its hole), and after a grasp the object touches the support it stood on: a free motion that
+starts within ``TOUCH_GAP`` (+ margin) of such an obstacle is certified against the rest of the
+scene and says so in its note, until a motion ends clear of it.
+
+Mappings: the task's (``[task] spiral_search``, ``gripper_output``) always apply; ``mapping``
+adds the transpiler config's ``[skills.map]``: a ``spidp.executor.callmap.CallMap``
+(``CallMap.from_config(program, config)``) or the job's ``MappedSkill`` wrappers (function name
+-> wrapper, as ``spidp.shadow.mapping.mapped_skills`` returns them). A user def mapped to
+``SpiralSearch`` runs as one contact phase (not inlined); IO mapped to ``Grasp``/``Release``
+with its ``when`` conditions picks up and puts down the task object.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from spidp.lang import ir
+from spidp.lang.diagnostics import ConfigError
+from spidp.params.find import call_labels
+from ..planner.certify import certify_path
+from ..planner.checker import obstacle_distance
+from ..planner.scene import Scene
+from .core import UR5_HOME, ExecutorConfig, default_robot, run_program, task_of
+from .interpreter import CommandedMotion, Interpreter
+from .kinematic import KinematicWorld
+
+NOISE_FREE = {"part_offset": [0.0, 0.0, 0.0], "position_uncertainty": 0.0, "hole_sigma": 0.0,
+              "friction_sigma": 0.0, "jam_force_sigma": 0.0}
+CONTACT_NOTE = "contact phase: not collision-checked against the part"
+TOUCH_GAP = 0.002      # m: an obstacle this close after a contact phase or a grasp is the part (support) acted on
+
+
+@dataclass
+class MotionCheck:
+    """One executed motion of the program and its verdict."""
+
+    label: str                     # "movej[4]" (params.call_labels); a via-point block: its planned statement's
+    statement: str                 # statement name ("movej", "Place", "via" for a skill-pseudocode block)
+    line: int
+    col: int
+    span: tuple[int, int]          # of the call (of the block, for a via-point block) in the program text
+    kind: str                      # "joint", "linear", "via-block", "contact"
+    planned: bool                  # a generated via-point block, or the planned statement right after one
+    start: float                   # s
+    end: float                     # s
+    checked: bool                  # False: a contact phase, a motion computed at run time or not executable
+    collision_free: bool           # True for a contact phase (not an error); False where it could not be checked
+    min_clearance: float | None    # m, certified
+    where: tuple[str, str, float] | None   # (link, obstacle, time s) of the first contact
+    contact: str | None            # "tool touches wall (7.0 mm inside) at t=0.84 s"
+    note: str | None = None        # contact phase / part excluded / IK failure
+    feasible: bool = True          # False: the controller cannot run it (IK failed along a TCP line)
+    q: np.ndarray | None = None    # (n, dof) the checked joint path (start included)
+    certificate: Any = None        # the spidp.planner.certify.Certificate
+
+    @property
+    def ok(self) -> bool:
+        return self.feasible and self.collision_free
+
+    def describe(self) -> str:
+        head = f"{self.label} ({self.kind}, line {self.line}, t = {self.start:.2f}-{self.end:.2f} s)"
+        if not self.feasible:
+            return f"{head}: cannot be executed: {self.note}"
+        if not self.checked:
+            return f"{head}: {self.note}"
+        verdict = f"not collision-free: {self.contact}" if not self.collision_free else \
+            "clear (no obstacles)" if self.min_clearance == float("inf") else \
+            f"clearance {self.min_clearance * 1000:.1f} mm"
+        return f"{head}: {verdict}" + (f" ({self.note})" if self.note else "")
+
+
+def nominal_task(task: dict) -> dict:
+    """The task without its noise: the part where it is declared, mean friction and jam force."""
+    return {**task, **NOISE_FREE}
+
+
+@lru_cache(maxsize=None)
+def held_object(name: str | None):
+    """The held object with the planner's geometry (``spidp.skills.gripper.OBJECTS``; fitted
+    once per process)."""
+    if name is None or name in ("none", "object"):
+        return None
+    from spidp.skills.gripper import OBJECTS
+
+    if name not in OBJECTS:
+        raise ConfigError(f"unknown task object {name!r}", notes=[f"known objects: {', '.join(sorted(OBJECTS))}"])
+    return OBJECTS[name]()
+
+
+def check_motions(program: ir.Program, robot=None, scene: Scene | None = None, task: dict | None = None,
+                  start_q: Sequence[float] = UR5_HOME, mapping: Any = None, margin: float = 0.0,
+                  dt: float = 0.008, tolerance: float = 0.001) -> list[MotionCheck]:
+    """Every executed motion of one cycle of ``program``, in execution order, certified against
+    ``scene`` (see the module docstring). ``task`` defaults to the scene's ``[task]``;
+    ``mapping`` adds the config's ``[skills.map]``; ``margin`` (m) is the clearance a motion
+    must keep; ``tolerance`` goes to ``certify_path``. Without a scene nothing is checked:
+    every motion is listed with ``checked=False`` and the note ``no scene: not checked``."""
+    robot = (robot or default_robot()).to(device="cpu", dtype=torch.float64)   # the job's robot may be on a GPU
+    start_q = tuple(float(x) for x in torch.as_tensor(start_q).detach().cpu().reshape(-1))
+    task = nominal_task(task_of(scene, task))
+    config = ExecutorConfig(check_collisions=False, stop_on_failure=False)
+    backend = KinematicWorld(robot, start_q, scene, task, 0, dt, check_collisions=False,
+                             ik_chunk=config.ik_chunk, ik_jump=config.ik_jump)
+    _, interp = run_program(program, backend, robot, start_q, task, scene, config, mapping)
+    return _verdicts(program, interp, scene, margin, tolerance)
+
+
+# ---------------------------------------------------------------- grouping and verdicts
+def _groups(motions: list[CommandedMotion]) -> list[list[CommandedMotion]]:
+    """One group per executed motion: the moves of one via-point block together, a blended
+    motion's tail (sent when no motion follows) with its motion."""
+    out: list[list[CommandedMotion]] = []
+    for m in motions:
+        prev = out[-1][-1] if out else None
+        same_block = prev is not None and m.kind == prev.kind == "via" and m.block == prev.block
+        tail = prev is not None and m.record == prev.record and m.kind == prev.kind and m.kind != "contact"
+        if same_block or tail:
+            out[-1].append(m)
+        else:
+            out.append([m])
+    return out
+
+
+class _Program:
+    """Labels, lines and generated blocks of the program text."""
+
+    def __init__(self, program: ir.Program) -> None:
+        self.program = program
+        self.calls = list(program.calls())
+        self.labels = call_labels(program)
+        self.blocks = list(program.generated)
+        text = program.source.text
+        self.after_block: dict[int, int] = {}       # call index right after a block -> block index
+        self.block_label: dict[int, str] = {}
+        starts = {c.span.start: i for i, c in enumerate(self.calls)}
+        for b, blk in enumerate(self.blocks):
+            rest = text[blk.span.end:]
+            after = blk.span.end + (len(rest) - len(rest.lstrip()))
+            i = starts.get(after)
+            if i is not None:
+                self.after_block[i] = b
+            label = self.labels.get(i) if i is not None else None
+            self.block_label[b] = label or blk.marker.split(":", 1)[-1]
+
+    def where(self, index: int) -> tuple[int, int, tuple[int, int]]:
+        span = self.calls[index].span
+        line, col = self.program.source.line_col(span.start)
+        return line, col, (span.start, span.end)
+
+    def block_where(self, b: int) -> tuple[int, int, tuple[int, int]]:
+        span = self.blocks[b].span
+        line, col = self.program.source.line_col(span.start)
+        return line, col, (span.start, span.end)
+
+
+def _touched(robot, scene: Scene, q: np.ndarray, attachment, gap: float) -> list[str]:
+    """Obstacles within ``gap`` of the robot (tool and held object included) at ``q``."""
+    with torch.no_grad():
+        centers, radii = robot.spheres(torch.as_tensor(q, dtype=torch.float64)[None], attachment)
+    c, r = centers[0].numpy(), radii.numpy()
+    return [o.name for o in scene.obstacles if float((obstacle_distance(o, c) - r).min()) <= gap]
+
+
+def _verdicts(program: ir.Program, interp: Interpreter, scene: Scene | None, margin: float,
+              tolerance: float) -> list[MotionCheck]:
+    info = _Program(program)
+    out: list[MotionCheck] = []
+    part: list[str] = []            # obstacles a contact phase or a grasp left the robot touching
+    part_from = ""
+    gap = TOUCH_GAP + max(margin, 0.0)
+    for group in _groups(interp.motions):
+        first, last = group[0], group[-1]
+        rec = interp.records[first.record]
+        attachment = held_object(first.holding)
+        if first.kind == "gripper":
+            if first.holding is not None and scene is not None:
+                part = _touched(first.robot, scene, first.end_q, attachment, gap)
+                part_from = info.labels.get(rec.index, rec.name)
+            continue
+        kind = "via-block" if first.kind == "via" else first.kind
+        if kind == "via-block":
+            label = info.block_label.get(first.block, rec.name)
+            line, col, span = info.block_where(first.block)
+            planned = True
+        else:
+            label = info.labels.get(rec.index, rec.name)
+            line, col, span = info.where(rec.index) if rec.index >= 0 else (rec.line, 1, (0, 0))
+            planned = rec.index in info.after_block
+        base = dict(label=label, statement=rec.name, line=line, col=col, span=span, kind=kind, planned=planned,
+                    start=first.start, end=last.end)
+        if kind == "contact":
+            out.append(MotionCheck(**base, checked=False, collision_free=True, min_clearance=None, where=None,
+                                   contact=None, note=CONTACT_NOTE))
+            if scene is not None:
+                part, part_from = _touched(first.robot, scene, last.end_q, attachment, gap), label
+            continue
+        bad = next((m for m in group if m.problem), None)
+        if bad is not None:
+            note = f"not checked: its arguments are computed at run time ({bad.problem})" if bad.computed \
+                else bad.problem
+            out.append(MotionCheck(**base, checked=False, collision_free=False, min_clearance=None, where=None,
+                                   contact=None, note=note, feasible=bad.computed))
+            continue
+        q = np.concatenate([first.start_q[None]] + [m.q for m in group])
+        times = first.start + np.arange(len(q)) * interp.dt
+        if scene is None:
+            out.append(MotionCheck(**base, checked=False, collision_free=True, min_clearance=None, where=None,
+                                   contact=None, note="no scene: not checked", q=q))
+            continue
+        touching = [n for n in _touched(first.robot, scene, q[0], attachment, gap) if n in part] if part else []
+        checked_scene, note = scene, None
+        if touching:
+            checked_scene = Scene(scene.name, [o for o in scene.obstacles if o.name not in touching])
+            note = (f"starts touching {', '.join(touching)} after {part_from}: "
+                    f"not collision-checked against {', '.join(touching)}")
+        cert = certify_path(first.robot, checked_scene, q, attachment=attachment, times=times, margin=margin,
+                            tolerance=tolerance)
+        if not touching or not set(touching) & set(_touched(first.robot, scene, q[-1], attachment, gap)):
+            part = []
+        c = cert.contact
+        out.append(MotionCheck(**base, checked=True, collision_free=bool(cert.collision_free),
+                               min_clearance=float(cert.min_clearance),
+                               where=None if c is None else (c.link, c.obstacle, c.time_s),
+                               contact=None if cert.collision_free else cert.describe(), note=note,
+                               q=q, certificate=cert))
+    return out
