@@ -11,7 +11,16 @@ def _checks_for_report(checks: list[dict]) -> list[dict]:
     return [{k: v for k, v in c.items() if k != "span"} for c in checks]
 
 
-def report(job: Job, result, checks: list[dict]) -> dict[str, Any]:
+def motion_record(job: Job, m) -> dict[str, Any]:
+    """One executed motion of the output and its certified verdict (``MotionCheck``)."""
+    return {"label": m.label, "statement": m.statement, "kind": m.kind, "planned": m.planned, "line": m.line,
+            "start_s": m.start, "end_s": m.end, "checked": m.checked, "collision_free": m.collision_free,
+            "feasible": m.feasible, "min_clearance_m": m.min_clearance,
+            "where": None if m.where is None else {"link": m.where[0], "obstacle": m.where[1], "t_s": m.where[2]},
+            "contact": m.contact, "note": m.note, "accepted": (not m.ok) and m.label in job.accept}
+
+
+def report(job: Job, result, checks: list[dict], motions: list = ()) -> dict[str, Any]:
     """The ``--report`` document (docs/report.md); every number finite (None where not)."""
     world = job.world()
     params = []
@@ -22,18 +31,21 @@ def report(job: Job, result, checks: list[dict]) -> dict[str, Any]:
                        "before": before, "after": after if after is not None else before,
                        "bounds": [list(p.bounds[0]), list(p.bounds[1])] if p.bounds else None})
     doc = {
-        "status": "accepted-collisions" if any(c.get("accepted") for c in checks) else "ok",
+        "status": "accepted-collisions" if any(c.get("accepted") for c in checks)
+        or any(not m.ok and m.label in job.accept for m in motions) else "ok",
         "program": job.program.source.name,
         "robot": {"model": world.robot.name, "named": job.robot_named,
                   "tool": world.tool.describe() if world.tool is not None else None},
         "scene": world.scene.name if world.scene is not None else None,
-        "collision_check": collision_check_line(job),
+        "collision_check": collision_check_line(job, motions),
         "objective": {"weights": job.weights, "before": result.objective_before, "after": result.objective_after,
                       "terms_before": result.terms_before, "terms_after": result.terms_after},
         "predicted_cycle_time_s": {"before": result.cycle_time_before, "after": result.cycle_time_after},
         "predicted_success": {"before": result.success_before, "after": result.success_after},
         "planned_motions": _checks_for_report(checks),
-        "min_clearance_m": min((c["min_distance_m"] for c in checks), default=None),
+        "motions": [motion_record(job, m) for m in motions],
+        "min_clearance_m": min((m.min_clearance for m in motions if m.checked and m.min_clearance is not None),
+                               default=min((c["min_distance_m"] for c in checks), default=None)),
         "iterations": result.iterations, "best_start": result.best_start,
         "stop_reason": result.stop_reason, "wall_s": result.wall_s,
         "history": result.history, "parameters": params,
@@ -42,14 +54,24 @@ def report(job: Job, result, checks: list[dict]) -> dict[str, Any]:
     return finite(doc)
 
 
-def collision_check_line(job: Job) -> str:
+def collision_check_line(job: Job, motions: list = ()) -> str:
     world = job.world()
     if world.scene is None:
         return "no collision check was made: no scene was given (--scene or [scene] file)"
-    return f"planned motions checked against {world.scene.name} by the exact checker"
+    checked = [m for m in motions if m.checked]
+    clear = [m.min_clearance for m in checked if m.min_clearance is not None]
+    contact = sum(m.kind == "contact" for m in motions)
+    line = (f"{len(checked)} motions of the output certified against {world.scene.name}"
+            + (f", least clearance {min(clear) * 1000:.1f} mm" if clear else ""))
+    if contact:
+        line += f"; {contact} contact phase{'s' if contact > 1 else ''} not checked against the part"
+    accepted = [m.label for m in motions if not m.ok and m.label in job.accept]
+    if accepted:
+        line += f"; COLLISIONS ACCEPTED: {', '.join(accepted)}"
+    return line
 
 
-def summary(job: Job, result, checks: list[dict]) -> str:
+def summary(job: Job, result, checks: list[dict], motions: list = ()) -> str:
     world = job.world()
     rows = [("", "before", "after"),
             ("objective", f"{result.objective_before:.4g}", f"{result.objective_after:.4g}"),
@@ -67,14 +89,16 @@ def summary(job: Job, result, checks: list[dict]) -> str:
         vp = c.get("via_points")
         if vp is not None:
             rows.append((f"  via-points ({vp['planned_waypoints']} planned)", "", f"{vp['count']}, "
-                         f"blended clearance {vp['blended_min_distance_m']:.4f}"))
+                         f"blended clearance {vp['blended_min_distance_m']:.4f}, "
+                         f"within {vp['max_deviation_m'] * 1000:.1f} mm of the plan"))
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     lines = ["  ".join(cell.ljust(w[i]) for i, cell in enumerate(r)).rstrip() for r in rows]
     lines.append(f"{result.iterations} iterations, stop: {result.stop_reason}, {result.wall_s:.1f} s, "
                  f"best start {result.best_start}")
     tool = world.tool.describe() if world.tool is not None else "none"
     lines.append(f"robot: {world.robot.name}{'' if job.robot_named else ' (default)'}, tool: {tool}")
-    lines.append(collision_check_line(job))
+    lines.append(collision_check_line(job, motions))
+    lines += [f"note: {m.label} (line {m.line}): {m.note}" for m in motions if m.note and m.kind != "contact"]
     lines += [f"note: {n}" for n in job.notes + world.notes]
     return "\n".join(lines)
 

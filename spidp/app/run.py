@@ -1,11 +1,15 @@
 """Running a job: SPI-DP, the checks, the via-point blocks and every output, in memory.
 
-``run_job`` optimizes the free parameters through the shadow program, re-checks every planned
-motion of the best result with the exact checker (independent of the SDF the planner used),
-writes each collision-free planned motion's via-points as a generated block, and renders the
-output text, the report, the plots and the 3D view. Nothing is written to disk here:
-``JobResult.write()`` commits all outputs together, and only a run that succeeded has a result.
-A motion that is not collision-free (and not accepted by the user) raises ``InfeasibleError``.
+``run_job`` optimizes the free parameters through the shadow program, certifies every planned
+motion of the best result (``spidp.planner.certify``, independent of the SDF the planner used),
+writes each planned motion's via-points as a generated block (the executed blended path within
+its tolerance of the plan, ``spidp.emit.viapoints``), renders the output text, and then checks
+every motion of that output as the controller will run it (``spidp.executor.motions``: joint
+moves, TCP lines through IK, blended via-point blocks, with the tool and the held object). A
+motion that is not collision-free, or that the controller cannot run, raises ``InfeasibleError``
+(exit 3) at its statement unless the user accepted it (``--accept-collision``). Then the report,
+the plots and the 3D view are rendered. Nothing is written to disk here: ``JobResult.write()``
+commits all outputs together, and only a run that succeeded has a result.
 """
 from __future__ import annotations
 
@@ -34,7 +38,8 @@ class JobResult:
     values: dict[str, list[float]]              # new value of every free parameter
     blocks: list[Block]
     optimization: Any = None                    # spidp.optimize.optimizer.OptimizationResult or None
-    checks: list[dict] = field(default_factory=list)
+    checks: list[dict] = field(default_factory=list)   # the planned motions (as planned)
+    motions: list = field(default_factory=list)        # every executed motion of the output (MotionCheck)
     report: dict | None = None
     summary: str = ""
     extra_files: dict[Path, bytes] = field(default_factory=dict)   # plots and the 3D view
@@ -99,7 +104,6 @@ def run_job(job: Job) -> JobResult:
         traj = world.shadow.forward(values, world.start_q[None])
     checks = check_planned(job, traj)
     bad = [c for c in checks if not c["collision_free"] and c["label"] not in job.accept]
-    blocks = [] if bad else planned_blocks(job, traj, values, checks)
     if bad:
         c = bad[0]
         raise InfeasibleError(f"{c['label']} is not collision-free: {c['contact']}",
@@ -109,10 +113,12 @@ def run_job(job: Job) -> JobResult:
                                      f"bound may let the planner find a way",
                                      f"--accept-collision {c['label']} accepts it (the report says so)",
                                      "no output was written"])
+    blocks = planned_blocks(job, traj, values, checks)
     text = render(job.program, job.params, result.values, blocks)
-    out = JobResult(job, text, result.values, blocks, result, checks)
-    out.report = rep.report(job, result, checks)
-    out.summary = rep.summary(job, result, checks)
+    motions = check_output(job, text)
+    out = JobResult(job, text, result.values, blocks, result, checks, motions=motions)
+    out.report = rep.report(job, result, checks, motions)
+    out.summary = rep.summary(job, result, checks, motions)
     if job.outputs.plot is not None:
         from spidp.app.plots import plot_files
         out.extra_files.update({job.outputs.plot / name: data for name, data in plot_files(job, result).items()})
@@ -123,28 +129,60 @@ def run_job(job: Job) -> JobResult:
 
 
 def check_planned(job: Job, traj) -> list[dict]:
-    """Exact-checker verdict of every planned motion of the best result."""
+    """The certified verdict on every planned motion of the best result, as planned (its
+    waypoints joined by straight joint moves)."""
     world = job.world()
     if world.scene is None:
         return []
-    from spidp.planner.checker import check_trajectory
+    from spidp.planner.certify import certify_path
 
     calls = list(job.program.calls())
     out = []
     for b, seg in zip(traj.statements, traj.segments):
         if seg.plan is None:
             continue
-        res = check_trajectory(world.robot, world.scene, seg.q[0].cpu(), attachment=seg.end.attachment)
-        contact = res.first_contact
+        cert = certify_path(world.robot, world.scene, seg.q[0].cpu(), attachment=seg.end.attachment)
         label = job.labels.get(b.stmt.index, b.stmt.name)
         out.append({"label": label, "statement": b.stmt.name, "line": b.stmt.line, "index": b.stmt.index,
                     "span": calls[b.stmt.index].span, "planned": True,
-                    "collision_free": bool(res.collision_free), "min_distance_m": float(res.min_distance),
-                    "accepted": label in job.accept and not res.collision_free,
+                    "collision_free": bool(cert.collision_free), "min_distance_m": float(cert.min_clearance),
+                    "accepted": label in job.accept and not cert.collision_free,
                     "planner_iterations": seg.plan[0].iterations, "planner_stop": seg.plan[0].stop_reason,
-                    "contact": None if contact is None else
-                    f"{contact.link} touches {contact.obstacle} ({-contact.distance * 1000:.1f} mm inside)"})
+                    "contact": None if cert.collision_free else cert.describe()})
     return out
+
+
+def check_output(job: Job, text: str) -> list:
+    """Every executed motion of the output program, as the controller will run it, certified
+    (``spidp.executor.motions.check_motions``); raises ``InfeasibleError`` at the first one that
+    collides or cannot run, unless it is accepted."""
+    world = job.world()
+    if world.scene is None:
+        return []
+    from spidp.executor.callmap import CallMap
+    from spidp.executor.motions import check_motions
+    from spidp.plugins.manager import frontend_for
+
+    program = frontend_for(job.path, job.options.frontend).parse(text, str(job.path))
+    mapping = CallMap.from_skills({n: s for n, s in job.skills.items() if n in job.mapped})
+    motions = check_motions(program, world.robot, world.scene, world.task, start_q=world.start_q, mapping=mapping)
+    refs = {label: i for i, label in job.labels.items()}
+    calls = list(job.program.calls())
+    for m in motions:
+        if m.ok or (not m.checked and m.feasible) or m.label in job.accept:
+            continue
+        why = m.contact if m.contact else m.describe()
+        span = calls[refs[m.label]].span if m.label in refs else None
+        raise InfeasibleError(f"{m.label} is not collision-free: {why}" if m.feasible else
+                              f"{m.label} cannot run: {why}",
+                              source=job.source if span else None, span=span, path=str(job.path),
+                              notes=[f"plan it: [plan] \"{m.label}\" = {{}} in the config, or # spidp: plan "
+                                     f"{m.label} in the program" if not m.planned else
+                                     "the via-point block of this planned motion collides: more planner "
+                                     "waypoints or a smaller [check] tolerance may help",
+                                     f"--accept-collision {m.label} accepts it (the report says so)",
+                                     "no output was written"])
+    return motions
 
 
 def _scalar(value, default: float) -> float:
@@ -177,12 +215,17 @@ def planned_blocks(job: Job, traj, values, checks: list[dict]) -> list[Block]:
         seen.add(b.stmt.index)
         # a tool-space statement (movel, Transfer) would run its last stretch as an unchecked straight
         # line: its goal becomes the last via-point, so the statement itself covers no distance
-        include_goal = not getattr(b.skill, "joint_space", True)
-        vp = via_points(world.robot, world.scene, seg.q[0].cpu(), attachment=seg.end.attachment,
-                        include_goal=include_goal)
+        joint_space = getattr(b.skill, "joint_space", True)
+        include_goal = not joint_space
         args = world.shadow.arguments(b, values)
         a = round(_scalar(args.get("a"), default_a), DECIMALS)
         v = round(_scalar(args.get("v"), default_v), DECIMALS)
+        # the speeds the block runs at: the statement's own in URScript (its a, v are written on
+        # every via movej), in skill pseudocode the statement's only when it moves in joint space
+        run_a, run_v = (a, v) if job.program.language == "urscript" or joint_space else (default_a, default_v)
+        tolerance = float(b.stmt.options.get("tolerance", job.tolerance))
+        vp = via_points(world.robot, world.scene, seg.q[0].cpu(), attachment=seg.end.attachment,
+                        include_goal=include_goal, tolerance=tolerance, v=run_v, a=run_a)
         label = job.labels[b.stmt.index]
         blocks.append(Block(marker(label), body_for(job.program.language, vp, a, v), calls[b.stmt.index].span.start))
         check = by_index.get(b.stmt.index)
@@ -192,5 +235,6 @@ def planned_blocks(job: Job, traj, values, checks: list[dict]) -> list[Block]:
                                    "blend_radii_m": [round(float(r), DECIMALS) for r in vp.radii],
                                    "blended_min_distance_m": vp.min_distance,
                                    "blended_collision_free": vp.collision_free,
-                                   "halvings": vp.halvings}
+                                   "max_deviation_m": vp.max_deviation, "tolerance_m": vp.tolerance,
+                                   "halvings": vp.halvings, "notes": list(vp.notes)}
     return blocks
