@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from spidp.planner.robot import Attachment
 from spidp.params.signatures import default_table
+from spidp.params.task import object_name
 from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold
 
 _TABLE = default_table()
@@ -18,7 +19,7 @@ OBJECTS = {"cup": Attachment.cup, "wine_glass": Attachment.wine_glass, "peg": _p
 
 def task_object(ctx: SkillContext) -> tuple[str, Attachment]:
     """The object a grasp picks up: ``[task] object`` names a standard one (cup, wine_glass, peg)."""
-    name = str(ctx.task.get("object", "cup"))
+    name = object_name(ctx.task)
     if name not in OBJECTS:
         from spidp.lang.diagnostics import ConfigError
         raise ConfigError(f"unknown task object {name!r}", notes=[f"known objects: {', '.join(sorted(OBJECTS))}"])

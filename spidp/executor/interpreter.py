@@ -23,6 +23,7 @@ import torch
 
 from spidp.lang import ir
 from spidp.params.signatures import REQUIRED, bind, default_table
+from spidp.params.task import object_name
 from spidp.shadow.program import executed_calls
 from ..planner.checker import check_trajectory
 from ..planner.lie import pose_to_vec, vec_to_pose
@@ -421,7 +422,8 @@ class Interpreter:
         self.motions[-1].end = self.backend.time
         if len(q):
             self.sent = np.asarray(q[-1], dtype=float).copy()
-            self.q = self.sent.copy()
+            # under force mode the arm complies: the next motion starts where it actually is
+            self.q = self.backend.q.copy() if self.wrench_mode is not None else self.sent.copy()
         return not out.stopped
 
     def log_problem(self, ri: int, kind: str, problem: str, block: int | None = None, computed: bool = False) -> None:
@@ -439,7 +441,7 @@ class Interpreter:
     def gripper(self, closed: bool, ri: int) -> bool:
         start = self.backend.time
         ok = self.outcome(self.backend.gripper(closed, ri), ri)
-        self.holding = str(self.task.get("object", "cup")) if closed else None
+        self.holding = object_name(self.task) if closed else None
         self.motions.append(CommandedMotion(ri, "gripper", np.zeros((0, len(self.q))), self.sent.copy(), start,
                                             self.backend.time, self.holding, self.kin.robot, end_q=self.q.copy()))
         return ok

@@ -12,9 +12,11 @@ import torch
 from ..planner.checker import check_trajectory, obstacle_distance
 from ..planner.lie import pose_to_vec
 from ..planner.robot import Attachment
+from spidp.params.task import object_name
 from . import contact as cm
 from .backend import Collision, ForceMode, InsertCommand, Outcome, PlaceCommand, Samples, SearchCommand
 from .kinematics import Kinematics
+from .trajectory import line_poses
 
 
 class KinematicWorld:
@@ -29,7 +31,11 @@ class KinematicWorld:
         self.scene, self.task, self.dt = scene, dict(task or {}), float(dt)
         self.kin = Kinematics(robot, ik_chunk, ik_jump)
         self.check_collisions, self.margin, self.max_joint_step = check_collisions, margin, max_joint_step
-        self.world = cm.World.sample(self.task, np.random.default_rng(seed))
+        rng = np.random.default_rng(seed)
+        self.world = cm.World.sample(self.task, rng)
+        self.world.object_start = cm.standing_pose(self.task, object_name(self.task), rng)
+        self.standing = self.world.object_start     # grasp frame of the free task object (None: held, or not placed yet)
+        self.grip = np.eye(4)                       # grasp frame of the held object in the TCP frame
         self.start_q = np.asarray(start_q, dtype=float).copy()
         self._q = self.start_q.copy()
         self.T: list[float] = []
@@ -131,20 +137,60 @@ class KinematicWorld:
     def gripper(self, closed: bool, statement: int) -> Outcome:
         """The object is held (grasp) or left (release) from the start of the gripper's motion:
         the closing time is checked with it, the opening time without it."""
-        name = str(self.task.get("object", "cup"))
+        name = object_name(self.task)
+        events: list[str] = []
         if closed and name == "none":
             self.holding, self.attachment = "object", None
-        elif closed:
-            self.holding = name
+        elif closed and self.holding is None:
+            grip, events = self._grasp(name)
+            if grip is None:
+                out = self.hold(float(cm.value(self.task, "gripper_time")), statement)
+                return Outcome(False, events, stopped=out.stopped)
+            self.holding, self.grip = name, grip
             radius, height = cm.object_size(self.task, name, self.world)
             zs = np.linspace(radius, max(radius, height - radius), 3)
             if name == "peg":               # the peg's tip is the TCP; its body runs back towards the flange
                 zs = -zs
-            self.attachment = Attachment.from_spheres(self.holding, [[0.0, 0.0, z] for z in zs], [radius] * 3)
-        else:
+            centres = [grip[:3, :3] @ np.array([0.0, 0.0, z]) + grip[:3, 3] for z in zs]
+            self.attachment = Attachment.from_spheres(self.holding, centres, [radius] * 3)
+        elif not closed:
+            if self.holding not in (None, "object"):
+                events = self._release()
             self.holding, self.attachment = None, None
         out = self.hold(float(cm.value(self.task, "gripper_time")), statement)
-        return Outcome(not out.stopped, stopped=out.stopped)
+        return Outcome(not out.stopped, events, stopped=out.stopped)
+
+    def _grasp(self, name: str) -> tuple[np.ndarray | None, list[str]]:
+        """The held object's grasp frame in the TCP frame: the gripper closes on the object where
+        it stands (its offset from the TCP carries into the placing error); one that stands
+        farther than half its radius from the TCP is not grasped. Without a standing position
+        (``object_position``) the object appears at the TCP."""
+        if self.standing is None:
+            return np.eye(4), []
+        rel = np.linalg.solve(self._tcp(), self.standing)
+        off = rel[:3, 3]
+        reach = 0.5 * cm.object_size(self.task, name, self.world)[0]
+        if np.linalg.norm(off) > reach:
+            return None, [f"nothing to grasp: the {name} is {np.linalg.norm(off) * 1000:.1f} mm from the TCP"]
+        self.standing = None
+        return rel, [f"grasped the {name} {np.linalg.norm(off[:2]) * 1000:.2f} mm off centre"]
+
+    def _held_points(self) -> np.ndarray:
+        """The held object's lowest points (``contact.object_points``) in the TCP frame, at its grasp."""
+        pts = cm.object_points(self.task, self.holding if self.attachment is not None else None, self.world)
+        return pts @ self.grip[:3, :3].T + self.grip[:3, 3]
+
+    def _release(self) -> list[str]:
+        """Leave the object where the gripper holds it; pressed into its support (the contact's
+        compliance), it comes to rest on the surface. Recorded in ``world.released``."""
+        tcp = self._tcp()
+        pose = tcp @ self.grip
+        gap = self._support_gap(tcp, self._held_points())
+        if gap < 0.0:
+            pose[2, 3] -= gap
+        self.world.released.append(pose)
+        self.standing, self.grip = pose, np.eye(4)
+        return [] if gap <= 0.001 else [f"released {gap * 1000:.1f} mm above the support (not simulated: it stays there)"]
 
     def force_mode(self, mode: ForceMode | None, statement: int) -> None:
         """The analytic model takes the force from the search command itself."""
@@ -185,13 +231,28 @@ class KinematicWorld:
             return float(world_pts[:, 2].min() - float(self.task.get("support_z", 0.0)))
         return float(min(obstacle_distance(o, world_pts).min() for o in self.scene.obstacles))
 
+    def _placing_approach(self, command: PlaceCommand) -> np.ndarray | None:
+        """Joint commands of the TCP line to the placing pose at the placing speed (None: IK
+        failed on it), solved from the current joints as the interpreter solved the approach."""
+        poses = line_poses(self._tcp(), command.target, command.speed,
+                           float(cm.value(self.task, "place_acceleration")), 0.0, self.dt)
+        qs, ok = self.kin.ik_batch(poses, self._q)
+        return qs if ok else None
+
     def place(self, command: PlaceCommand, statement: int) -> Outcome:
-        moved = self._free(command.approach, statement)
+        """The whole placing motion at the placing speed (``speed``, force-controlled placing is
+        slow): the commanded approach's TCP line to the placing pose, at that speed with ramps of
+        ``place_acceleration`` and collision-checked as free space, then the descent along the
+        tool z until the contact force reaches the commanded one."""
+        approach = self._placing_approach(command)
+        if approach is None:
+            return Outcome(False, ["IK failed on the way to the placing pose"])
+        moved = self._free(approach, statement)
         if moved.stopped:
             return moved
         pose, force, speed = command.target, command.force, command.speed
         events = []
-        pts = cm.object_points(self.task, self.holding if self.attachment is not None else None, self.world)
+        pts = self._held_points()
         k_c = float(cm.value(self.task, "contact_stiffness"))
         travel = float(cm.value(self.task, "place_max_travel"))
         axis = pose[:3, 2]                  # descend along the tool z axis

@@ -69,3 +69,9 @@ def unknown_task_keys(task: Mapping[str, Any], extra: Iterable[str] = ()) -> lis
         return []
     known = known_task_keys(extra)
     return [k for k in rest if k not in known]
+
+
+def object_name(task: Mapping[str, Any]) -> str:
+    """The object a grasp picks up: ``[task] object``, else a peg when the task declares holes
+    (a peg-in-hole task), else a cup. One default for the shadow skills and every executor."""
+    return str(task.get("object") or ("peg" if task.get("hole") else "cup"))

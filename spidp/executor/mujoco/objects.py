@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from spidp.lang.diagnostics import ConfigError
+from spidp.params.task import object_name
 from ..contact import object_size
 from .config import task_value
 
@@ -45,7 +46,7 @@ class TaskObject:
 def task_object(task: dict, masses: dict) -> TaskObject | None:
     """The ``[task] object`` (default: a peg when the task declares holes, else a cup); None for
     ``object = "none"``."""
-    name = str(task.get("object") or ("peg" if task.get("hole") else "cup"))
+    name = object_name(task)
     if name == "none":
         return None
     if name not in KNOWN:
