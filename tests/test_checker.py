@@ -170,3 +170,29 @@ def test_mesh_sign_only_tested_inside_the_bounding_box():
     brute = np.where(winding_number(p, tri) > 0.5, -1.0, 1.0) * triangle_distance(p, tri)
     got = mesh_distance(p, mesh)
     assert np.allclose(got, brute, rtol=0, atol=1e-12) and (got < 0).sum() > 100
+
+
+def test_sample_tree_bound_equals_brute_force():
+    """The branch and bound over the sample tree returns exactly the minimum over all samples of
+    distance - cover (when below tau), for a box tool against every obstacle type."""
+    from spidp.planner.checker import SampleTree, local_distance
+    from spidp.planner.spheres import box_surface_cover
+
+    points, cover = box_surface_cover((0.08, 0.05, 0.1), 0.004)
+    tree = SampleTree.build(points, cover)
+    assert sorted(map(tuple, tree.points)) == sorted(map(tuple, points))
+    rng = np.random.default_rng(1)
+    rot = np.stack([rotvec_to_matrix(v) for v in rng.normal(0, 2, (30, 3))])
+    trans = rng.uniform(-0.15, 0.15, (30, 3))
+    mesh = Obstacle("m", "mesh", make_pose((0, 0, 0)), mesh=trimesh.creation.annulus(0.02, 0.06, 0.04))
+    for o in [Obstacle("b", "box", make_pose((0, 0, 0)), (0.1, 0.04, 0.06)),
+              Obstacle("c", "cylinder", make_pose((0, 0, 0)), (0.03, 0.1)),
+              Obstacle("s", "sphere", make_pose((0, 0, 0)), (0.04,)), FLOOR, mesh]:
+        got = tree.lower_bound(lambda x: local_distance(o, x), rot, trans, np.full(30, np.inf))
+        world = np.einsum("nij,kj->nki", rot, points) + trans[:, None]
+        brute = (local_distance(o, world.reshape(-1, 3)).reshape(30, -1) - cover).min(1)
+        assert np.allclose(got, brute, rtol=0, atol=1e-12)
+        tau = np.median(brute)        # below tau exact, above it inf or >= tau
+        cut = tree.lower_bound(lambda x: local_distance(o, x), rot, trans, np.full(30, tau))
+        assert np.allclose(cut[brute < tau], brute[brute < tau], rtol=0, atol=1e-12)
+        assert np.all(cut[brute >= tau] >= tau)

@@ -4,16 +4,22 @@ The planner optimises against an interpolated grid; this module is the second op
 report trusts. It samples the trajectory densely in joint space and measures the distance from
 every robot sphere to the exact obstacle geometry: closed-form for primitives, point-triangle
 distance plus a winding-number inside test for meshes (numpy only; no spatial-index package).
+The flange-mounted tool is measured with its exact shapes (``ExactBody``): a surface cover with a
+proven radius per sample gives a certified lower bound, within that radius of the exact distance.
 """
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
 import trimesh
 
+from .robot import TOOL_LINK
+from .spheres import mesh_surface_cover
 from .scene import Obstacle, Scene
 
 _PAIR_CHUNK = 65_536  # point x triangle pairs per numpy chunk (small: stays in cache)
@@ -180,6 +186,203 @@ def obstacle_distance(obstacle: Obstacle, p: np.ndarray, pose: np.ndarray | None
     return local_distance(obstacle, to_local(pose, np.asarray(p, dtype=np.float64)))
 
 
+# ------------------------------------------------------------------------ exact rigid bodies
+@dataclass(frozen=True)
+class SampleTree:
+    """Surface samples of a rigid body with a proven cover radius each (every surface point lies
+    within ``cover[i]`` of some ``points[i]``; see ``spheres.box_surface_cover`` etc.), ordered
+    along a balanced binary tree: level l has 2^l nodes, node k of level l holds the samples of
+    nodes 2k and 2k+1 of level l+1. Each node has a representative sample ``rep[l][k]`` (the one
+    nearest its box centre) and a ball about it (radius ``reach[l][k]``) that holds the cover
+    balls of all its samples. The last level's nodes are the leaves (``bounds``)."""
+
+    points: np.ndarray          # (M, 3) in tree order
+    cover: np.ndarray           # (M,)
+    rep: list[np.ndarray]       # per level (2^l,) sample index
+    reach: list[np.ndarray]     # per level (2^l,)
+    bounds: np.ndarray          # (2^L + 1,) leaf k = samples bounds[k]:bounds[k+1]
+
+    @staticmethod
+    def build(points: np.ndarray, cover: np.ndarray, leaf: int = 4) -> "SampleTree":
+        """Split every node at the median of its longest box side, level by level (vectorised)."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        cov = np.broadcast_to(np.asarray(cover, dtype=np.float64), (len(pts),)).copy()
+        depth = max(0, math.ceil(math.log2(len(pts) / leaf))) if len(pts) > leaf else 0
+        bounds = np.array([0, len(pts)])
+        levels = []
+        for level in range(depth + 1):
+            owner = np.repeat(np.arange(len(bounds) - 1), np.diff(bounds))
+            lo = np.minimum.reduceat(pts, bounds[:-1], axis=0)
+            hi = np.maximum.reduceat(pts, bounds[:-1], axis=0)
+            levels.append((bounds, owner, 0.5 * (lo + hi)))
+            if level == depth:
+                break
+            axis = np.argmax(hi - lo, axis=1)
+            width = np.maximum((hi - lo)[np.arange(len(axis)), axis], 1e-300)
+            along = (pts[np.arange(len(pts)), axis[owner]] - lo[owner, axis[owner]]) / width[owner]
+            order = np.argsort(owner + 0.5 * along)      # by node, then along its longest side
+            pts, cov = pts[order], cov[order]
+            mids = (bounds[:-1] + bounds[1:]) // 2
+            bounds = np.insert(bounds, np.arange(1, len(bounds)), mids)
+        # the splits reorder the samples only within nodes: every level's ranges hold in the
+        # final order, so representatives and reaches are computed once everything is sorted
+        rep, reach = [], []
+        for bounds_l, owner, center in levels:
+            off = ((pts - center[owner]) ** 2).sum(1)
+            first = np.argsort(owner + 0.5 * off / (off.max() + 1e-300))[bounds_l[:-1]]
+            rep.append(first)
+            reach.append(np.maximum.reduceat(np.linalg.norm(pts - pts[first][owner], axis=1) + cov, bounds_l[:-1]))
+        return SampleTree(pts, cov, rep, reach, bounds)
+
+    def lower_bound(self, distance, rot: np.ndarray, trans: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """Per pose n (tree frame -> obstacle frame: x -> rot[n] x + trans[n]), the minimum over
+        samples of ``distance(x_i) - cover_i``, a lower bound of the body's distance to the
+        obstacle (``distance`` is 1-Lipschitz). Branch and bound over the tree: a node's
+        representative gives an upper bound (its own value) and a lower bound (its distance
+        minus the node's reach) of the node's minimum; nodes whose lower bound exceeds ``tau``
+        or another node's upper bound are dropped, so entries that would not come below
+        ``tau[n]`` may be returned as inf."""
+        m = len(rot)
+        out = np.full(m, np.inf)
+        tau = np.array(tau, dtype=np.float64, copy=True)
+        cfg, node = np.arange(m), np.zeros(m, dtype=np.int64)
+        last = len(self.rep) - 1
+        for level, (rep, reach) in enumerate(zip(self.rep, self.reach)):
+            if len(cfg) == 0:
+                return out
+            i = rep[node]
+            d = distance(np.einsum("kij,kj->ki", rot[cfg], self.points[i]) + trans[cfg])
+            _group_min(d - self.cover[i], cfg, out)
+            keep = d - reach[node] < np.minimum(tau, out)[cfg]
+            cfg, node = cfg[keep], node[keep]
+            if level < last:
+                cfg, node = np.repeat(cfg, 2), (2 * node[:, None] + np.arange(2)).ravel()
+        counts = self.bounds[node + 1] - self.bounds[node]
+        cfg = np.repeat(cfg, counts)
+        idx = np.repeat(self.bounds[node] - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        for s in range(0, len(idx), _PAIR_CHUNK):
+            c, i = cfg[s:s + _PAIR_CHUNK], idx[s:s + _PAIR_CHUNK]
+            v = distance(np.einsum("kij,kj->ki", rot[c], self.points[i]) + trans[c]) - self.cover[i]
+            _group_min(v, c, out)
+        return out
+
+    @property
+    def ball(self) -> tuple[np.ndarray, float]:
+        """A ball holding every sample's cover ball (hence the surface and the solid it bounds)."""
+        return self.points[self.rep[0][0]], float(self.reach[0][0])
+
+
+def _group_min(values: np.ndarray, groups: np.ndarray, out: np.ndarray) -> None:
+    """out[g] = min(out[g], values of group g) for sorted ``groups``."""
+    if len(values) == 0:
+        return
+    starts = np.flatnonzero(np.r_[True, groups[1:] != groups[:-1]])
+    g = groups[starts]
+    out[g] = np.minimum(out[g], np.minimum.reduceat(values, starts))
+
+
+@dataclass(frozen=True)
+class ExactBody:
+    """The exact geometry of a rigid body (a tool) in its own frame, for the checker.
+
+    ``tree`` covers its surface (measured against primitive obstacles, whose distance is closed
+    form); ``sdf`` is its signed distance (measured on the surface cover of a mesh obstacle,
+    ``mesh_cover``; unsigned for a mesh part whose inside is unknown); ``references`` are points
+    in the body, one or more in each connected part (to find a body wholly inside a mesh
+    obstacle). ``accuracy`` is the largest cover radius of a body sample, which bounds how far
+    the checker's distance of the body can lie below the exact one (``MESH_COVER`` for mesh
+    obstacles)."""
+
+    tree: SampleTree
+    sdf: Callable[[np.ndarray], np.ndarray]
+    references: np.ndarray
+    accuracy: float
+
+
+MESH_COVER = 0.001   # m: cover radius of the surface samples of a mesh obstacle (see ExactBody)
+_mesh_covers: dict[int, tuple[weakref.ref, SampleTree]] = {}
+
+
+def mesh_cover(obstacle: Obstacle) -> SampleTree:
+    """The surface cover of a mesh obstacle (its own frame), built once per mesh."""
+    key = id(obstacle.mesh)
+    hit = _mesh_covers.get(key)
+    if hit is not None and hit[0]() is obstacle.mesh:
+        return hit[1]
+    tree = SampleTree.build(*mesh_surface_cover(obstacle.mesh.triangles, MESH_COVER))
+    _mesh_covers[key] = (weakref.ref(obstacle.mesh), tree)
+    return tree
+
+
+def reference_points(obstacle: Obstacle, pose: np.ndarray) -> np.ndarray:
+    """Base-frame points in a primitive obstacle (its centre; none for a plane): a bounded
+    obstacle that meets a body but not the body's surface lies inside the body, centre too."""
+    if obstacle.kind == "plane":
+        return np.zeros((0, 3))
+    return pose[None, :3, 3].copy()
+
+
+def body_clearance(body: ExactBody, frames: np.ndarray, obstacle: Obstacle, pose: np.ndarray | None = None,
+                   tau: np.ndarray | None = None) -> np.ndarray:
+    """Certified lower bound of the signed distance from ``body`` placed at ``frames`` (n, 4, 4)
+    to ``obstacle``: within ``body.accuracy`` (``MESH_COVER`` for a mesh obstacle) below the
+    exact distance when they are apart, <= 0 when they meet. Values that would not come below
+    ``tau`` (n,) may be returned as inf."""
+    pose = obstacle.pose_np if pose is None else pose
+    frames = np.asarray(frames, dtype=np.float64)
+    out = surface_clearance(body, frames, obstacle, pose, tau)
+    return np.minimum(out, containment(body, frames, obstacle, pose))
+
+
+def surface_clearance(body: ExactBody, frames: np.ndarray, obstacle: Obstacle, pose: np.ndarray,
+                      tau: np.ndarray | None = None) -> np.ndarray:
+    """The surface part of ``body_clearance``. Against a primitive: the obstacle's closed-form
+    distance on the body's surface cover. Against a mesh (whose distance costs a pass over its
+    triangles per point) the other way round: the body's distance on the mesh's surface cover.
+    When the two are apart both equal the distance between them, less at most the cover
+    radius; when they meet, some surface point of one lies in the other, so both are <= 0
+    unless one lies wholly inside the other (``containment``)."""
+    tau = np.full(len(frames), np.inf) if tau is None else np.asarray(tau, dtype=np.float64)
+    rf, tf = frames[:, :3, :3], frames[:, :3, 3]
+    if obstacle.kind == "mesh":
+        rot = np.einsum("nji,jk->nik", rf, pose[:3, :3])                      # R_f^T R_o
+        trans = np.einsum("nji,nj->ni", rf, pose[:3, 3] - tf)                  # R_f^T (t_o - t_f)
+        return mesh_cover(obstacle).lower_bound(body.sdf, rot, trans, tau)
+    rot = np.einsum("ji,njk->nik", pose[:3, :3], rf)                            # R_o^T R_f
+    trans = (tf - pose[:3, 3]) @ pose[:3, :3]                                  # R_o^T (t_f - t_o)
+    return body.tree.lower_bound(lambda x: local_distance(obstacle, x), rot, trans, tau)
+
+
+def containment(body: ExactBody, frames: np.ndarray, obstacle: Obstacle, pose: np.ndarray) -> np.ndarray:
+    """Where one lies wholly inside the other, which no surface sample sees: a primitive
+    obstacle's centre inside the body (the body's signed distance there), or a reference point
+    of the body inside a closed mesh obstacle (the mesh's signed distance there); else inf."""
+    out = np.full(len(frames), np.inf)
+    if obstacle.kind == "mesh":
+        if obstacle.surface_only:
+            return out
+        refs = np.einsum("nij,kj->nki", frames[:, :3, :3], body.references) + frames[:, None, :3, 3]
+        local = to_local(pose, refs)
+        rows, cols = np.nonzero(mesh_box_bound(obstacle, local) < 0)     # only there can it be inside
+        if len(rows):
+            depth = mesh_distance(local[rows, cols], obstacle.mesh, signed=True)
+            inside = depth < 0
+            np.minimum.at(out, rows[inside], depth[inside])
+        return out
+    refs = reference_points(obstacle, pose)
+    if not len(refs):
+        return out
+    # obstacle points in the body frame; only those in the ball that holds the body can be inside
+    local = np.einsum("nji,nkj->nki", frames[:, :3, :3], refs[None] - frames[:, None, :3, 3])
+    center, radius = body.tree.ball
+    rows, cols = np.nonzero(((local - center) ** 2).sum(-1) <= radius * radius)
+    if len(rows):
+        depth = body.sdf(local[rows, cols])
+        inside = depth < 0
+        np.minimum.at(out, rows[inside], depth[inside])
+    return out
+
+
 # ------------------------------------------------------------------------ trajectory check
 @dataclass
 class Contact:
@@ -187,10 +390,11 @@ class Contact:
 
     time_fraction: float   # 0 at the first waypoint, 1 at the last
     segment: int           # index of the segment (waypoint i to i+1) holding the sample
-    sphere: int            # index into the robot's spheres (attachment spheres come last)
-    link: str              # robot link (or attachment name) carrying that sphere
+    sphere: int            # index into the robot's spheres (attachment spheres come last); -1: the
+                           # tool's exact geometry (``robot.tool``)
+    link: str              # robot link ("tool" for the flange-mounted tool) or attachment name
     obstacle: str
-    distance: float        # sphere surface to obstacle, m (negative: overlapping)
+    distance: float        # geometry surface to obstacle, m (negative: overlapping)
     penetration: float     # max(0, -distance)
 
 
@@ -203,6 +407,105 @@ class CheckResult:
     per_segment: np.ndarray         # (T-1,) min distance over the dense samples of each segment
     n_samples: int
     ignored_spheres: list[int]      # spheres fixed to the base (no joint moves them): not checked
+
+
+TOOL_PART = -1  # the part index of the tool's exact geometry in ``Clearance`` results
+
+
+class Clearance:
+    """The exact clearance of single configurations: every robot sphere, the flange-mounted
+    tool's exact shapes (``robot.tool.exact``, when it has them; its covering spheres then only
+    select the configurations that need them) and the attachment's spheres, against the exact
+    geometry of every obstacle. ``check_trajectory`` and ``certify.certify_path`` call it."""
+
+    def __init__(self, robot, scene: Scene, attachment=None, obstacle_poses: dict | None = None,
+                 ignore_base: bool = True) -> None:
+        self.robot, self.scene, self.attachment = robot, scene, attachment
+        self.poses = {o.name: o.pose_np for o in scene.obstacles}
+        for name, pose in (obstacle_poses or {}).items():
+            self.poses[scene.obstacle(name).name] = torch.as_tensor(pose).detach().cpu().double().numpy()
+        self.ignored = fixed_spheres(robot, attachment) if ignore_base else np.zeros(0, dtype=np.int64)
+        n_robot = len(getattr(robot, "sphere_link_names", []))
+        n_extra = 0 if attachment is None else int(attachment.radii.shape[0])
+        self.names = _sphere_names(robot, attachment, n_robot + n_extra)
+        tool = getattr(robot, "tool", None)
+        self.body: ExactBody | None = getattr(tool, "exact", None)
+        self.tool_spheres = (np.flatnonzero(np.array(self.names) == TOOL_LINK) if self.body is not None
+                             else np.zeros(0, dtype=np.int64))
+        self.skip = np.union1d(self.ignored, self.tool_spheres).astype(np.int64)
+        lower = getattr(robot, "lower", None)
+        self.device = lower.device if isinstance(lower, torch.Tensor) else None
+        self.dtype = lower.dtype if isinstance(lower, torch.Tensor) else torch.float64
+
+    def link(self, part: int) -> str:
+        """The link name of a part index (a sphere index, or ``TOOL_PART``)."""
+        return TOOL_LINK if part == TOOL_PART else self.names[part]
+
+    def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Configurations (n, dof) -> least clearance (n,), its part (sphere index or TOOL_PART)
+        and its obstacle index (n,). Ties go to the first obstacle in scene order, spheres
+        before the tool."""
+        n = len(q)
+        best = np.full(n, np.inf)
+        part = np.zeros(n, dtype=np.int64)
+        which = np.zeros(n, dtype=np.int64)
+        if not self.scene.obstacles or n == 0:
+            return best, part, which
+        with torch.no_grad():
+            qb = torch.as_tensor(q).to(device=self.device, dtype=self.dtype)
+            centers, radii = self.robot.spheres(qb, self.attachment)
+            c = centers.detach().cpu().double().numpy()
+            r = radii.detach().cpu().double().numpy()
+            frames = None
+            if self.body is not None:
+                frames = (self.robot.tcp_pose(qb) @ torch.linalg.inv(self.robot.tcp_offset.to(qb)))
+                frames = frames.detach().cpu().double().numpy()
+        # primitives first (closed form, cheap): their minimum bounds what a mesh can change
+        dists: list[np.ndarray | None] = [None] * len(self.scene.obstacles)
+        tool_bound: list[np.ndarray | None] = [None] * len(self.scene.obstacles)
+        upper = np.full(n, np.inf)
+        for k, o in enumerate(self.scene.obstacles):
+            if o.kind != "mesh":
+                d = obstacle_distance(o, c, self.poses[o.name]) - r        # (n, S)
+                dists[k], tool_bound[k] = self._split_tool(d)
+                upper = np.minimum(upper, dists[k].min(axis=1))
+        for k, o in enumerate(self.scene.obstacles):
+            if o.kind == "mesh":  # exact distances only where the bounding box could beat ``upper``
+                local = to_local(self.poses[o.name], c)
+                d = mesh_box_bound(o, local) - r
+                d[:, self.ignored] = np.inf
+                near = d <= upper[:, None]
+                if near.any():
+                    d[near] = local_distance(o, local[near]) - np.broadcast_to(r, d.shape)[near]
+                dists[k], tool_bound[k] = self._split_tool(d)
+                upper = np.minimum(upper, dists[k].min(axis=1))
+        for k, d in enumerate(dists):   # in scene order, as one pass over all obstacles would
+            j = d.argmin(axis=1)
+            dmin = d[np.arange(n), j]
+            better = dmin < best
+            best = np.where(better, dmin, best)
+            part = np.where(better, j, part)
+            which = np.where(better, k, which)
+        if self.body is not None:
+            for k, o in enumerate(self.scene.obstacles):
+                # the covering spheres hold the tool's surface, so they bound its distance from
+                # below: only where they come below the best so far can the exact shapes matter
+                v = containment(self.body, frames, o, self.poses[o.name])
+                need = np.flatnonzero((tool_bound[k] < best) & ~(v < best))
+                if len(need):
+                    v[need] = np.minimum(v[need], surface_clearance(self.body, frames[need], o, self.poses[o.name],
+                                                                    tau=best[need]))
+                better = v < best
+                best, part, which = (np.where(better, v, best), np.where(better, TOOL_PART, part),
+                                     np.where(better, k, which))
+        return best, part, which
+
+    def _split_tool(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Sphere distances (n, S) without the skipped spheres, and the least distance of the
+        tool's covering spheres (n,) when the tool is measured exactly."""
+        tool = d[:, self.tool_spheres].min(axis=1) if len(self.tool_spheres) else None
+        d[:, self.skip] = np.inf
+        return d, tool
 
 
 def densify(q: np.ndarray, max_joint_step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -253,51 +556,12 @@ def check_trajectory(robot, scene: Scene, q, attachment=None, max_joint_step: fl
     if q_np.ndim != 2 or len(q_np) == 0:
         raise ValueError(f"q must be (T, dof) waypoints, got shape {tuple(q_np.shape)}")
     dense, where = densify(q_np, max_joint_step)
-    poses = {o.name: o.pose_np for o in scene.obstacles}
-    for name, pose in (obstacle_poses or {}).items():
-        poses[scene.obstacle(name).name] = torch.as_tensor(pose).detach().cpu().double().numpy()
-
+    clearance = Clearance(robot, scene, attachment, obstacle_poses, ignore_base)
     best = np.full(len(dense), np.inf)
-    best_sphere = np.zeros(len(dense), dtype=np.int64)
+    best_part = np.zeros(len(dense), dtype=np.int64)
     best_obstacle = np.zeros(len(dense), dtype=np.int64)
-    n_spheres = 0
-    ignored = fixed_spheres(robot, attachment) if ignore_base else np.zeros(0, dtype=np.int64)
-    lower = getattr(robot, "lower", None)
-    device = lower.device if isinstance(lower, torch.Tensor) else None
-    dtype = lower.dtype if isinstance(lower, torch.Tensor) else torch.float64
-    with torch.no_grad():
-        for s in range(0, len(dense), batch):
-            qb = torch.from_numpy(dense[s:s + batch]).to(device=device, dtype=dtype)
-            centers, radii = robot.spheres(qb, attachment)
-            c = centers.detach().cpu().double().numpy()
-            r = radii.detach().cpu().double().numpy()
-            n_spheres = c.shape[1]
-            # primitives first (closed form, cheap): their minimum bounds what a mesh can change
-            dists: list[np.ndarray | None] = [None] * len(scene.obstacles)
-            upper = np.full(len(c), np.inf)
-            for k, o in enumerate(scene.obstacles):
-                if o.kind != "mesh":
-                    d = obstacle_distance(o, c, poses[o.name]) - r        # (n, S)
-                    d[:, ignored] = np.inf
-                    dists[k] = d
-                    upper = np.minimum(upper, d.min(axis=1))
-            for k, o in enumerate(scene.obstacles):
-                if o.kind == "mesh":  # exact distances only where the bounding box could beat ``upper``
-                    local = to_local(poses[o.name], c)
-                    d = mesh_box_bound(o, local) - r
-                    d[:, ignored] = np.inf
-                    near = d <= upper[:, None]
-                    if near.any():
-                        d[near] = local_distance(o, local[near]) - np.broadcast_to(r, d.shape)[near]
-                    dists[k] = d
-                    upper = np.minimum(upper, d.min(axis=1))
-            for k, d in enumerate(dists):   # in scene order, as one pass over all obstacles would
-                j = d.argmin(axis=1)
-                dmin = d[np.arange(len(d)), j]
-                better = dmin < best[s:s + batch]
-                best[s:s + batch] = np.where(better, dmin, best[s:s + batch])
-                best_sphere[s:s + batch] = np.where(better, j, best_sphere[s:s + batch])
-                best_obstacle[s:s + batch] = np.where(better, k, best_obstacle[s:s + batch])
+    for s in range(0, len(dense), batch):
+        best[s:s + batch], best_part[s:s + batch], best_obstacle[s:s + batch] = clearance(dense[s:s + batch])
 
     T = len(q_np)
     at_waypoint = np.isclose(where, np.round(where))
@@ -313,10 +577,9 @@ def check_trajectory(robot, scene: Scene, q, attachment=None, max_joint_step: fl
     hits = np.flatnonzero(best <= margin)
     if len(hits):
         i = int(hits[0])
-        names = _sphere_names(robot, attachment, n_spheres)
         contact = Contact(time_fraction=float(where[i] / max(T - 1, 1)), segment=int(segment[i]),
-                          sphere=int(best_sphere[i]), link=names[best_sphere[i]],
+                          sphere=int(best_part[i]), link=clearance.link(int(best_part[i])),
                           obstacle=scene.obstacles[best_obstacle[i]].name,
                           distance=float(best[i]), penetration=float(max(0.0, -best[i])))
     return CheckResult(min_distance, min_distance > margin, contact, per_waypoint, per_segment,
-                       len(dense), ignored.tolist())
+                       len(dense), clearance.ignored.tolist())

@@ -1,0 +1,378 @@
+"""The tool on the flange: its shapes, the planner's covering spheres and the checker's exact body.
+
+A tool is whatever is fixed to the flange (gripper, coupling, torch), given in the flange frame
+(z out of the flange): primitive shapes (box, cylinder, sphere, capsule, each with a pose) and
+optionally a mesh. ``Robot.with_tool`` adds its covering spheres to the robot's, so the planner
+sees it; the exact checker measures its exact shapes (``Tool.exact``). The spheres are fitted to
+a surface cover with a proven radius per sample, so no surface point of the tool lies outside
+them (``spheres.fit_cover``). See docs/scenes.md, "Tool geometry".
+"""
+from __future__ import annotations
+
+import functools
+import math
+import re
+import tomllib
+from dataclasses import dataclass
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import trimesh
+
+from spidp.lang.diagnostics import ConfigError
+from spidp.lang.source import SourceText, Span
+from .checker import ExactBody, SampleTree, box_distance, cylinder_distance, mesh_distance
+from .scene import frame_with_z, rotvec_to_matrix
+from .spheres import box_surface_cover, cylinder_surface_cover, fit_cover, mesh_surface_cover, segment_cover
+
+__all__ = ["Tool", "ToolShape", "DEFAULT_TOOL_RADIUS", "DEFAULT_SPHERES", "DEFAULT_RESOLUTION", "tool_key_span"]
+
+#: radius (m) of the capsule assumed from the flange to the TCP when a program offsets the TCP
+#: but gives no tool geometry. The UR5 flange is 63 mm across (ISO 9409-1-50-4-M6) and its wrist
+#: link about 90 mm: a 40 mm radius encloses a tool body up to 80 mm wide around the flange-TCP
+#: line (a flange-sized coupling, a spindle, a suction cup, a closed small gripper). A wider tool
+#: (an open 2F-85 is ~150 mm across its fingers) is not covered: give its [robot.tool].
+DEFAULT_TOOL_RADIUS = 0.04
+DEFAULT_SPHERES = 12        # covering spheres fitted to a tool (the UR5 itself has 51 moving ones)
+DEFAULT_RESOLUTION = 0.001  # m: largest cover radius of a surface sample = the exact checker's accuracy
+KINDS = ("box", "cylinder", "sphere", "capsule")
+_DIMS = {"box": ("size",), "cylinder": ("radius", "length"), "sphere": ("radius",), "capsule": ("radius", "length")}
+_TABLE_KEYS = ("name", "mesh", "mesh_scale", "mesh_pose", "shape", "spheres", "preset")
+
+ErrorFactory = Callable[[str, "str | None"], Exception]
+
+
+def pose_matrix(pose) -> np.ndarray:
+    """[x, y, z, rx, ry, rz] (position, rotation vector) -> 4x4."""
+    m = np.eye(4)
+    m[:3, :3] = rotvec_to_matrix(np.asarray(pose[3:], dtype=np.float64))
+    m[:3, 3] = pose[:3]
+    return m
+
+
+@dataclass(frozen=True)
+class ToolShape:
+    """One primitive in the flange frame. ``dims``: box (x, y, z) full extents; cylinder
+    (radius, length) along its local z, centred; sphere (radius,); capsule (radius, length of
+    its segment along local z, centred)."""
+
+    kind: str
+    dims: tuple[float, ...]
+    pose: np.ndarray            # 4x4: shape frame -> flange frame
+    name: str = ""
+
+    def cover(self, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Samples (flange frame), cover radius and slack per sample: every point of the shape's
+        surface (of the whole solid, for a sphere or capsule: their core is sampled and the cover
+        adds the radius) lies within the cover radius of a sample; slack is the part of it that
+        is sampling error (what a distance from these samples can be below the exact one)."""
+        if self.kind == "box":
+            p, c = box_surface_cover(self.dims, h)
+            slack = c
+        elif self.kind == "cylinder":
+            p, c = cylinder_surface_cover(self.dims[0], self.dims[1], h)
+            slack = c
+        elif self.kind == "sphere":
+            p, slack = np.zeros((1, 3)), np.zeros(1)
+            c = slack + self.dims[0]
+        else:   # a fine 1-D cover is cheap, and lets the fit place more spheres along the segment
+            p, slack = segment_cover(self.dims[1], h / 4)
+            c = slack + self.dims[0]
+        return p @ self.pose[:3, :3].T + self.pose[:3, 3], c, slack
+
+    def sdf(self, x: np.ndarray) -> np.ndarray:
+        """Exact signed distance of flange-frame points (k, 3) to the shape."""
+        p = (x - self.pose[:3, 3]) @ self.pose[:3, :3]
+        if self.kind == "box":
+            return box_distance(p, self.dims)
+        if self.kind == "cylinder":
+            return cylinder_distance(p, self.dims[0], self.dims[1])
+        if self.kind == "capsule":   # distance to the segment's nearest point
+            p = p.copy()
+            p[:, 2] -= np.clip(p[:, 2], -0.5 * self.dims[1], 0.5 * self.dims[1])
+        return np.sqrt((p * p).sum(-1)) - self.dims[0]
+
+    def trimesh(self) -> trimesh.Trimesh:
+        """A triangle mesh of the shape in the flange frame (for the 3D view)."""
+        if self.kind == "box":
+            m = trimesh.creation.box(extents=list(self.dims))
+        elif self.kind == "cylinder":
+            m = trimesh.creation.cylinder(radius=self.dims[0], height=self.dims[1], sections=48)
+        elif self.kind == "sphere":
+            m = trimesh.creation.icosphere(subdivisions=3, radius=self.dims[0])
+        else:
+            m = trimesh.creation.capsule(height=self.dims[1], radius=self.dims[0], count=[24, 24])
+        m.apply_transform(self.pose)
+        return m
+
+
+class Tool:
+    """What is fixed to the flange, in the flange frame: primitive shapes and/or a mesh.
+
+    ``centers`` (A, 3) and ``radii`` (A,) are covering spheres for the planner (no surface point
+    of the tool outside them); ``exact`` is the checker's exact geometry, whose distances lie at
+    most ``accuracy`` (<= ``resolution``) below the exact ones. ``assumed`` marks the stand-in
+    capsule of ``assumed_capsule``.
+    """
+
+    def __init__(self, shapes: list[ToolShape] | tuple[ToolShape, ...] = (), mesh: trimesh.Trimesh | None = None,
+                 name: str = "tool", max_spheres: int = DEFAULT_SPHERES, resolution: float = DEFAULT_RESOLUTION,
+                 assumed: bool = False, mesh_file: Path | None = None) -> None:
+        if not shapes and mesh is None:
+            raise ConfigError(f"tool {name!r} has no geometry: give a mesh or at least one shape")
+        self.name, self.shapes, self.mesh_geometry = name, tuple(shapes), mesh
+        self.mesh_file, self.resolution, self.assumed = mesh_file, float(resolution), assumed
+        parts = [s.cover(self.resolution) for s in self.shapes]
+        if mesh is not None:
+            p, c = mesh_surface_cover(mesh.triangles, self.resolution)
+            parts.append((p, c, c))
+        self._points = np.concatenate([p for p, _, _ in parts])
+        self._cover = np.concatenate([c for _, c, _ in parts])
+        self.accuracy = float(max(s.max() for _, _, s in parts))
+        centers, radii = fit_cover(self._points, self._cover, max_spheres)
+        self.centers = torch.from_numpy(centers)
+        self.radii = torch.from_numpy(radii)
+
+    @cached_property
+    def exact(self) -> ExactBody:
+        """The exact geometry for the checker (the sample tree is built on first use)."""
+        refs = [s.pose[:3, 3] for s in self.shapes]
+        if self.mesh_geometry is not None:   # a vertex of each connected part of the mesh
+            parts = self.mesh_geometry.split(only_watertight=False) if len(self.mesh_geometry.faces) else []
+            refs += [np.asarray(m.vertices[0]) for m in parts] or [np.asarray(self.mesh_geometry.vertices[0])]
+        return ExactBody(SampleTree.build(self._points, self._cover), self.sdf, np.array(refs, dtype=np.float64),
+                         self.accuracy)
+
+    def sdf(self, x: np.ndarray) -> np.ndarray:
+        """Signed distance of flange-frame points (k, 3) to the tool (exact outside it; the mesh
+        part counts as a surface only, unsigned, when it is not watertight)."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        d = np.full(len(x), np.inf)
+        for shape in self.shapes:
+            d = np.minimum(d, shape.sdf(x))
+        if self.mesh_geometry is not None:
+            d = np.minimum(d, mesh_distance(x, self.mesh_geometry, signed=self.mesh_geometry.is_watertight))
+        return d
+
+    # ------------------------------------------------------------------------- builders
+    @classmethod
+    def assumed_capsule(cls, tcp_offset, radius: float = DEFAULT_TOOL_RADIUS) -> "Tool":
+        """The conservative stand-in for a TCP offset without tool geometry: a capsule of
+        ``radius`` from the flange origin to the TCP point (see DEFAULT_TOOL_RADIUS)."""
+        t = torch.as_tensor(tcp_offset, dtype=torch.float64).detach().cpu().numpy()[:3, 3]
+        length = float(np.linalg.norm(t))
+        pose = np.eye(4)
+        pose[:3, 3] = 0.5 * t
+        if length > 1e-12:
+            pose[:3, :3] = frame_with_z(t / length)
+        tool = cls([ToolShape("capsule", (float(radius), length), pose, "assumed")], name="assumed capsule",
+                   assumed=True)
+        # k equal pieces of the segment, a ball of radius + half a piece on each (every capsule
+        # point is within the radius of a segment point, within half a piece of a centre): tighter
+        # than the generic fit, whose halving splits leave pieces of unequal length
+        k = len(tool.radii)
+        s = (np.arange(k) + 0.5) / k
+        tool.centers = torch.from_numpy(s[:, None] * t[None, :])
+        tool.radii = torch.full((k,), float(radius) + 0.5 * length / k, dtype=torch.float64)
+        return tool
+
+    @classmethod
+    def from_table(cls, table: Any, base_dir: Path, error: ErrorFactory) -> "Tool":
+        """A tool from a parsed TOML table (``[robot.tool]`` of a config, or a tool file).
+
+        ``error(message, key)`` makes the exception for a mistake; ``key`` is None (the table
+        itself), a key of the table (``"mesh"``), ``"shape[i]"`` (the i-th ``[[...shape]]``
+        table, 0-based) or ``"shape[i].KEY"`` (a key in it)."""
+        if not isinstance(table, dict):
+            raise error(f"the tool must be a table, got {table!r}", None)
+        for key in table:
+            if key not in _TABLE_KEYS:
+                raise error(f"unknown tool key {key!r} (expected: {', '.join(_TABLE_KEYS)})", key)
+        name = table.get("name", "tool")
+        if not isinstance(name, str) or not name:
+            raise error(f"tool name must be a non-empty string, got {name!r}", "name")
+        if "preset" in table:
+            others = sorted(set(table) - {"preset", "name"})
+            if others:
+                raise error(f"a tool preset takes no other geometry keys, got {', '.join(others)}", others[0])
+            preset = table["preset"]
+            if not isinstance(preset, str) or preset not in cls.presets():
+                raise error(f"unknown tool preset {preset!r} (known: {', '.join(cls.presets())})", "preset")
+            return cls.preset(preset)
+        spheres = table.get("spheres", DEFAULT_SPHERES)
+        if isinstance(spheres, bool) or not isinstance(spheres, int) or spheres < 1:
+            raise error(f"tool spheres must be a positive integer, got {spheres!r}", "spheres")
+        mesh, mesh_file = None, None
+        if "mesh" in table:
+            mesh, mesh_file = _load_tool_mesh(table, Path(base_dir), error)
+        elif "mesh_scale" in table or "mesh_pose" in table:
+            key = "mesh_scale" if "mesh_scale" in table else "mesh_pose"
+            raise error(f"tool {key} given without a mesh", key)
+        shapes_table = table.get("shape", [])
+        if not isinstance(shapes_table, list):
+            raise error("tool shapes must be an array of tables ([[robot.tool.shape]])", "shape")
+        shapes = [_shape(i, entry, error) for i, entry in enumerate(shapes_table)]
+        if not shapes and mesh is None:
+            raise error("the tool has no geometry: give a mesh or at least one shape "
+                        "(box | cylinder | sphere | capsule)", None)
+        return cls(shapes, mesh, name=name, max_spheres=spheres, mesh_file=mesh_file)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Tool":
+        """A tool from a TOML file holding the tool table's keys at top level (shapes as
+        ``[[shape]]``); mistakes are ConfigErrors at their line."""
+        path = Path(path)
+        try:
+            source = SourceText.read(path)
+        except OSError as exc:
+            raise ConfigError(f"cannot read tool file: {exc.strerror or exc}", path=str(path)) from None
+        try:
+            table = tomllib.loads(source.text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"tool file is not valid TOML: {exc}", path=str(path)) from None
+
+        def error(message: str, key: str | None) -> ConfigError:
+            span = tool_key_span(source.text, key)
+            return ConfigError(message, source=source if span else None, span=span, path=str(path))
+
+        return cls.from_table(table, path.parent, error)
+
+    @staticmethod
+    def presets() -> list[str]:
+        """Names of the tools shipped in spidp/data/tools."""
+        folder = resources.files("spidp.data") / "tools"
+        return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+    @classmethod
+    def preset(cls, name: str) -> "Tool":
+        """A shipped tool, e.g. ``Tool.preset("parallel_gripper")`` (loaded once, then shared)."""
+        if name not in cls.presets():
+            raise ConfigError(f"unknown tool preset {name!r}", notes=[f"known: {', '.join(cls.presets())}"])
+        return _preset(cls, name)
+
+    # ------------------------------------------------------------------------- views
+    def mesh(self) -> trimesh.Trimesh:
+        """All of the tool as one triangle mesh in the flange frame (for the 3D view)."""
+        parts = [s.trimesh() for s in self.shapes]
+        if self.mesh_geometry is not None:
+            parts.append(self.mesh_geometry.copy())
+        return trimesh.util.concatenate(parts)
+
+    def describe(self) -> str:
+        """One line for the summary and the report."""
+        if self.assumed:
+            return f"assumed capsule r={self.shapes[0].dims[0]:.3f} m, give [robot.tool]"
+        parts = []
+        if self.shapes:
+            parts.append(f"{len(self.shapes)} shape{'s' if len(self.shapes) != 1 else ''}")
+        if self.mesh_geometry is not None:
+            parts.append(f"mesh {self.mesh_file.name if self.mesh_file else ''}".rstrip())
+        return f"{self.name}: {' + '.join(parts)}, {len(self.radii)} covering spheres"
+
+    def __repr__(self) -> str:
+        return f"Tool({self.describe()!r})"
+
+
+@functools.lru_cache(maxsize=None)
+def _preset(cls: type[Tool], name: str) -> Tool:
+    return cls.load(Path(str(resources.files("spidp.data") / "tools" / f"{name}.toml")))
+
+
+# ----------------------------------------------------------------------------- table parsing
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _pose(value: Any, what: str, key: str, error: ErrorFactory) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != 6 or not all(_number(v) for v in value):
+        raise error(f"{what} must be 6 numbers [x, y, z, rx, ry, rz] (position, rotation vector), "
+                    f"got {value!r}", key)
+    return pose_matrix([float(v) for v in value])
+
+
+def _shape(i: int, entry: Any, error: ErrorFactory) -> ToolShape:
+    at = f"shape[{i}]"
+    if not isinstance(entry, dict):
+        raise error(f"tool shape #{i + 1} must be a table, got {entry!r}", at)
+    kind = entry.get("type")
+    if kind is None:
+        raise error(f"tool shape #{i + 1} has no type (one of: {', '.join(KINDS)})", at)
+    if kind not in KINDS:
+        raise error(f"tool shape #{i + 1}: unknown type {kind!r} (one of: {', '.join(KINDS)})", f"{at}.type")
+    dims_keys = _DIMS[kind]
+    allowed = ("type", "name", "pose") + dims_keys
+    for key in entry:
+        if key not in allowed:
+            raise error(f"tool shape #{i + 1} ({kind}): unknown key {key!r} (expected: {', '.join(allowed)})",
+                        f"{at}.{key}")
+    label = f"tool shape #{i + 1} ({kind})"
+    name = entry.get("name", f"{kind}{i + 1}")
+    if not isinstance(name, str) or not name:
+        raise error(f"{label}: name must be a non-empty string, got {name!r}", f"{at}.name")
+    dims: list[float] = []
+    for key in dims_keys:
+        if key not in entry:
+            raise error(f"{label}: missing {key!r} (a {kind} needs {', '.join(dims_keys)})", at)
+        value = entry[key]
+        if key == "size":
+            if not isinstance(value, list) or len(value) != 3 or not all(_number(v) and v > 0 for v in value):
+                raise error(f"{label}: size must be 3 positive numbers [x, y, z] (full extents, m), got {value!r}",
+                            f"{at}.size")
+            dims += [float(v) for v in value]
+        else:
+            if not _number(value) or not value > 0:
+                raise error(f"{label}: {key} must be a positive number (m), got {value!r}", f"{at}.{key}")
+            dims.append(float(value))
+    pose = _pose(entry.get("pose", [0, 0, 0, 0, 0, 0]), f"{label}: pose", f"{at}.pose", error)
+    return ToolShape(kind, tuple(dims), pose, name)
+
+
+def _load_tool_mesh(table: dict, base_dir: Path, error: ErrorFactory) -> tuple[trimesh.Trimesh, Path]:
+    file = table["mesh"]
+    if not isinstance(file, str) or not file:
+        raise error(f"tool mesh must be a file name, got {file!r}", "mesh")
+    scale = table.get("mesh_scale", 1.0)
+    if not _number(scale) or not scale > 0:
+        raise error(f"tool mesh_scale must be a positive number, got {scale!r}", "mesh_scale")
+    pose = _pose(table.get("mesh_pose", [0, 0, 0, 0, 0, 0]), "tool mesh_pose", "mesh_pose", error)
+    path = (base_dir / file).resolve()
+    if not path.is_file():
+        raise error(f"tool mesh not found: {path}", "mesh")
+    try:
+        mesh = trimesh.load(str(path), force="mesh")
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise error(f"cannot read tool mesh {path}: {exc}", "mesh") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise error(f"cannot read tool mesh {path}: it holds no triangles", "mesh")
+    if scale != 1.0:
+        mesh.apply_scale(float(scale))
+    mesh.apply_transform(pose)
+    return mesh, path
+
+
+def tool_key_span(text: str, key: str | None, table: tuple[str, ...] = ()) -> Span | None:
+    """Where ``key`` (as passed to ``from_table``'s error) is in TOML ``text`` whose tool table is
+    ``table`` (``()`` for a tool file, ``("robot", "tool")`` in a config); None if not found."""
+    from spidp.params.schema import locate
+
+    match = re.fullmatch(r"shape\[(\d+)\](?:\.(\w+))?", key or "")
+    if match is None:
+        return locate(text, table + ((key,) if key else ()))
+    dotted = r"[ \t]*\.[ \t]*".join(re.escape(p) for p in table + ("shape",))
+    headers = list(re.finditer(rf"^[ \t]*\[\[[ \t]*{dotted}[ \t]*\]\]", text, re.M))
+    index = int(match.group(1))
+    if index >= len(headers):
+        return locate(text, table + ("shape",))
+    head = headers[index]
+    if match.group(2):
+        stop = re.compile(r"^[ \t]*\[", re.M).search(text, head.end())
+        line = re.compile(rf"^[ \t]*({re.escape(match.group(2))})[ \t]*=", re.M).search(
+            text, head.end(), stop.start() if stop else len(text))
+        if line is not None:
+            return Span(line.start(1), line.end(1))
+    start = head.start() + len(head.group(0)) - len(head.group(0).lstrip())
+    return Span(start, head.end())
