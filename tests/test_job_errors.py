@@ -221,3 +221,19 @@ def test_ctrl_c_while_loading_or_in_the_first_iteration_exits_130_in_one_line(tm
         m.setattr(program.ShadowProgram, "forward", interrupt)
         r = _run(tmp_path, [str(prog), "--config", str(tmp_path / "c.toml"), *_outputs(tmp_path)], before)
     assert (r.exit_code, r.stderr) == (130, "spidp-transpile: interrupted; nothing was written\n")
+
+
+# ---------------------------------------------------------------- the tool table (issue 8)
+@pytest.mark.parametrize("tool, where, message", [
+    ('[robot.tool]\nmesh = "nope.stl"\n', "4:1", "[robot.tool] tool mesh not found: "),
+    ('[robot.tool]\n[[robot.tool.shape]]\ntype = "cylinder"\nradius = 0.04\n', "4:1",
+     "[robot.tool] tool shape #1 (cylinder): missing 'length' (a cylinder needs radius, length)"),
+    ('[robot.tool]\n[[robot.tool.shape]]\ntype = "box"\nsize = [0.1, 0.1, 0.1]\npose = [0, 0, 0.05]\n', "7:1",
+     "[robot.tool] tool shape #1 (box): pose must be 6 numbers [x, y, z, rx, ry, rz]"),
+])
+def test_bad_tool_tables_are_errors_at_their_key_and_write_nothing(tmp_path, tool, where, message):
+    prog, before = _folder(tmp_path, config=f'[scene]\nfile = "{SCENE}"\n{tool}'
+                                            '[params."movej[2].v"]\nlower = 0.2\nupper = 2.5\n')
+    r = _run(tmp_path, [str(prog), "--config", str(tmp_path / "c.toml"), *_outputs(tmp_path)], before)
+    assert r.exit_code == 2
+    assert r.stderr.splitlines()[0].startswith(f"{tmp_path / 'c.toml'}:{where}: error: {message}")

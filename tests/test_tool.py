@@ -114,9 +114,13 @@ def test_assumed_capsule_spans_flange_to_tcp():
     tool = Tool.assumed_capsule(tcp)
     assert tool.assumed and tool.describe() == "assumed capsule r=0.040 m, give [robot.tool]"
     shape = tool.shapes[0]
-    assert shape.kind == "capsule" and shape.dims == pytest.approx((DEFAULT_TOOL_RADIUS, math.hypot(0.03, 0.10)))
-    segment = np.linspace(0, 1, 50)[:, None] * np.array([0.0, 0.03, 0.10])
-    assert np.allclose(shape.sdf(segment), -DEFAULT_TOOL_RADIUS)      # the radius all along the segment
+    distance = math.hypot(0.03, 0.10)
+    assert shape.kind == "capsule" and shape.dims == pytest.approx((DEFAULT_TOOL_RADIUS, distance - DEFAULT_TOOL_RADIUS))
+    axis = np.array([0.0, 0.03, 0.10]) / distance
+    segment = np.linspace(0, distance - DEFAULT_TOOL_RADIUS, 50)[:, None] * axis
+    assert np.allclose(shape.sdf(segment), -DEFAULT_TOOL_RADIUS)      # the radius from the flange ...
+    assert abs(float(shape.sdf(np.array([[0.0, 0.03, 0.10]]))[0])) < 1e-12   # ... to its tip at the TCP
+    assert float(shape.sdf(np.array([[0.0, 0.03, 0.10]]) + 0.005 * axis)[0]) > 0   # nothing beyond the TCP
     assert outside(tool, exact_surface(shape)) <= 1e-12
     assert not Tool.preset("parallel_gripper").assumed
 

@@ -131,14 +131,18 @@ def _robot(job: "Job"):
 def _tool(job: "Job", tcp: torch.Tensor | None):
     """The tool fixed to the flange: ``[robot.tool]`` of the config (or the scene); without one,
     a TCP offset stands for a tool of unknown shape, modelled as a capsule (and said so)."""
-    from spidp.planner.tool import Tool
+    from spidp.lang.source import SourceText
+    from spidp.planner.tool import Tool, tool_key_span
 
     if job.tool_table is not None:
+        in_config = job.config is not None and "tool" in job.config.section("robot")
+        source = job.config.source if in_config else SourceText(job.scene_path.read_text(encoding="utf-8"),
+                                                                 str(job.scene_path))
+
         def error(message: str, key: str | None = None) -> ConfigError:
-            path = ("robot", "tool") + ((key,) if key else ())
-            if job.config is not None and "tool" in job.config.section("robot"):
-                return job.config.error(f"[robot.tool] {message}", *path)
-            return ConfigError(f"[robot.tool] {message}", path=str(job.scene_path))
+            span = tool_key_span(source.text, key, ("robot", "tool"))
+            return ConfigError(f"[robot.tool] {message}", source=source if span else None, span=span,
+                               path=source.name)
         return Tool.from_table(job.tool_table, job.tool_base or Path.cwd(), error), []
     if tcp is not None and float(tcp[:3, 3].norm()) > 1e-6:
         tool = Tool.assumed_capsule(tcp)

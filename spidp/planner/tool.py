@@ -162,13 +162,20 @@ class Tool:
     @classmethod
     def assumed_capsule(cls, tcp_offset, radius: float = DEFAULT_TOOL_RADIUS) -> "Tool":
         """The conservative stand-in for a TCP offset without tool geometry: a capsule of
-        ``radius`` from the flange origin to the TCP point (see DEFAULT_TOOL_RADIUS)."""
+        ``radius`` around the flange-TCP line whose tip is the TCP point (see DEFAULT_TOOL_RADIUS).
+        The tool ends at its TCP, not ``radius`` beyond it: the TCP is where a tool meets its work
+        (between the fingertips, at a peg's tip), so a body reaching past it would collide with
+        every grasp and insertion of the program. Toward the wrist the capsule starts at the
+        flange (its cap reaches into the wrist, which the wrist's own spheres cover anyway)."""
         t = torch.as_tensor(tcp_offset, dtype=torch.float64).detach().cpu().numpy()[:3, 3]
-        length = float(np.linalg.norm(t))
+        distance = float(np.linalg.norm(t))
+        axis = t / distance if distance > 1e-12 else np.array([0.0, 0.0, 1.0])
+        end = axis * (distance - float(radius))            # the segment ends one radius short of the TCP
+        start = np.zeros(3) if distance > radius else end
+        length = float(np.linalg.norm(end - start))
         pose = np.eye(4)
-        pose[:3, 3] = 0.5 * t
-        if length > 1e-12:
-            pose[:3, :3] = frame_with_z(t / length)
+        pose[:3, 3] = 0.5 * (start + end)
+        pose[:3, :3] = frame_with_z(axis)
         tool = cls([ToolShape("capsule", (float(radius), length), pose, "assumed")], name="assumed capsule",
                    assumed=True)
         # k equal pieces of the segment, a ball of radius + half a piece on each (every capsule
@@ -176,7 +183,7 @@ class Tool:
         # than the generic fit, whose halving splits leave pieces of unequal length
         k = len(tool.radii)
         s = (np.arange(k) + 0.5) / k
-        tool.centers = torch.from_numpy(s[:, None] * t[None, :])
+        tool.centers = torch.from_numpy(start[None, :] + s[:, None] * (end - start)[None, :])
         tool.radii = torch.full((k,), float(radius) + 0.5 * length / k, dtype=torch.float64)
         return tool
 
