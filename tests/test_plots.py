@@ -174,3 +174,26 @@ def test_skill_colours_are_stable_and_distinct():
     assert len(set(a.values())) == 3
     assert skill_colours(["movej", "movel", "Grasp"]) == a
     assert all(re.fullmatch(r"#[0-9a-f]{6}", c) for c in a.values())
+
+
+def test_the_view_shows_the_tool(tmp_path):
+    prog = tmp_path / "t.script"
+    prog.write_text("def t():\n  set_tcp(p[0, 0, 0.15, 0, 0, 0])\n"
+                    "  movej([0, -1.2, 0.6, -1.0, -1.5708, 0], a=1.4, v=1.05)\n"
+                    "  movej([0.3, -1.1, 0.7, -1.1, -1.5708, 0.2], a=1.4, v=1.05)\nend\n")
+    (tmp_path / "t.script.toml").write_text(f'[scene]\nfile = "{ROOT / "examples" / "scenes" / "table_cupboard.toml"}"\n'
+                                            '[robot]\nstart = [0, -1.2, 0.6, -1.0, -1.5708, 0]\n'
+                                            '[robot.tool]\npreset = "parallel_gripper"\n')
+    job = load_job(prog, JobOptions(config=tmp_path / "t.script.toml", iterations=0, write_program=False))
+    result = optimize(job.world().shadow, job.free, job.world().start_q, job.weights, job.world().objectives,
+                      OptimizerConfig(iterations=0, progress=False))
+    path = tmp_path / "v.html"
+    commit({path: viz_html(job, result)})
+    text, data, glb = _page(path)
+    assert "tool_start" in glb.geometry and "tool_end" in glb.geometry
+    assert data["tool"] == job.world().tool.describe() and "tool (its exact shapes)" in text
+    # the tool's mesh sits on the flange: its farthest point from the flange is the fingertip
+    flange = job.world().robot.tcp_pose(job.world().start_q) @ torch.linalg.inv(job.world().robot.tcp_offset)
+    tips = trimesh.transform_points(glb.geometry["tool_start"].vertices, np.linalg.inv(Z_UP_TO_Y_UP))
+    reach = np.linalg.norm(tips - flange[:3, 3].numpy(), axis=1).max()
+    assert 0.15 < reach < 0.20

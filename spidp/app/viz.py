@@ -38,6 +38,7 @@ COLOURS = {  # RGBA 0..255
     "tcp_before": (140, 140, 140, 255),
     "tcp_after": (30, 170, 60, 255),
     "planned_after": (10, 120, 30, 255),
+    "tool": (90, 90, 100, 230),
 }
 
 # z-up (robot base) -> y-up (glTF): (x, y, z) -> (x, z, -y)
@@ -111,6 +112,14 @@ def _robot_spheres(job: Job, q: np.ndarray, attachment=None) -> tuple[np.ndarray
     return centers.detach().cpu().numpy(), radii.detach().cpu().numpy()
 
 
+def _flange_pose(job: Job, q: np.ndarray) -> np.ndarray:
+    import torch
+    robot = job.world().robot
+    with torch.no_grad():
+        tcp = robot.tcp_pose(torch.as_tensor(q, dtype=torch.float64, device=job.world().start_q.device))
+        return (tcp @ torch.linalg.inv(robot.tcp_offset.to(tcp))).detach().cpu().numpy()
+
+
 def build_scene(job: Job, result: OptimizationResult) -> tuple[trimesh.Scene, dict]:
     """The trimesh scene (base frame, z-up) and the metadata shown in the legend."""
     from spidp.app.plots import before_after
@@ -134,6 +143,12 @@ def build_scene(job: Job, result: OptimizationResult) -> tuple[trimesh.Scene, di
         q_end, attachment = q_start, None
     scene.add_geometry(_coloured(spheres_mesh(*_robot_spheres(job, q_end, attachment)), "robot_end",
                                  COLOURS["robot_end"]), geom_name="robot_end", node_name="robot_end")
+    tool = job.world().tool
+    if tool is not None:   # the tool's own shapes at both ends (its covering spheres are in the robot's)
+        for key, q in (("tool_start", q_start), ("tool_end", q_end)):
+            mesh = tool.mesh().copy()
+            mesh.apply_transform(_flange_pose(job, q))
+            scene.add_geometry(_coloured(mesh, key, COLOURS["tool"]), geom_name=key, node_name=key)
     paths = {}
     for key, segs in (("tcp_before", seg_b), ("tcp_after", seg_a)):
         pts = np.concatenate([s.xyz for s in segs]) if segs else np.zeros((0, 3))
@@ -150,6 +165,7 @@ def build_scene(job: Job, result: OptimizationResult) -> tuple[trimesh.Scene, di
                 name = f"planned_{s.name}@{s.line}"
                 scene.add_geometry(_coloured(tube, name, COLOURS["planned_after"]), geom_name=name, node_name=name)
     meta = {"program": job.program.source.name, "scene": getattr(job.world().scene, "name", None),
+            "robot": job.world().robot.name, "tool": tool.describe() if tool is not None else None,
             "obstacles": obstacles, "paths": paths,
             "start_q": np.round(q_start, 6).tolist(), "end_q": np.round(q_end, 6).tolist(),
             "objective": {"before": result.objective_before, "after": result.objective_after},
@@ -168,6 +184,7 @@ def _legend(meta: dict) -> str:
     rows = [f"<b>spidp</b> {e(Path(meta['program']).name)}"]
     if meta["scene"]:
         rows.append(f"scene: {e(str(meta['scene']))}")
+    rows.append(f"robot: {e(str(meta['robot']))}" + (f", tool: {e(meta['tool'])}" if meta["tool"] else ""))
     rows.append(f"cycle time: {meta['cycle_time_s']['before']:.3f} s &rarr; {meta['cycle_time_s']['after']:.3f} s")
     rows.append(f"{_swatch(COLOURS['tcp_before'])}TCP path before")
     rows.append(f"{_swatch(COLOURS['tcp_after'])}TCP path after")
@@ -175,6 +192,8 @@ def _legend(meta: dict) -> str:
         rows.append(f"{_swatch(COLOURS['planned_after'])}planned motions (after)")
     rows.append(f"{_swatch(COLOURS['robot_start'])}robot at start (collision spheres)")
     rows.append(f"{_swatch(COLOURS['robot_end'])}robot at end")
+    if meta["tool"]:
+        rows.append(f"{_swatch(COLOURS['tool'])}tool (its exact shapes) at start and end")
     for o in meta["obstacles"]:
         colour = COLOURS["movable"] if o["movable"] else COLOURS["obstacle"]
         rows.append(f'{_swatch(colour)}<span class="spidp-obstacle">{e(o["name"])}</span> ({e(o["kind"])})')
