@@ -1,11 +1,12 @@
-"""A reduced run of bench/experiments/cupboard.py (experiments 1 and 2 of the paper, issue 5):
-a few seeded trials through the transpiler and the executor, asserting the direction of each
-effect, not the paper's numbers."""
+"""A reduced run of bench/experiments/cupboard.py (experiments 1 and 2 of the paper): a few
+seeded trials through the public API and both executors, asserting the direction of each
+effect, not the paper's numbers; and the same trials as Ray tasks give the same rows."""
 from __future__ import annotations
 
 import importlib.util
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +22,22 @@ WAYPOINTS = 24
 def cb():
     spec = importlib.util.spec_from_file_location("cupboard_experiment", SCRIPT)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod            # as an import would: Ray pickles its functions by value from here
     spec.loader.exec_module(mod)
-    return mod
+    yield mod
+    sys.modules.pop(spec.name, None)
+
+
+@pytest.fixture(scope="module")
+def exp1_specs(cb):
+    # the first trial of experiment 1, plus the deliberately colliding demonstration of target 1
+    return [cb.spec("cup", 0, 0, 0, False, ITERATIONS, WAYPOINTS),
+            cb.spec("cup", 1, cb.COLLIDING_DEMO, 7, False, ITERATIONS, WAYPOINTS)]
+
+
+@pytest.fixture(scope="module")
+def exp1_rows(cb, exp1_specs):
+    return cb.run_all(exp1_specs, log=lambda *_: None)
 
 
 def test_demonstrations_are_shipped_reproducible_and_one_collides(cb):
@@ -72,29 +87,56 @@ def test_top_down_tool_cannot_reach_into_a_compartment(cb):
         assert res.collision_free == free
 
 
-def test_experiment1_reduced(cb):
-    rows = cb.experiment1(1, 0, ITERATIONS, WAYPOINTS, log=lambda *_: None)
-    # plus the deliberately colliding demonstration of target 1
-    rows.append(cb.run_trial_tmp("cup", 1, cb.COLLIDING_DEMO, 7, False, ITERATIONS, WAYPOINTS))
-    for r in rows:
+def test_experiment1_reduced(cb, exp1_rows):
+    for r in exp1_rows:
         assert r["rc"] == 0, r.get("error")
-        assert r["collision_free"] and r["success"]
-        assert r["target_error_mm"] < 3.0          # the object rests where the program puts it
+        assert r["via_points"] >= 1                  # the executed carry follows the plan through via-points
+        for x in cb.EXECUTORS:
+            m = r[x]
+            assert m["collision_free"] and m["success"], (x, m.get("contact"))
+            # the cup stands where the program put it, off by where it stood when grasped (0.5 mm std.)
+            assert 0.0 < m["lateral_error_mm"] < 3.0 and m["target_error_mm"] < 3.0
+    # both judges drew the same standing position: the kinematic error is exactly that offset
+    first = exp1_rows[0]
+    assert first["kinematic"]["lateral_error_mm"] == pytest.approx(first["kinematic"]["target_error_mm"], abs=0.01)
     # the planner leaves a demonstration that runs through the cupboard wall (and still plans a
-    # collision-free carry, checked above), but stays near collision-free ones
-    assert rows[-1]["planned_rms_mm"] > 2 * max(r["planned_rms_mm"] for r in rows[:-1])
-    assert max(r["planned_rms_mm"] for r in rows[:-1]) < 100.0
+    # collision-free carry, checked above), but stays near a collision-free one, and so does the
+    # executed carry
+    assert exp1_rows[1]["planned_rms_mm"] > 2 * exp1_rows[0]["planned_rms_mm"]
+    assert exp1_rows[0]["planned_rms_mm"] < 100.0
+    assert exp1_rows[0]["kinematic"]["adherence_mm"] < 20.0
+
+
+def test_trials_as_ray_tasks_give_the_serial_rows(cb, exp1_specs, exp1_rows):
+    pytest.importorskip("ray")
+    parallel = cb.run_all(exp1_specs, jobs=2, log=lambda *_: None)
+
+    def same(rows):
+        return [{k: v for k, v in r.items() if k != "optimize_s"} for r in rows]   # wall time: the one difference
+    assert same(parallel) == same(exp1_rows)
 
 
 def test_experiment2_reduced(cb):
-    pairs = cb.experiment2(2, 0, ITERATIONS, WAYPOINTS, log=lambda *_: None)
+    specs = cb.specs_for("2", 1, 0, ITERATIONS, WAYPOINTS)
+    pairs = cb.pairs_of(cb.run_all(specs, log=lambda *_: None))
     for p in pairs:
         for r in p.values():
             assert r["rc"] == 0, r.get("error")
-            assert r["collision_free"] and r["success"]
-            assert r["target_error_mm"] < 3.0
+            for x in cb.EXECUTORS:
+                assert r[x]["collision_free"] and r[x]["success"], (x, r[x].get("contact"))
+                assert r[x]["target_error_mm"] < 3.0
         # the freed pre-place pose moves toward the target: the placing motion gets shorter
-        assert p["after"]["placing_length_m"] < p["before"]["placing_length_m"] - 0.01
+        for x in cb.EXECUTORS:
+            assert p["after"][x]["placing_length_m"] < p["before"][x]["placing_length_m"] - 0.01
+        # the kinematic judge places at the Place speed over the whole placing motion, so its
+        # time follows its length (0.05 m/s: 20 s per metre, plus ramps and the settling)
+        k = p["before"]["kinematic"]
+        assert k["placing_s"] == pytest.approx(k["placing_length_m"] / cb.PLACE_SPEED, abs=0.3)
     s = cb.summarize([], pairs)["exp2"]
-    assert s["placing_shortening_cm"] > 1.0
-    assert s["cycle_time_after_s"] <= s["cycle_time_before_s"]
+    assert s["kinematic"]["placing_shortening_cm"] > 1.0
+    # Slow placing makes the cycle time follow the placing length: shorter placing, faster cycle.
+    # (The shadow's duration of the planned carry leaves out what its via-point blends cost, so
+    # the carry alone is slower after; the placing time saved outweighs that. Not asserted for
+    # MuJoCo: its approach to the placing pose still runs at the interpreter's 0.25 m/s, so the
+    # placing time saved is smaller than the carry's extra time there.)
+    assert s["kinematic"]["cycle_time_after_s"] < s["kinematic"]["cycle_time_before_s"]

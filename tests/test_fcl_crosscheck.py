@@ -22,94 +22,10 @@ from spidp.planner.spheres import inside_mesh
 from spidp.planner.tool import Tool, ToolShape, pose_matrix
 
 fcl = pytest.importorskip("fcl", reason="python-fcl is the test extra: pip install -e .[test]")
+from spidp.planner.fcl_reference import FclRobot, geometry, obstacle_object, sweep, transform  # noqa: E402
 
 MESH = Path(__file__).resolve().parents[1] / "examples" / "scenes" / "meshes" / "engine_block.stl"
 FCL_GJK = 1e-3   # FCL's GJK distances (capsule/cylinder pairs) overshoot by up to ~4e-4 x distance
-
-
-# ------------------------------------------------------------------------------ FCL models
-def _transform(m: np.ndarray):
-    return fcl.Transform(m[:3, :3], m[:3, 3])
-
-
-def _geometry(kind: str, dims, mesh: trimesh.Trimesh | None = None):
-    if kind == "box":
-        return fcl.Box(*dims)
-    if kind == "cylinder":
-        return fcl.Cylinder(dims[0], dims[1])
-    if kind == "sphere":
-        return fcl.Sphere(dims[0])
-    if kind == "capsule":
-        return fcl.Capsule(dims[0], dims[1])
-    model = fcl.BVHModel()
-    model.beginModel(len(mesh.vertices), len(mesh.faces))
-    model.addSubModel(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32))
-    model.endModel()
-    return model
-
-
-def obstacle_object(o: Obstacle):
-    return fcl.CollisionObject(_geometry(o.kind, o.size, o.mesh), _transform(o.pose_np))
-
-
-class FclRobot:
-    """The same geometry as the checker's, as FCL objects in one broad-phase manager: robot and
-    held-object spheres, the tool's exact primitives and its mesh."""
-
-    def __init__(self, robot: Robot, attachment=None) -> None:
-        self.robot, self.attachment = robot, attachment
-        clearance = Clearance(robot, Scene("empty", []), attachment)
-        names = np.array(clearance.names)
-        keep = np.ones(len(names), dtype=bool)
-        keep[clearance.ignored] = False
-        if robot.tool is not None:
-            keep &= names != "tool"
-        self.keep = np.flatnonzero(keep)
-        radii = robot.spheres(torch.zeros(1, robot.dof, dtype=torch.float64), attachment)[1]
-        geometry = [fcl.Sphere(float(radii[i])) for i in self.keep]
-        tool = robot.tool
-        if tool is not None:
-            geometry += [_geometry(s.kind, s.dims) for s in tool.shapes]
-            if tool.mesh_geometry is not None:
-                geometry.append(_geometry("mesh", (), tool.mesh_geometry))
-        self.objects = [fcl.CollisionObject(g, fcl.Transform()) for g in geometry]
-        self.manager = fcl.DynamicAABBTreeCollisionManager()
-        self.manager.registerObjects(self.objects)
-        self.manager.setup()
-
-    def distances(self, q: np.ndarray, obstacles) -> tuple[np.ndarray, np.ndarray]:
-        """Per configuration of q (n, dof): FCL finds a collision with any of ``obstacles`` (n,),
-        and its least distance to them where it does not (n,; -inf where it does)."""
-        qt = torch.as_tensor(np.asarray(q), dtype=torch.float64).reshape(-1, self.robot.dof)
-        with torch.no_grad():
-            centers = self.robot.spheres(qt, self.attachment)[0].numpy()
-            flange = (self.robot.tcp_pose(qt) @ torch.linalg.inv(self.robot.tcp_offset)).numpy()
-        tool = self.robot.tool
-        parts = [] if tool is None else [s.pose for s in tool.shapes] + (
-            [np.eye(4)] if tool.mesh_geometry is not None else [])
-        eye = np.eye(3)
-        hit, least = np.zeros(len(qt), dtype=bool), np.full(len(qt), math.inf)
-        for n in range(len(qt)):
-            for obj, i in zip(self.objects, self.keep):
-                obj.setTransform(fcl.Transform(eye, centers[n, i]))
-            for obj, pose in zip(self.objects[len(self.keep):], parts):
-                obj.setTransform(_transform(flange[n] @ pose))
-            self.manager.update()
-            for obstacle in obstacles:
-                data = fcl.CollisionData(request=fcl.CollisionRequest())
-                self.manager.collide(obstacle, data, fcl.defaultCollisionCallback)
-                if data.result.is_collision:
-                    hit[n], least[n] = True, -math.inf
-                    break
-                dist = fcl.DistanceData()
-                self.manager.distance(obstacle, dist, fcl.defaultDistanceCallback)
-                least[n] = min(least[n], dist.result.min_distance)
-        return hit, least
-
-    def distance(self, q: np.ndarray, obstacle) -> tuple[bool, float]:
-        """(FCL finds a collision, its least distance when it does not) at configuration q."""
-        hit, least = self.distances(q[None], [obstacle])
-        return bool(hit[0]), float(least[0])
 
 
 def check_against_fcl(ours: float, collide: bool, fcl_distance: float, accuracy: float) -> None:
@@ -223,9 +139,9 @@ def test_each_tool_shape_against_fcl(kind):
     tool = test_tool()
     parts = [s for s in tool.shapes if s.kind == kind]
     single = Tool(parts, None) if parts else Tool([], tool.mesh_geometry)
-    fcl_parts = [(_geometry(s.kind, s.dims), s.pose) for s in single.shapes]
+    fcl_parts = [(geometry(s.kind, s.dims), s.pose) for s in single.shapes]
     if single.mesh_geometry is not None:
-        fcl_parts.append((_geometry("mesh", (), single.mesh_geometry), np.eye(4)))
+        fcl_parts.append((geometry("mesh", (), single.mesh_geometry), np.eye(4)))
     rng = np.random.default_rng(5)
     obstacles = _obstacles() + (Obstacle("ball", "sphere", make_pose((0.45, 0.0, 0.1)), (0.05,)),)
     for obstacle in obstacles:
@@ -235,7 +151,7 @@ def test_each_tool_shape_against_fcl(kind):
         ours = body_clearance(single.exact, frames, obstacle)
         target = obstacle_object(obstacle)
         for frame, v in zip(frames, ours):
-            objs = [fcl.CollisionObject(g, _transform(frame @ pose)) for g, pose in fcl_parts]
+            objs = [fcl.CollisionObject(g, transform(frame @ pose)) for g, pose in fcl_parts]
             collide = any(fcl.collide(a, target, fcl.CollisionRequest(), fcl.CollisionResult()) for a in objs)
             distance = -math.inf if collide else min(
                 fcl.distance(a, target, fcl.DistanceRequest(), fcl.DistanceResult()) for a in objs)
@@ -250,26 +166,11 @@ def test_each_tool_shape_against_fcl(kind):
         shape = single.shapes[0]
         ball = Obstacle("pebble", "sphere", make_pose(shape.pose[:3, 3]), (0.002,))
         assert body_clearance(single.exact, np.eye(4)[None], ball)[0] < 0
-        assert fcl.collide(fcl.CollisionObject(_geometry(shape.kind, shape.dims), _transform(shape.pose)),
+        assert fcl.collide(fcl.CollisionObject(geometry(shape.kind, shape.dims), transform(shape.pose)),
                            obstacle_object(ball), fcl.CollisionRequest(), fcl.CollisionResult())
 
 
 # ------------------------------------------------------------------------------ certified paths
-def _sweep(model: FclRobot, q: np.ndarray, obstacles, step: float = 0.001) -> tuple[bool, float]:
-    """Dense FCL sweep of the straight joint moves through the rows of q: configurations whose
-    motion bound (sum |dq_j| r_j, every point moves less) is <= ``step`` apart, so nothing
-    thicker than ``step`` is stepped over. Returns (a collision found, least distance seen)."""
-    from spidp.planner.certify import motion_bound
-
-    r = motion_bound(model.robot, model.attachment).numpy()
-    samples = [q[:1]]
-    for a, b in zip(q[:-1], q[1:]):
-        n = max(1, math.ceil(float(np.abs(b - a) @ r) / step))
-        samples.append(a + (np.arange(1, n + 1) / n)[:, None] * (b - a))
-    hit, least = model.distances(np.concatenate(samples), obstacles)
-    return bool(hit.any()), float(least.min())
-
-
 def _wall(z: float) -> Obstacle:
     return Obstacle("wall", "box", make_pose((0.45, 0.0, z)), (0.16, 0.005, 0.2))   # 5 mm thin
 
@@ -300,11 +201,11 @@ def test_certified_paths_against_a_dense_fcl_sweep():
         if trial % 2:    # graze: raise the wall (secant steps) to FCL's least distance +-0.5 mm
             goal = 5e-4 if trial % 4 == 1 else -5e-4
             for drop in (0.5, 0.01):   # lowered by ``drop`` it is clear: raise it by its distance - goal
-                _, least = _sweep(model, path, [obstacle_object(_wall(z - drop))], step=0.002)
+                _, least = sweep(model, path, [obstacle_object(_wall(z - drop))], step=0.002)
                 z += least - drop - goal
         obstacles = [_wall(z), post]
         cert = certify_path(robot, Scene("wall", obstacles), path, attachment=peg, times=np.array([0.0, 2.0]))
-        collide, least = _sweep(model, path, [obstacle_object(o) for o in obstacles])
+        collide, least = sweep(model, path, [obstacle_object(o) for o in obstacles])
         seen["graze"] += int(trial % 2 == 1 and (collide or least < 0.002))
         if collide:
             assert not cert.collision_free and cert.contact is not None

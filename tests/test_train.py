@@ -206,3 +206,82 @@ def test_cli_generate(tmp_path: Path) -> None:
     assert len(list((tmp_path / "d").glob("*.json"))) == 2
     code, _, err = run_train(["--generate", str(prog), "--data", str(tmp_path / "e"), "--vary", "nothing=1:2"])
     assert code == 2 and "not a literal parameter" in err
+
+
+# The same search and insertion with the peg's tip 10 cm below the flange (the MuJoCo judge checks
+# every contact of the arm: with the flange at the search height the wrist would touch the block).
+MUJOCO_PROGRAM = "set_tcp(pose(0.0, 0.0, 0.10, 0.0, 0.0, 0.0))\n" + PROGRAM
+
+
+def tip_above_hole() -> list[float]:
+    """Joints with the peg tip (TCP 10 cm out) 1 cm above the 10 mm hole, pointing down."""
+    import math
+    from spidp.planner.lie import vec_to_pose
+    robot = Robot.ur5(elbow_limit=math.pi).with_tcp(vec_to_pose(torch.tensor([0, 0, 0.10, 0, 0, 0.0], dtype=torch.float64)))
+    pose = vec_to_pose(torch.tensor([0.35, 0.05, 0.13, 0.0, math.pi, 0.0], dtype=torch.float64))
+    seed = torch.tensor([2.9696, -1.8938, 2.1777, -1.8547, -1.5708, 1.3988], dtype=torch.float64)
+    q, ok = robot.inverse_kinematics(pose[None], seed[None])
+    assert bool(ok[0])
+    return q[0].tolist()
+
+
+def test_cli_generates_mujoco_recordings_the_trainer_reads(tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    prog = tmp_path / "peg.spi"
+    prog.write_text(MUJOCO_PROGRAM)
+    q = ",".join(repr(x) for x in tip_above_hole())
+    code, out, err = run_train(["--generate", str(prog), "--scene", str(ROOT / "examples/scenes/engine_block.toml"),
+                                "--data", str(tmp_path / "mj"), "--seeds", "3", "--vary", "contact_force=10:20",
+                                "--start", q, "--executor", "mujoco"])
+    assert code == 0, err
+    assert json.loads(out) == {"recordings": 3, "data": str(tmp_path / "mj"), "executor": "mujoco"}
+    pressed = []
+    for f in sorted((tmp_path / "mj").glob("*.csv")):
+        side = json.loads(f.with_suffix(".json").read_text())
+        assert side["executor"] == "mujoco" and side["tcp"] == pytest.approx([0, 0, 0.10, 0, 0, 0], abs=1e-12)
+        search = next(s for s in side["statements"] if s["name"] == "SpiralSearch")
+        assert 10.0 <= search["args"]["contact_force"] <= 20.0
+        rec = read_rtde_csv(f)
+        rows = rec.statement == search["record"]
+        assert rows.any()
+        pressed.append(float(rec.force[rows, 2].max()))
+    # seeds 0 and 1 move the block by 1.1 and 0.1 mm: the peg drops straight in; seed 2 by 1.9 mm
+    # (more than the 1.5 mm capture): the peg lands on the top face and presses on it
+    assert pressed[0] == pressed[1] == 0.0 and pressed[2] > 5.0
+    samples = load_samples(tmp_path / "mj", SpiralSearch(), "SpiralSearch", samples=16)
+    assert len(samples) == 3
+    for s in samples:      # the prior, evaluated with the recorded TCP offset, starts where MuJoCo's run did
+        assert torch.allclose(s.prior.tcp[0, 0, :3, 3], torch.as_tensor(s.pos[0], dtype=torch.float64), atol=1e-3)
+    code, _, err = run_train(["--generate", str(prog), "--data", str(tmp_path / "x"), "--executor", "bullet"])
+    assert code == 2 and "invalid choice" in err
+
+
+def test_learned_loop_reduced(tmp_path: Path) -> None:
+    """bench/experiments/learned_loop.py end to end on a tiny case: MuJoCo recordings, both skills
+    trained, the program optimized with and without the residuals, every program run on held-out
+    seeds, and the generated section written into a document between its markers."""
+    pytest.importorskip("mujoco")
+    import argparse
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("learned_loop", ROOT / "bench" / "experiments" / "learned_loop.py")
+    loop = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(loop)
+    args = argparse.Namespace(runs=4, eval_seeds=1, epochs=5, iterations=1, executor="mujoco", workdir=str(tmp_path))
+    res = loop.run(args)
+    assert sorted(res["trained"]) == ["Insert", "SpiralSearch"]
+    assert all((tmp_path / f"{k}.pt").exists() for k in res["trained"])
+    assert len(list((tmp_path / "data").glob("run_*.json"))) == 4
+    rows = res["programs"]
+    assert list(rows) == ["initial", "optimized, prior", "optimized, prior + residual"]
+    for row in rows.values():
+        assert [r["seed"] for r in row["runs"]] == [loop.EVAL_SEED0]       # never among the recordings
+        assert row["predicted_prior"]["SpiralSearch_s"] > 0
+        # the residual changes what the shadow predicts for the same parameters
+        assert row["predicted_learned"]["SpiralSearch_s"] != row["predicted_prior"]["SpiralSearch_s"]
+    doc = tmp_path / "doc.md"
+    doc.write_text("# hand-written\n")
+    for _ in range(2):                                   # a second write replaces the section
+        loop.write_section(doc, loop.section(res), "mujoco")
+    text = doc.read_text()
+    assert text.startswith("# hand-written\n") and text.count("## The loop on the MuJoCo executor") == 1

@@ -1,50 +1,43 @@
 """Experiments 1 and 2 of the paper in simulation: cup and wine-glass pick-and-place into the
-two shelves of examples/scenes/table_cupboard.toml (issue 5).
+two shelves of examples/scenes/table_cupboard.toml, judged by both executors side by side.
 
-Per trial the script writes a skill-pseudocode program (approach, grasp, depart, transfer,
-place, release, depart) with the trial's target and demonstration, runs the transpiler on it
-(``spidp.cli.main``: SPI-DP, the carry motion planned with DGPMP2-ND, the via-point block emitted),
-parses the emitted program and runs it on the stochastic executor (``spidp.executor.execute``,
-independent of the shadow skills). Everything measured comes from the executed recording.
+Per trial the script writes a skill-pseudocode program (approach, grasp, depart, carry, place,
+release, depart) with the trial's target and demonstration, optimizes it through the public API
+(``spidp.load_job`` / ``Job.optimize``: SPI-DP, the carry planned with DGPMP2-ND, its via-point
+block emitted so that the executed carry follows the plan), and runs the emitted program on the
+kinematic executor (``spidp.executor.execute``) and on the MuJoCo executor
+(``spidp.executor.mujoco.execute_mujoco``), the same seed for both. Everything measured comes
+from the executed recordings and from where the object ended up.
 
-Experiment 1 (cup): the carry (MoveArm, see below) planned with the demonstration objective +
-  clearance; free: the carry speed. Measured: collision-free (the executor's exact checker), target accuracy
-  (executed TCP at the end of Place vs the resting pose on the shelf), demonstration adherence
-  (mean distance of the executed TCP path from the end of the lift to the end of the carry
-  to the demonstration polyline); the planned path's RMS distance (the shadow's demonstration
-  term from the transpiler's report) is reported next to it.
-Experiment 2 (wine glass): the same program and demonstrations shape; "before" = as in
-  experiment 1 (target pose fixed), "after" = the carry's target pose (pre_place) also free,
-  weighted for cycle time. Measured: collision-free, placing-motion length (executed TCP path
-  of the Place statement: the move from the carry's end to the pose above the target plus
-  the descent), cycle time.
+Experiment 1 (cup): the carry (MoveArm) planned with the demonstration objective + clearance;
+  free: the carry speed. Measured: collision-free, target accuracy (where the released cup
+  stands against its resting pose: the gripper holds it where it stood on the table, so the
+  standing position's noise is the placing error), demonstration adherence of the executed carry
+  (mean distance of the executed TCP path from the end of the lift to the end of the carry to
+  the demonstration polyline), next to the planned path's RMS distance (the shadow's term).
+Experiment 2 (wine glass): the same program shape; "before" = as experiment 1 (target fixed),
+  "after" = the carry's target pose (pre_place) also free, weighted for cycle time. Placing is
+  force-controlled and slow over the whole placing motion (the line from the carry's end to the
+  pose above the target and the descent, both at the Place speed). Measured: collision-free,
+  placing-motion length and time (the executed Place statement), cycle time.
 
-Geometry choice (see docs/results-cupboard.md): a top-down tool cannot place inside the
-compartments (0.24 m high): wrist_2 hits the shelf above by 22-27 mm for the cup (exact
-checker, IK at x 0.48..0.58). The tool is therefore an L-shaped gripper: ``set_tcp`` puts the
-TCP 0.15 m in front of the flange with its z axis pointing down, so the flange points
-horizontally into the cupboard and the object still hangs along TCP z, as the shipped
-attachments (cup, wine_glass) model it. The gripper body itself has no spheres (invisible to the
-checker).
+The tool is an L-shaped gripper (``[robot.tool]`` of the trial config: coupling, a horizontal arm
+from the flange to the TCP, two jaws beside the object): ``set_tcp`` puts the TCP 0.15 m in front
+of the flange with its z axis pointing down, so the flange points horizontally into the cupboard
+(a top-down tool cannot reach into the 0.24 m compartments: see tests/test_experiment_cupboard.py).
+The planner, the output check and both executors see its geometry.
 
-The carry is ``MoveArm`` (joint space, planned by default), not ``Transfer``: for a tool-space
-planned statement in skill pseudocode ``spidp/run.py`` (``planned_blocks``) thins the via-points
-with ``include_goal=False``, so the executed program runs the last stretch (from the last
-via-point, or from the start when all via-points are thinned away) as a straight TCP line that
-nobody checked; on these targets that line crosses a singularity (executor: "IK failed"), and
-the ``# via`` moves run at movej's default speed instead of the statement's ``v``.
+    .venv-test/bin/python bench/experiments/cupboard.py [--trials N] [--quick] [--iterations N]
+        [--seed-offset S] [--experiment 1|2|both] [--executors kinematic,mujoco]
+        [--jobs N [--ray-address ADDR]] [--make-data] [--out docs/results-cupboard.md] [--json FILE]
 
-    .venv/bin/python bench/experiments/cupboard.py [--trials N] [--quick] [--iterations N]
-        [--seed-offset S] [--make-data] [--out docs/results-cupboard.md] [--json FILE]
-
-Seeds: trial k (0-based) of an experiment uses optimizer and executor seed ``seed_offset + k``;
-evaluation runs use ``--seed-offset 0``. Nothing was tuned (see the generated doc).
+Seeds: trial k (0-based) of an experiment uses optimizer and executor seed ``seed_offset + k``.
+``--jobs N`` runs the trials as Ray tasks (``spidp.app.scale.RaySession``: a private local Ray
+with N workers, or the cluster at ``--ray-address``); the tables are those of a serial run.
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import math
 import statistics
@@ -53,9 +46,7 @@ import tempfile
 import time
 from pathlib import Path
 
-
 import numpy as np
-import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 _HERE = Path(__file__).resolve().parent
@@ -67,16 +58,19 @@ HOME = (1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 TOOL_LENGTH = 0.15                                            # m, flange -> TCP
 TCP = (0.0, 0.0, TOOL_LENGTH, 2.221441, 0.0, -2.221441)       # TCP z = -flange x: points down when the flange points +x
 DOWN = (0.0, math.pi, 0.0)                                    # TCP orientation (rotation vector), z down
-OBJECTS = {"cup": 0.10, "wine_glass": 0.16}                   # object height below the TCP (executor model)
+OBJECTS = {"cup": (0.04, 0.10), "wine_glass": (0.035, 0.16)}  # radius, height (the executors' objects)
 SHELF_TOPS = (0.28, 0.54)
 TARGETS = [(0.55, -0.12, SHELF_TOPS[0]), (0.55, 0.12, SHELF_TOPS[0]),
            (0.55, -0.12, SHELF_TOPS[1]), (0.55, 0.12, SHELF_TOPS[1])]     # object centre x, y; shelf top z
-PICK = (0.32, -0.45)                                          # the object stands on the table here
+PICK = (0.32, -0.45)                                          # the object stands on the table (top z = 0) here
 LIFT = 0.12                                                   # m above the grasp
 FRONT_X = 0.36                                                # pre_place: in front of the cupboard (x 0.45)
 ABOVE = 0.04                                                  # Place target above the resting pose
+PLACE_FORCE, PLACE_SPEED = 8.0, 0.05                          # N, m/s: the Place statement of every trial
 N_DEMOS = 10
 COLLIDING_DEMO = 9                                            # demonstration index bowed through the cupboard wall
+EXECUTORS = ("kinematic", "mujoco")
+FREE_BOUNDS = "±[0.12, 0.03, 0.03, 0, 0, 0]"                  # pre_place of experiment 2 "after" (+x reaches 0.48)
 
 PROGRAM = """# Pick-and-place into a cupboard shelf (bench/experiments/cupboard.py), {object}, target {target}.
 set_tcp(pose({tcp}))
@@ -90,8 +84,8 @@ carry_speed = 1.05                                          # spidp: free carry_
 Approach(grasp_pose, v=0.05, a=0.5)
 Grasp(0.08, force=30)
 Depart(pre_grasp, v=0.1)
-MoveArm(pre_place, v=carry_speed, demonstration="demo.csv", waypoints={waypoints})
-Place(place_pose, force=8.0, speed=0.05)
+MoveArm(pre_place, v=carry_speed, demonstration="{demo}", waypoints={waypoints})
+Place(place_pose, force={force}, speed={speed})
 Release()
 Depart(retreat, v=0.1)
 """
@@ -103,11 +97,27 @@ def fmt(values) -> str:
 
 def poses_for(obj: str, target_index: int) -> dict[str, tuple]:
     x, y, top = TARGETS[target_index]
-    h = OBJECTS[obj]
+    h = OBJECTS[obj][1]
     rest = (x, y, top + h)
     return {"pre_grasp": (PICK[0], PICK[1], h + LIFT) + DOWN, "grasp": (PICK[0], PICK[1], h) + DOWN,
             "pre_place": (FRONT_X, y, rest[2] + ABOVE) + DOWN, "place": (x, y, rest[2] + ABOVE) + DOWN,
             "retreat": (FRONT_X, y, rest[2] + ABOVE) + DOWN, "rest": rest}
+
+
+def tool_table(obj: str) -> str:
+    """The L-shaped gripper in the flange frame (z out of the flange, +x = up when placing): an
+    ISO 9409 coupling, a 30 x 50 mm arm from it to just past the TCP, and two 12 mm jaws beside
+    the object reaching 45 mm below the TCP (envelopes, not a product)."""
+    r = OBJECTS[obj][0]
+    jaw = r + 0.006
+    return ("[robot.tool]\nname = \"l_gripper\"\n"
+            "[[robot.tool.shape]]\nname = \"coupling\"\ntype = \"cylinder\"\nradius = 0.0375\nlength = 0.013\n"
+            "pose = [0, 0, 0.0065, 0, 0, 0]\n"
+            "[[robot.tool.shape]]\nname = \"arm\"\ntype = \"box\"\nsize = [0.03, 0.05, 0.147]\n"
+            "pose = [0, 0, 0.0865, 0, 0, 0]\n"
+            + "".join(f"[[robot.tool.shape]]\nname = \"jaw_{side}\"\ntype = \"box\"\nsize = [0.03, 0.012, 0.03]\n"
+                      f"pose = [-0.03, {sign * jaw:.4f}, {TOOL_LENGTH}, 0, 0, 0]\n"
+                      for side, sign in (("left", 1), ("right", -1))))
 
 
 # ------------------------------------------------------------------ demonstrations
@@ -139,34 +149,37 @@ def demo_path(obj: str, t: int, d: int) -> Path:
 
 def make_data() -> dict:
     """Write every demonstration CSV and an index with the exact checker's verdict on each
-    (IK of the demo poses seeded along the path, the object's executor spheres)."""
+    (IK of the demo poses seeded along the path; the arm with the L-shaped gripper, as the job
+    builds it, holding the object's spheres)."""
+    import torch
     from spidp.planner.checker import check_trajectory
     from spidp.planner.lie import vec_to_pose
-    from spidp.planner.robot import Attachment, Robot
+    from spidp.planner.robot import Attachment
 
     DATA.mkdir(parents=True, exist_ok=True)
-    robot = Robot.ur5(elbow_limit=math.pi).with_tcp(vec_to_pose(torch.tensor(TCP, dtype=torch.float64)))
-    from spidp.planner.scene import load_scene
-    scene = load_scene(str(SCENE))
     index = {}
-    for obj, h in OBJECTS.items():
-        r = 0.04 if obj == "cup" else 0.035
+    for obj, (r, h) in OBJECTS.items():
         att = Attachment.from_spheres(obj, [[0, 0, z] for z in np.linspace(r, h - r, 3)], [r] * 3)
         for t in range(len(TARGETS)):
             ps = poses_for(obj, t)
+            world = None
             for d in range(N_DEMOS):
                 rng = np.random.default_rng(10_000 + 100 * t + d + (0 if obj == "cup" else 50_000))
                 demo = synth_demo(ps["pre_grasp"], ps["pre_place"], rng, d == COLLIDING_DEMO)
                 path = demo_path(obj, t, d)
                 lines = ["x,y,z,rx,ry,rz"] + [",".join(f"{v:.5f}" for v in row) for row in demo]
                 path.write_text("\n".join(lines) + "\n")
-                q = start_joints(robot, ps["pre_grasp"])
+                if world is None:
+                    with tempfile.TemporaryDirectory() as tmp:
+                        world = trial_job(dict(spec(obj, t, d, 0), iterations=0), Path(tmp)).world()
+                q = world.start_q
                 qs = []
                 for row in demo:
-                    q, ok = robot.inverse_kinematics(vec_to_pose(torch.tensor(row, dtype=torch.float64))[None], q[None])
+                    q, _ = world.robot.inverse_kinematics(vec_to_pose(torch.tensor(row, dtype=torch.float64))[None],
+                                                          q[None])
                     q = q[0]
                     qs.append(q)
-                res = check_trajectory(robot, scene, torch.stack(qs), attachment=att)
+                res = check_trajectory(world.robot, world.scene, torch.stack(qs), attachment=att)
                 index[path.name] = {"object": obj, "target": t, "demo": d,
                                     "collision_free": bool(res.collision_free),
                                     "min_distance_m": round(float(res.min_distance), 4)}
@@ -174,29 +187,98 @@ def make_data() -> dict:
     return index
 
 
-def start_joints(robot, pose) -> torch.Tensor:
+def start_joints(pose) -> list[float]:
+    """The start configuration: IK of the lift pose from the home configuration."""
+    import torch
     from spidp.planner.lie import vec_to_pose
+    from spidp.planner.robot import Robot
+
+    robot = Robot.ur5(elbow_limit=math.pi).with_tcp(vec_to_pose(torch.tensor(TCP, dtype=torch.float64)))
     q, ok = robot.inverse_kinematics(vec_to_pose(torch.tensor(pose, dtype=torch.float64))[None],
                                      torch.tensor(HOME, dtype=torch.float64)[None])
     assert bool(ok[0]), "pre_grasp not reachable"
-    return q[0]
+    return q[0].tolist()
 
 
 # ------------------------------------------------------------------ one trial
-_SCENE = None
+def spec(obj: str, t: int, d: int, seed: int, free_target: bool = False, iterations: int = 6, waypoints: int = 24,
+         executors: tuple[str, ...] = EXECUTORS, place_speed: float = PLACE_SPEED) -> dict:
+    """Everything one trial depends on (a Ray task gets this and nothing else)."""
+    return {"object": obj, "target": t, "demo": d, "seed": seed, "free_target": free_target,
+            "iterations": iterations, "waypoints": waypoints, "executors": list(executors),
+            "place_speed": place_speed}
 
 
-def _scene():
-    global _SCENE
-    if _SCENE is None:
-        from spidp.planner.scene import load_scene
-        _SCENE = load_scene(str(SCENE))
-    return _SCENE
+def trial_job(s: dict, workdir: Path):
+    """The trial's job (``spidp.load_job``): its program text and its config in ``workdir``."""
+    import spidp
+
+    obj, t = s["object"], s["target"]
+    ps = poses_for(obj, t)
+    note = f"    # spidp: free pre_place bounds={FREE_BOUNDS}" if s["free_target"] else ""
+    text = PROGRAM.format(object=obj, target=t, tcp=fmt(TCP), pre_grasp=fmt(ps["pre_grasp"]), grasp=fmt(ps["grasp"]),
+                          pre_place=fmt(ps["pre_place"]), pre_place_note=note, place=fmt(ps["place"]),
+                          retreat=fmt(ps["retreat"]), demo=demo_path(obj, t, s["demo"]), waypoints=s["waypoints"],
+                          force=PLACE_FORCE, speed=s["place_speed"])
+    weights = {"cycle_time": 1.0 if s["free_target"] else 0.1, "success": 200.0,
+               "demonstration": 0.0 if s["free_target"] else 10.0}
+    cfg = workdir / "trial.toml"
+    cfg.write_text(f'[scene]\nfile = "{SCENE}"\n\n'
+                   f'[task]\nobject = "{obj}"\nobject_position = [{PICK[0]}, {PICK[1]}, 0.0]\n\n'
+                   f"[robot]\nstart = [{fmt(start_joints(ps['pre_grasp']))}]\n\n{tool_table(obj)}\n"
+                   "[objective]\n" + "".join(f"{k} = {v}\n" for k, v in weights.items()) +
+                   f"\n[optimizer]\niterations = {s['iterations']}\nseed = {s['seed']}\n")
+    return spidp.load_job(workdir / "trial.spi", spidp.JobOptions(config=cfg), text=text)
 
 
-def run_trial_tmp(*args) -> dict:
+def run_trial(s: dict) -> dict:
+    """Optimize the trial's program, then run the output on every executor of ``s``."""
+    import torch
+    import spidp
+    from spidp.lang.diagnostics import SpidpError
+
+    torch.set_num_threads(1)
+    row = {k: s[k] for k in ("object", "target", "demo", "seed", "free_target")}
     with tempfile.TemporaryDirectory() as tmp:
-        return run_trial(*args, Path(tmp))
+        t0 = time.perf_counter()
+        try:
+            job = trial_job(s, Path(tmp))
+            result = job.optimize()
+        except SpidpError as err:
+            row.update(rc=err.exit_code, error=err.message.splitlines()[0], optimize_s=time.perf_counter() - t0)
+            return row
+        row.update(rc=0, optimize_s=time.perf_counter() - t0)
+        emitted = result.text
+        program = spidp.load_job(job.path, spidp.JobOptions(config=job.options.config, iterations=0),
+                                 text=emitted).program
+        world = job.world()
+    values = {n: torch.as_tensor(v, dtype=torch.float64)[None] for n, v in result.values.items()}
+    with torch.no_grad():       # the shadow's prediction of the output, statement by statement
+        traj = world.shadow.forward(values, world.start_q[None])
+    row["predicted_s"] = {b.stmt.name: float(traj.durations[0, j]) for j, b in reversed(list(enumerate(traj.statements)))}
+    opt = result.optimization
+    term = opt.terms_after.get("demonstration")
+    if term is not None and not s["free_target"]:
+        row["planned_rms_mm"] = math.sqrt(max(float(term), 0.0)) * 1000
+    row["predicted_cycle_s"] = float(opt.cycle_time_after)
+    row["via_points"] = emitted.count("# via joints")
+    for name in ("pre_place", "carry_speed"):
+        line = [ln for ln in emitted.splitlines() if ln.startswith(name)]
+        row[name] = line[0].split("#")[0].split("=", 1)[1].strip() if line else ""
+    demo = np.loadtxt(demo_path(s["object"], s["target"], s["demo"]), delimiter=",", skiprows=1)
+    for executor in s["executors"]:
+        ex = execute_on(executor, program, world, s["seed"])
+        row[executor] = measure(ex, poses_for(s["object"], s["target"]), demo)
+    return row
+
+
+def execute_on(executor: str, program, world, seed: int):
+    start = tuple(float(x) for x in world.start_q.tolist())
+    if executor == "mujoco":
+        from spidp.executor.mujoco import execute_mujoco
+        return execute_mujoco(program, world.scene, world.task, seed=seed, robot=world.robot, start_q=start)
+    from spidp.executor import execute
+    return execute(program, world.scene, world.task, seed=seed, robot=world.robot, start_q=start)
 
 
 def polyline_distance(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
@@ -211,116 +293,102 @@ def path_length(p: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=-1).sum()) if len(p) > 1 else 0.0
 
 
-def run_trial(obj: str, t: int, d: int, seed: int, free_target: bool, iterations: int, waypoints: int,
-              workdir: Path) -> dict:
-    from spidp.app import cli
-    from spidp.executor import execute
-    from spidp.frontends import skillcode  # noqa: F401  (registered frontend)
-    from spidp.planner.lie import vec_to_pose
-    from spidp.planner.robot import Robot
-    from spidp.plugins.manager import frontend_for
-    from spidp.lang.source import SourceText
-
-    ps = poses_for(obj, t)
-    demo = np.loadtxt(demo_path(obj, t, d), delimiter=",", skiprows=1)
-    note = "    # spidp: free pre_place bounds=±[0.12, 0.03, 0.03, 0, 0, 0]" if free_target else ""
-    # the +x bound reaches 0.48: the pre-place pose may move into the compartment, toward the target
-    text = PROGRAM.format(object=obj, target=t, tcp=fmt(TCP), pre_grasp=fmt(ps["pre_grasp"]), grasp=fmt(ps["grasp"]),
-                          pre_place=fmt(ps["pre_place"]), pre_place_note=note, place=fmt(ps["place"]),
-                          retreat=fmt(ps["retreat"]), waypoints=waypoints)
-    prog = workdir / "trial.spi"
-    prog.write_text(text)
-    (workdir / "demo.csv").write_text(demo_path(obj, t, d).read_text())
-    robot = Robot.ur5(elbow_limit=math.pi).with_tcp(vec_to_pose(torch.tensor(TCP, dtype=torch.float64)))
-    q0 = start_joints(robot, ps["pre_grasp"])
-    weights = {"cycle_time": 1.0 if free_target else 0.1, "success": 200.0, "demonstration": 0.0 if free_target else 10.0}
-    cfg = workdir / "trial.toml"
-    cfg.write_text(f'[scene]\nfile = "{SCENE}"\n\n[task]\nobject = "{obj}"\n\n[robot]\nstart = [{fmt(q0.tolist())}]\n\n'
-                   "[objective]\n" + "".join(f"{k} = {v}\n" for k, v in weights.items()) +
-                   f"\n[optimizer]\niterations = {iterations}\nseed = {seed}\n")
-    out = workdir / "trial.optimized.spi"
-    report = workdir / "report.json"
-    err = io.StringIO()
-    t0 = time.perf_counter()
-    with contextlib.redirect_stderr(err):
-        rc = cli.main([str(prog), "--config", str(cfg), "-o", str(out), "--no-progress",
-                       "--report", str(report)])
-    wall = time.perf_counter() - t0
-    row = {"object": obj, "target": t, "demo": d, "seed": seed, "free_target": free_target, "rc": rc,
-           "optimize_s": wall}
-    if rc != 0:
-        row.update(collision_free=False, success=False, error=[l for l in err.getvalue().splitlines() if "error:" in l][:1])
-        return row
-    emitted = out.read_text()
-    program = frontend_for(out, None).parse(SourceText.read(out).text, str(out))
-    scene = _scene()
-    task = dict(scene.meta.get("task", {}))
-    task["object"] = obj
-    if report.exists():
-        rep = json.loads(report.read_text())
-        term = rep["objective"]["terms_after"].get("demonstration")
-        if term is not None and not free_target:
-            row["planned_rms_mm"] = math.sqrt(max(float(term), 0.0)) * 1000
-    ex = execute(program, scene, task, seed=seed, start_q=tuple(q0.tolist()))
+def measure(ex, ps: dict, demo: np.ndarray) -> dict:
+    """What one executed run shows: collisions, where the object ended up, the executed carry
+    and placing motion, the cycle time and each statement's duration."""
     names = [s.name for s in ex.statements]
     idx = {n: i for i, n in reversed(list(enumerate(names)))}    # first occurrence
-    stmt = ex.statement
-    pos = ex.tcp[:, :3]
-    row.update(collision_free=bool(ex.collision_free), success=bool(ex.success), cycle_time_s=ex.cycle_time,
-               via_points=emitted.count("# via joints"))
-    if "Place" in idx:
+    stmt, pos = ex.statement, ex.tcp[:, :3]
+    m = {"collision_free": bool(ex.collision_free), "success": bool(ex.success), "cycle_time_s": float(ex.cycle_time)}
+    if ex.first_contact is not None:
+        m["contact"] = ex.first_contact.describe() if hasattr(ex.first_contact, "describe") else str(ex.first_contact)
+    final = ex.world.object_final
+    if final is not None and "Release" in idx:
+        d = final[:3, 3] - np.asarray(ps["rest"])
+        m["target_error_mm"] = float(np.linalg.norm(d)) * 1000
+        m["lateral_error_mm"] = float(np.linalg.norm(d[:2])) * 1000
+    if "Place" in idx and (stmt == idx["Place"]).any():
         place = pos[stmt == idx["Place"]]
-        row["target_error_mm"] = float(np.linalg.norm(place[-1] - np.asarray(ps["rest"]))) * 1000
-        row["placing_length_m"] = path_length(np.concatenate([pos[stmt == idx["Place"] - 1][-1:], place]))
-    if "MoveArm" in idx and "Depart" in idx:
+        m["placing_length_m"] = path_length(np.concatenate([pos[stmt == idx["Place"] - 1][-1:], place]))
+        m["placing_s"] = ex.statements[idx["Place"]].duration
+    if "MoveArm" in idx and "Depart" in idx and (stmt == idx["MoveArm"]).any():
         lo = idx["Depart"]
         carry = pos[(stmt > lo) & (stmt <= idx["MoveArm"])]
-        row["adherence_mm"] = float(polyline_distance(carry, demo[:, :3]).mean()) * 1000
-        straight = np.linspace(pos[stmt == lo][-1], carry[-1], 50)
-        row["straight_adherence_mm"] = float(polyline_distance(straight, demo[:, :3]).mean()) * 1000
-    if "Depart" in idx and "Place" in idx:
-        row["transfer_place_s"] = ex.statements[idx["Place"]].end - ex.statements[idx["Depart"]].end
-    for name in ("pre_place", "carry_speed"):
-        line = [l for l in emitted.splitlines() if l.startswith(name)]
-        row[name] = line[0].split("#")[0].split("=", 1)[1].strip() if line else ""
-    row["durations"] = {f"{s.name}@{s.line}": round(s.duration, 3) for s in ex.statements}
-    return row
+        m["adherence_mm"] = float(polyline_distance(carry, demo[:, :3]).mean()) * 1000
+        m["carry_s"] = ex.statements[idx["MoveArm"]].end - ex.statements[lo].end
+    m["durations"] = {f"{s.name}@{s.line}": round(s.duration, 3) for s in ex.statements}
+    return m
 
 
-# ------------------------------------------------------------------ experiments
+# ------------------------------------------------------------------ running many trials
 def trials(n: int, seed_offset: int):
-    """Trial k: target k // N_DEMOS (0..3), demonstration k % N_DEMOS, seed seed_offset + k. With
-    fewer than 40 trials, the targets are interleaved so every target is used."""
+    """Trial k: target k mod 4, demonstration (k div 4) mod 10, seed seed_offset + k, so that
+    fewer than 40 trials still use every target."""
     order = [(k % len(TARGETS), (k // len(TARGETS)) % N_DEMOS) for k in range(len(TARGETS) * N_DEMOS)]
     return [(t, d, seed_offset + k) for k, (t, d) in enumerate(order[:n])]
 
 
-def experiment1(n: int, seed_offset: int, iterations: int, waypoints: int, log=print) -> list[dict]:
-    rows = []
-    for t, d, seed in trials(n, seed_offset):
-        with tempfile.TemporaryDirectory() as tmp:
-            row = run_trial("cup", t, d, seed, False, iterations, waypoints, Path(tmp))
-        rows.append(row)
-        log(f"exp1 t{t} d{d} seed {seed}: " + short(row))
-    return rows
+def specs_for(experiment: str, n: int, seed_offset: int, iterations: int, waypoints: int,
+              executors=EXECUTORS, place_speed: float = PLACE_SPEED) -> list[dict]:
+    """Experiment 1: one cup trial per (target, demo, seed); experiment 2: a wine-glass pair
+    (before: target fixed, after: pre_place free) per (target, demo, seed)."""
+    if experiment == "1":
+        return [spec("cup", t, d, seed, False, iterations, waypoints, executors, place_speed)
+                for t, d, seed in trials(n, seed_offset)]
+    return [spec("wine_glass", t, d, seed, free, iterations, waypoints, executors, place_speed)
+            for t, d, seed in trials(n, seed_offset) for free in (False, True)]
 
 
-def experiment2(n: int, seed_offset: int, iterations: int, waypoints: int, log=print) -> list[dict]:
-    rows = []
-    for t, d, seed in trials(n, seed_offset):
-        pair = {}
-        for free in (False, True):
-            with tempfile.TemporaryDirectory() as tmp:
-                pair["after" if free else "before"] = run_trial("wine_glass", t, d, seed, free, iterations, waypoints,
-                                                                Path(tmp))
-        rows.append(pair)
-        log(f"exp2 t{t} d{d} seed {seed}: before " + short(pair["before"]) + " | after " + short(pair["after"]))
-    return rows
+def run_all(specs: list[dict], jobs: int = 1, address: str | None = None, log=print) -> list[dict]:
+    """Every trial, in the order of ``specs``: in this process (``jobs`` 1, no address) or as Ray
+    tasks (one CPU each) on a private local Ray with ``jobs`` workers or on the cluster at
+    ``address``. Each trial depends only on its spec (seeds included), so the rows are the same."""
+    if jobs <= 1 and not address:
+        rows = []
+        for s in specs:
+            rows.append(run_trial(s))
+            log(short(rows[-1]))
+        return rows
+    from spidp.app.scale import RaySession
+
+    with RaySession(max(jobs, 1), address) as session:
+        ray = session.ray
+        module = sys.modules.get(run_trial.__module__)
+        if module is not None and module.__name__ != "__main__":   # not importable by name on the workers
+            ray.cloudpickle.register_pickle_by_value(module)
+        remote = ray.remote(run_trial).options(num_cpus=1, max_retries=2)
+        refs = {remote.remote(s): i for i, s in enumerate(specs)}
+        rows: dict[int, dict] = {}
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                rows[refs[ref]] = ray.get(ref)
+                log(short(rows[refs[ref]]))
+    return [rows[i] for i in range(len(specs))]
 
 
 def short(row: dict) -> str:
-    keys = ("rc", "collision_free", "target_error_mm", "adherence_mm", "placing_length_m", "cycle_time_s", "optimize_s")
-    return " ".join(f"{k}={row[k]:.4g}" if isinstance(row.get(k), float) else f"{k}={row.get(k)}" for k in keys)
+    head = (f"{row['object']} T{row['target']} d{row['demo']} seed {row['seed']}"
+            f"{' free' if row['free_target'] else ''}: rc={row['rc']} opt={row['optimize_s']:.1f}s")
+    for ex in EXECUTORS:
+        if ex in row:
+            r = row[ex]
+            head += (f" | {ex}: free={r['collision_free']} ok={r['success']} "
+                     + " ".join(f"{k}={r[k]:.3g}" for k in ("target_error_mm", "adherence_mm", "placing_length_m",
+                                                            "cycle_time_s") if k in r))
+    return head + (f" ({row['error']})" if row.get("error") else "")
+
+
+def pairs_of(rows: list[dict]) -> list[dict]:
+    """Experiment 2's rows as before/after pairs (``specs_for`` orders them so)."""
+    return [{"before": rows[i], "after": rows[i + 1]} for i in range(0, len(rows), 2)]
+
+
+# ------------------------------------------------------------------ summaries
+def pose_values(text: str) -> list[float]:
+    """The numbers of an emitted ``pose(...)`` literal."""
+    return [float(v) for v in text.strip().removeprefix("pose(").removesuffix(")").split(",")]
 
 
 def mean(xs):
@@ -328,134 +396,306 @@ def mean(xs):
     return statistics.fmean(xs) if xs else float("nan")
 
 
-def summarize(exp1: list[dict], exp2: list[dict]) -> dict:
-    s = {}
+def sub(rows: list[dict], executor: str, key: str) -> list:
+    return [r[executor].get(key) for r in rows if r["rc"] == 0 and executor in r]
+
+
+def summarize(exp1: list[dict], exp2: list[dict], executors=EXECUTORS) -> dict:
+    """Per experiment and executor; wall times are kept apart (``timing``): they are the only
+    figures that differ between a serial and a parallel run."""
+    s: dict = {}
     if exp1:
         ok = [r for r in exp1 if r["rc"] == 0]
-        s["exp1"] = {"trials": len(exp1), "emitted": len(ok), "collision_free": sum(r["collision_free"] for r in exp1),
-                     "success": sum(r["success"] for r in exp1),
-                     "target_error_mm": mean([r.get("target_error_mm") for r in ok]),
-                     "target_error_max_mm": max((r.get("target_error_mm", 0.0) for r in ok), default=float("nan")),
-                     "adherence_mm": mean([r.get("adherence_mm") for r in ok]),
-                     "planned_rms_mm": mean([r.get("planned_rms_mm") for r in ok]),
-                     "via_points_mean": mean([float(r.get("via_points", 0)) for r in ok]),
-                     "straight_adherence_mm": mean([r.get("straight_adherence_mm") for r in ok]),
-                     "optimize_s_median": statistics.median([r["optimize_s"] for r in exp1])}
+        e = {"trials": len(exp1), "emitted": len(ok),
+             "planned_rms_mm": mean([r.get("planned_rms_mm") for r in ok]),
+             "via_points_mean": mean([float(r["via_points"]) for r in ok])}
+        for x in executors:
+            err = [v for v in sub(exp1, x, "target_error_mm") if v is not None]
+            e[x] = {"collision_free": sum(bool(v) for v in sub(exp1, x, "collision_free")),
+                    "success": sum(bool(v) for v in sub(exp1, x, "success")),
+                    "target_error_mm": mean(err), "target_error_max_mm": max(err, default=float("nan")),
+                    "within_0_5_mm": sum(v <= 0.5 for v in err),
+                    "lateral_error_mm": mean(sub(exp1, x, "lateral_error_mm")),
+                    "adherence_mm": mean(sub(exp1, x, "adherence_mm")),
+                    "cycle_time_s": mean(sub(exp1, x, "cycle_time_s")),
+                    "predicted_minus_executed_s": mean([r["predicted_cycle_s"] - r[x]["cycle_time_s"]
+                                                        for r in ok if x in r]),
+                    "carry_s": mean(sub(exp1, x, "carry_s"))}
+        e["predicted_carry_s"] = mean([r["predicted_s"].get("MoveArm") for r in ok])
+        s["exp1"] = e
     if exp2:
         both = [p for p in exp2 if p["before"]["rc"] == 0 and p["after"]["rc"] == 0]
-        short_cm = [100 * (p["before"]["placing_length_m"] - p["after"]["placing_length_m"]) for p in both]
-        ct = [(p["before"]["cycle_time_s"] - p["after"]["cycle_time_s"]) / p["before"]["cycle_time_s"] for p in both]
-        s["exp2"] = {"trials": len(exp2), "both_emitted": len(both),
-                     "collision_free_before": sum(p["before"]["collision_free"] for p in exp2),
-                     "collision_free_after": sum(p["after"]["collision_free"] for p in exp2),
-                     "success_after": sum(p["after"]["success"] for p in exp2),
-                     "placing_length_before_m": mean([p["before"]["placing_length_m"] for p in both]),
-                     "placing_length_after_m": mean([p["after"]["placing_length_m"] for p in both]),
-                     "placing_shortening_cm": mean(short_cm),
-                     "cycle_time_before_s": mean([p["before"]["cycle_time_s"] for p in both]),
-                     "cycle_time_after_s": mean([p["after"]["cycle_time_s"] for p in both]),
-                     "cycle_time_reduction_pct": 100 * mean(ct),
-                     "faster": sum(c > 0 for c in ct), "slower": sum(c < 0 for c in ct),
-                     "target_error_after_mm": mean([p["after"].get("target_error_mm") for p in both]),
-                     "optimize_s_median": statistics.median([p[k]["optimize_s"] for p in exp2 for k in p])}
+        e = {"trials": len(exp2), "both_emitted": len(both),
+             "predicted_cycle_before_s": mean([p["before"]["predicted_cycle_s"] for p in both]),
+             "predicted_cycle_after_s": mean([p["after"]["predicted_cycle_s"] for p in both]),
+             "predicted_carry_before_s": mean([p["before"]["predicted_s"].get("MoveArm") for p in both]),
+             "predicted_carry_after_s": mean([p["after"]["predicted_s"].get("MoveArm") for p in both]),
+             "predicted_placing_before_s": mean([p["before"]["predicted_s"].get("Place") for p in both]),
+             "predicted_placing_after_s": mean([p["after"]["predicted_s"].get("Place") for p in both]),
+             "pre_place_moved_m": [mean([pose_values(p["after"]["pre_place"])[i] - pose_values(p["before"]["pre_place"])[i]
+                                         for p in both]) for i in range(3)]}
+        for x in executors:
+            pb = [p for p in both if x in p["before"] and x in p["after"]]
+            ct = [(p["before"][x]["cycle_time_s"] - p["after"][x]["cycle_time_s"]) / p["before"][x]["cycle_time_s"]
+                  for p in pb]
+            e[x] = {"collision_free_before": sum(bool(p["before"].get(x, {}).get("collision_free")) for p in exp2),
+                    "collision_free_after": sum(bool(p["after"].get(x, {}).get("collision_free")) for p in exp2),
+                    "success_after": sum(bool(p["after"].get(x, {}).get("success")) for p in exp2),
+                    "placing_length_before_m": mean([p["before"][x].get("placing_length_m") for p in pb]),
+                    "placing_length_after_m": mean([p["after"][x].get("placing_length_m") for p in pb]),
+                    "placing_shortening_cm": mean([100 * (p["before"][x]["placing_length_m"]
+                                                          - p["after"][x]["placing_length_m"]) for p in pb]),
+                    "placing_s_before": mean([p["before"][x].get("placing_s") for p in pb]),
+                    "placing_s_after": mean([p["after"][x].get("placing_s") for p in pb]),
+                    "carry_s_before": mean([p["before"][x].get("carry_s") for p in pb]),
+                    "carry_s_after": mean([p["after"][x].get("carry_s") for p in pb]),
+                    "cycle_time_before_s": mean([p["before"][x]["cycle_time_s"] for p in pb]),
+                    "cycle_time_after_s": mean([p["after"][x]["cycle_time_s"] for p in pb]),
+                    "cycle_time_reduction_pct": 100 * mean(ct),
+                    "faster": sum(c > 0 for c in ct), "slower": sum(c < 0 for c in ct),
+                    "target_error_after_mm": mean([p["after"][x].get("target_error_mm") for p in pb]),
+                    "placing_speed_mps": mean([p[k][x]["placing_length_m"] / p[k][x]["placing_s"]
+                                               for p in pb for k in ("before", "after")])}
+        s["exp2"] = e
+    s["timing"] = {"optimize_s_median": statistics.median([r["optimize_s"] for r in exp1 + [q for p in exp2
+                                                                                             for q in p.values()]])
+                   if exp1 or exp2 else float("nan")}
     return s
 
 
-def write_doc(path: Path, command: str, s: dict, exp1, exp2, args, wall: float, index: dict) -> None:
+# ------------------------------------------------------------------ the document
+LABEL = {"kinematic": "kinematic", "mujoco": "MuJoCo"}
+
+
+def exp2_section(e: dict, exp2: list[dict], executors, speed: float, title: str) -> list[str]:
+    L = [f"## Experiment 2: wine glass, the carry's target pose optimized{title}", "",
+         f"Before: as experiment 1 (target fixed). After: `pre_place` also free (bounds {FREE_BOUNDS} m, "
+         f"rotation fixed), weights cycle_time 1, success 200, demonstration 0. Place at {speed:g} m/s.", "",
+         "| measure | " + " | ".join(f"{LABEL[x]} before | {LABEL[x]} after" for x in executors) + " | paper |",
+         "|---" * (2 * len(executors) + 2) + "|"]
+
+    def pair(label, fb, fa, paper=""):
+        return f"| {label} | " + " | ".join(f"{fb(x)} | {fa(x)}" for x in executors) + f" | {paper} |"
+    L += [pair("trials", lambda x: e["trials"], lambda x: e["trials"], "40"),
+          pair("both emitted", lambda x: e["both_emitted"], lambda x: ""),
+          pair("collision-free executed", lambda x: f"{e[x]['collision_free_before']}/{e['trials']}",
+               lambda x: f"{e[x]['collision_free_after']}/{e['trials']}", "40/40"),
+          pair("mean placing-motion length", lambda x: f"{100 * e[x]['placing_length_before_m']:.1f} cm",
+               lambda x: f"{100 * e[x]['placing_length_after_m']:.1f} cm"),
+          pair("mean shortening", lambda x: "", lambda x: f"{e[x]['placing_shortening_cm']:.1f} cm", "2.8 cm"),
+          pair("mean placing time", lambda x: f"{e[x]['placing_s_before']:.2f} s",
+               lambda x: f"{e[x]['placing_s_after']:.2f} s"),
+          pair("mean carry time (via-points + MoveArm)", lambda x: f"{e[x]['carry_s_before']:.2f} s",
+               lambda x: f"{e[x]['carry_s_after']:.2f} s"),
+          pair("shadow's predicted carry / placing time",
+               lambda x: f"{e['predicted_carry_before_s']:.2f} / {e['predicted_placing_before_s']:.2f} s",
+               lambda x: f"{e['predicted_carry_after_s']:.2f} / {e['predicted_placing_after_s']:.2f} s"),
+          pair("mean executed cycle time", lambda x: f"{e[x]['cycle_time_before_s']:.2f} s",
+               lambda x: f"{e[x]['cycle_time_after_s']:.2f} s"),
+          pair("mean cycle-time reduction", lambda x: "", lambda x: f"{e[x]['cycle_time_reduction_pct']:.1f} %",
+               "40 %"),
+          pair("trials faster / slower after", lambda x: "", lambda x: f"{e[x]['faster']} / {e[x]['slower']}"),
+          pair("mean target error after", lambda x: "", lambda x: f"{e[x]['target_error_after_mm']:.2f} mm"),
+          pair("shadow's predicted cycle time", lambda x: f"{e['predicted_cycle_before_s']:.2f} s",
+               lambda x: f"{e['predicted_cycle_after_s']:.2f} s"),
+          pair("mean placing speed (length / time)", lambda x: f"{1000 * e[x]['placing_speed_mps']:.0f} mm/s",
+               lambda x: ""), ""]
+    failed = [p for p in exp2 if p["before"]["rc"] or p["after"]["rc"]]
+    if failed:
+        L += ["Trials not emitted (the job stops with exit 3 when a planned or executed motion of the output "
+              "collides, and nothing unsafe runs; they count as not collision-free): "
+              + "; ".join(f"T{p['before']['target']} demo {p['before']['demo']}: before rc {p['before']['rc']}, "
+                          f"after rc {p['after']['rc']} ({p['after'].get('error') or p['before'].get('error')})"
+                          for p in failed), ""]
+    return L
+
+
+def goals(s: dict, executors, speed: float, iterations: int) -> list[str]:
+    """The goals of the issue against what was measured, and why they differ (from the figures)."""
+    L = ["## Goals and why the figures differ", ""]
+    if "exp1" in s:
+        e = s["exp1"]
+        sigma = 0.5
+        L += ["- **Cup, 40/40 collision-free at <= 0.5 mm.** Collision-free: "
+              + ", ".join(f"{LABEL[x]} {e[x]['collision_free']}/{e['trials']}" for x in executors)
+              + "; within 0.5 mm: " + ", ".join(f"{LABEL[x]} {e[x]['within_0_5_mm']}/{e['trials']} (mean "
+                                                 f"{e[x]['target_error_mm']:.2f} mm)" for x in executors)
+              + f". The error is where the cup stood when it was grasped: N(0, {sigma} mm) per axis puts it "
+              f"{sigma * math.sqrt(math.pi / 2):.2f} mm off on average (sigma sqrt(pi/2)) and only "
+              f"{100 * (1 - math.exp(-0.25 / (2 * sigma ** 2))):.0f} % of the draws within 0.5 mm; 40/40 within "
+              f"0.5 mm would need the standing position known to about 0.18 mm (sigma), or a gripper that centres "
+              f"the cup. The kinematic arm places the held cup exactly (its error is the offset alone); in MuJoCo "
+              f"the servo's tracking error and the cup settling on the shelf add to it.", ""]
+    if "exp2" in s:
+        e = s["exp2"]
+        for x in executors:
+            q = e[x]
+            rest_b = q["cycle_time_before_s"] - q["placing_s_before"]
+            L += [f"- **Wine glass, cycle time -40 %, {LABEL[x]}: {-q['cycle_time_reduction_pct']:+.1f} %.** Placing took "
+                  f"{q['placing_s_before']:.2f} s of a {q['cycle_time_before_s']:.2f} s cycle before and "
+                  f"{q['placing_s_after']:.2f} s after ({100 * q['placing_length_before_m']:.1f} -> "
+                  f"{100 * q['placing_length_after_m']:.1f} cm at {1000 * q['placing_speed_mps']:.0f} mm/s on "
+                  f"average); the rest of the cycle ({rest_b:.2f} s before: approach, grasp, lift, carry, release, "
+                  f"retreat) does not shrink (the carry to the deeper pre-place pose takes "
+                  f"{q['carry_s_after'] - q['carry_s_before']:+.2f} s). -40 % would need the placing time saved to be "
+                  f"40 % of the cycle: a placing phase that dominates the cycle, as the paper's slow force-controlled "
+                  f"placing does (2.8 cm shorter gave it 40 %, which puts its placing speed near 7 mm/s for a "
+                  f"10 s cycle)."]
+            if q["placing_speed_mps"] > 1.5 * speed:
+                L += [f"  {LABEL[x]} placed at {1000 * q['placing_speed_mps']:.0f} mm/s, faster than the Place speed "
+                      f"({1000 * speed:.0f} mm/s): its approach to the pose above the target follows the approach the "
+                      f"shared interpreter commands (0.25 m/s, `spidp/executor/interpreter.py` `PLACE_V`); only its "
+                      f"descent runs at the Place speed."]
+        dx, dy, dz = e["pre_place_moved_m"]
+        L += [f"- **The freed pre-place pose** moved by ({100 * dx:.1f}, {100 * dy:.1f}, {100 * dz:.1f}) cm on "
+              f"average (x into the compartment; its bound allows 12 cm). Adam's step is at most the learning rate "
+              f"(0.05) of the bound's 24 cm width, 1.2 cm per iteration: {iterations} iterations can move it "
+              f"{1.2 * iterations:.1f} cm, so the iteration count, not the bound, ended the shortening, and the "
+              f"placing motion kept {100 * e[executors[0]]['placing_length_after_m']:.1f} cm where 11 cm (7 cm to "
+              f"the pose above the target, 4 cm down) was allowed."]
+        k = executors[0]
+        L += [f"- **The shadow's carry time** before/after: {e['predicted_carry_before_s']:.2f} / "
+              f"{e['predicted_carry_after_s']:.2f} s predicted, {e[k]['carry_s_before']:.2f} / "
+              f"{e[k]['carry_s_after']:.2f} s executed ({LABEL[k]}). A planned motion's predicted duration is one "
+              f"trapezoid over the planned path (`spidp/shadow/planned.py`); the emitted via-point block runs "
+              f"blended moves through its via-points at the same speed, which takes longer, and the time it costs "
+              f"is not in the objective the optimizer sees. With placing slow over the whole placing motion, the "
+              f"placing time saved outweighs it.", ""]
+    return L
+
+
+def write_doc(path: Path, command: str, s: dict, exp1, exp2, args, wall: float, index: dict, executors,
+              extra: dict[float, list[dict]]) -> None:
     colliding = sorted(k for k, v in index.items() if not v["collision_free"])
+    fast = [x for x in executors if "exp2" in s and s["exp2"][x]["placing_speed_mps"] > 1.5 * args.place_speed]
+    cols = " | ".join(LABEL[x] for x in executors)
+    sep = "|---" * (len(executors) + 2) + "|"
+
+    def row(label: str, values, paper: str = "") -> str:
+        return f"| {label} | " + " | ".join(values) + f" | {paper} |"
+
     L = ["# Results: cupboard pick-and-place (experiments 1 and 2, simulation)", "",
-         "Generated by `bench/experiments/cupboard.py`; do not edit by hand. Command:", "",
+         "Generated by `bench/experiments/cupboard.py`; do not edit by hand. Command (under `nice -n 10`):", "",
          f"    {command}", "",
          f"{args.iterations} SPI-DP iterations per optimization, {args.waypoints} planner waypoints, seeds "
-         f"{args.seed_offset}..{args.seed_offset + max(len(exp1), len(exp2)) - 1}. Nothing was tuned: the weights are "
-         f"those of examples/pick_and_place.toml (demonstration 10, success 200) with cycle_time 0.1 for experiment 1 "
-         f"and 1 for the freed target, 6 iterations to fit the time budget. While the script was written, seeds 0..3 "
-         f"(part of this evaluation) were run to find measurement bugs and the Transfer issue below; no setting "
-         f"was changed to improve a number. Wall time {wall:.0f} s on the shared, loaded 2-core machine.", "",
+         f"{args.seed_offset}..{args.seed_offset + max(len(exp1), len(exp2)) - 1} (trial k: seed offset + k, for the "
+         f"optimizer and both executors). Nothing was tuned on these seeds: the objective weights are those of "
+         f"examples/pick_and_place.toml (demonstration 10, success 200) with cycle_time 0.1 for experiment 1 and 1 "
+         f"for the freed target, 6 iterations to fit the time budget, the Place statement's force and speed "
+         f"({PLACE_FORCE:g} N, {args.place_speed:g} m/s) are the program's and the skill's default speed. While the "
+         f"script was written, seeds 0..3 (part of this evaluation) were run to find measurement and setup bugs "
+         f"(the tool geometry below); no setting was changed to improve a number. Wall time {wall:.0f} s with "
+         f"`--jobs {args.jobs}` on the shared, loaded 2-core machine.", "",
          "## Setup", "",
          "- Scene `examples/scenes/table_cupboard.toml`; the object stands on the table at "
-         f"({PICK[0]}, {PICK[1]}); targets (object centre x, y; shelf top z): "
+         f"({PICK[0]}, {PICK[1]}) (`[task] object_position`); targets (object centre x, y; shelf top z): "
          + "; ".join(f"T{i} ({x}, {y}, {z})" for i, (x, y, z) in enumerate(TARGETS)) + ".",
          "- Program per trial: Approach(grasp), Grasp, Depart(lift), MoveArm(pre_place, demonstration) (the carry, "
-         "planned), "
-         "Place (movel to 4 cm above the resting pose, descend to contact), Release, Depart(out of the cupboard).",
-         "- The transpiler (`spidp.cli.main`) optimizes and emits the via-point block; the emitted program is run on "
-         "`spidp.executor.execute` (exact collision checks every control step of free-space motions).",
-         "- Tool: an L-shaped gripper (`set_tcp` 0.15 m in front of the flange, TCP z down, flange horizontal). "
-         "A top-down tool cannot reach into the 0.24 m compartments: the exact checker puts wrist_2 22-27 mm into "
-         "the shelf above for the cup at every tried x in 0.48..0.58 (IK, home-seeded). The object hangs along "
-         "TCP z as the shipped attachments model it; the gripper body has no collision spheres (limit).",
+         f"planned), Place(4 cm above the resting pose, {PLACE_FORCE:g} N, {args.place_speed:g} m/s), Release, "
+         "Depart(out of the cupboard).",
+         "- Optimized through the public API (`spidp.load_job`, `Job.optimize`); the output (with the carry's "
+         "via-point block, which keeps the executed blended path within 3 mm of the planned one) is run on both "
+         "executors with the trial's seed: the kinematic world (exact collision checks of every control step, the "
+         "analytic placing model) and MuJoCo (contact physics, a position servo at 125 Hz, force-controlled placing).",
+         "- Placing is force-controlled and slow over the whole placing motion, in the shadow `Place` and in the "
+         f"{' and '.join(LABEL[x] for x in executors if x not in fast)} executor: the line from the carry's end to "
+         f"the pose above the target and the descent run at the Place speed ({args.place_speed:g} m/s, ramps "
+         f"1.2 m/s^2), so its length drives its time."
+         + (f" Not yet in the {' and '.join(LABEL[x] for x in fast)} executor: its approach to the pose above the "
+            f"target follows the line the shared interpreter commands at 0.25 m/s (`spidp/executor/interpreter.py` "
+            f"`PLACE_V`), only its descent runs at the Place speed (measured placing speeds below)." if fast else ""),
+         "- Placing error: the object stands at `object_position` moved by N(0, 0.5 mm) per axis per run "
+         "(`object_position_sigma`, the same draw in both executors); the gripper holds it where it stands, so that "
+         "offset is where it lands. Target error = distance of the released object's grasp point (top centre) "
+         "from its resting pose, after it came to rest (MuJoCo: simulated; kinematic: lifted out of the 0.4 mm "
+         "contact compression); lateral = its x-y part.",
+         "- Tool: an L-shaped gripper (`[robot.tool]`: coupling, a 30 x 50 mm arm from the flange to the TCP "
+         "0.15 m out, two 12 mm jaws beside the object to 45 mm below the TCP; `set_tcp` points the TCP z down "
+         "with the flange horizontal). A top-down tool cannot reach into the 0.24 m compartments: the exact "
+         "checker puts wrist_2 22-27 mm into the shelf above for the cup (x 0.48..0.58, IK home-seeded). The "
+         "planner, the output check and both executors collide this geometry.",
          f"- Demonstrations: {N_DEMOS} per target and object, synthesized (min-jerk timing, upward/sideways bow, "
          f"smoothed noise of a few mm and ~0.02 rad), in `bench/experiments/data/cupboard/`. Demonstration "
-         f"{COLLIDING_DEMO} of each target bows into the cupboard wall; exact checker on the IK of the demos: "
-         f"{len(colliding)} of {len(index)} demonstrations collide.",
-         "- Via-points: `spidp.viapoints` drops every planned waypoint the straight joint move can skip "
-         "collision-free, so where the straight joint move is clear the executed carry is that move and no "
-         "longer follows the demonstration (the planned path does: see the planned RMS). Executed adherence "
-         "therefore measures the emitted program, not the plan.",
-         "- The carry is `MoveArm`, not `Transfer`: see the module docstring of the script (a `spidp/run.py` "
-         "via-point issue for tool-space planned statements in skill pseudocode).",
+         f"{COLLIDING_DEMO} of each target bows into the cupboard wall; exact checker on the IK of the demos (arm "
+         f"with the gripper, the object's spheres): {len(colliding)} of {len(index)} demonstrations collide.",
          "- Trial k: target k mod 4, demonstration k div 4 (mod 10), seed = seed offset + k.", ""]
     if "exp1" in s:
         e = s["exp1"]
         L += ["## Experiment 1: cup, human demonstration", "",
-              "Free: the carry speed (MoveArm `v`, rad/s); weights demonstration 10, success 200, cycle_time 0.1, clearance 1e4 (default).", "",
-              "| measure | value | paper |", "|---|---|---|",
-              f"| trials | {e['trials']} | 40 |",
-              f"| emitted (transpiler exit 0) | {e['emitted']}/{e['trials']} | |",
-              f"| collision-free executed (exact checker) | {e['collision_free']}/{e['trials']} | 40/40 |",
-              f"| executed without failure | {e['success']}/{e['trials']} | |",
-              f"| mean target error (TCP at end of Place vs resting pose) | {e['target_error_mm']:.2f} mm "
-              f"(max {e['target_error_max_mm']:.2f}) | 0.6 mm |",
-              f"| (the error is the contact penetration at 8 N, 8 N / 20 kN/m = 0.4 mm: Place moves linearly to the "
-              f"commanded x, y and the executor's placing model has no lateral noise) | | |",
-              f"| demonstration adherence, executed (mean TCP distance to demo, lift end to carry end) | "
-              f"{e['adherence_mm']:.1f} mm | |",
-              f"| demonstration adherence, planned (RMS, shadow term of the report) | {e['planned_rms_mm']:.1f} mm | |",
-              f"| same measure for the straight line between the same end points | {e['straight_adherence_mm']:.1f} mm | |",
-              f"| via-points emitted per carry (mean) | {e['via_points_mean']:.1f} | |",
-              f"| median optimize wall time per trial | {e['optimize_s_median']:.1f} s | |", "",
-              "Planned RMS above 0.3 m: the colliding demonstrations (demo 9); the plan leaves them. With no "
-              "via-points emitted the executed carry is the straight joint move, whatever the demonstration.", ""]
+              "Free: the carry speed (MoveArm `v`, rad/s); weights demonstration 10, success 200, cycle_time 0.1, "
+              "clearance 1e4 (default).", "",
+              f"| measure | {cols} | paper |", sep,
+              row("trials", [str(e["trials"])] * len(executors), "40"),
+              row("emitted (optimization succeeded, output checked)", [f"{e['emitted']}/{e['trials']}"] * len(executors)),
+              row("collision-free executed", [f"{e[x]['collision_free']}/{e['trials']}" for x in executors], "40/40"),
+              row("executed without failure", [f"{e[x]['success']}/{e['trials']}" for x in executors]),
+              row("mean target error (max)", [f"{e[x]['target_error_mm']:.2f} mm ({e[x]['target_error_max_mm']:.2f})"
+                                             for x in executors], "0.6 mm"),
+              row("trials within 0.5 mm", [f"{e[x]['within_0_5_mm']}/{e['trials']}" for x in executors], "goal 40/40"),
+              row("mean lateral error", [f"{e[x]['lateral_error_mm']:.2f} mm" for x in executors]),
+              row("demonstration adherence, executed carry (mean TCP distance to the demo)",
+                  [f"{e[x]['adherence_mm']:.1f} mm" for x in executors]),
+              row("demonstration adherence, planned (RMS, the shadow's term)",
+                  [f"{e['planned_rms_mm']:.1f} mm"] * len(executors)),
+              row("via-points per carry (mean)", [f"{e['via_points_mean']:.1f}"] * len(executors)),
+              row("mean executed cycle time", [f"{e[x]['cycle_time_s']:.2f} s" for x in executors]),
+              row("mean carry time, executed (via-points + MoveArm) / shadow's prediction",
+                  [f"{e[x]['carry_s']:.2f} / {e['predicted_carry_s']:.2f} s" for x in executors]),
+              row("shadow's predicted cycle time minus executed (mean)",
+                  [f"{e[x]['predicted_minus_executed_s']:+.2f} s" for x in executors]), ""]
     if "exp2" in s:
-        e = s["exp2"]
-        L += ["## Experiment 2: wine glass, the carry's target pose optimized", "",
-              "Before: as experiment 1 (target fixed). After: `pre_place` also free "
-              "(bounds ±[0.12, 0.03, 0.03] m, rotation fixed), weights cycle_time 1, success 200, demonstration 0.", "",
-              "| measure | before | after | paper |", "|---|---|---|---|",
-              f"| trials | {e['trials']} | {e['trials']} | 40 |",
-              f"| both emitted | {e['both_emitted']} | | |",
-              f"| collision-free executed | {e['collision_free_before']}/{e['trials']} | "
-              f"{e['collision_free_after']}/{e['trials']} | 40/40 |",
-              f"| mean placing-motion length (executed) | {100 * e['placing_length_before_m']:.1f} cm | "
-              f"{100 * e['placing_length_after_m']:.1f} cm | |",
-              f"| mean shortening | | {e['placing_shortening_cm']:.1f} cm | 2.8 cm |",
-              f"| mean executed cycle time | {e['cycle_time_before_s']:.2f} s | {e['cycle_time_after_s']:.2f} s | |",
-              f"| mean cycle-time reduction | | {e['cycle_time_reduction_pct']:.1f} % | 40 % |",
-              f"| mean target error after | | {e['target_error_after_mm']:.2f} mm | |",
-              f"| trials faster after / slower after | | {e['faster']} / {e['slower']} | |", "",
-              "Trials not emitted: the transpiler exits 3 when the exact checker finds the planned carry colliding, "
-              "and writes nothing (so nothing unsafe runs); they count as not collision-free above. "
-              + "; ".join(f"T{p['before']['target']} demo {p['before']['demo']}: before rc {p['before']['rc']}, "
-                          f"after rc {p['after']['rc']} ({(p['after'].get('error') or p['before'].get('error') or [''])[0]})"
-                          for p in exp2 if p['before']['rc'] or p['after']['rc']), ""]
-    L += ["## Per trial", "", "| exp | target | demo | seed | rc | collision-free | target err mm | adherence mm | "
-          "placing cm | cycle s |", "|---|---|---|---|---|---|---|---|---|---|"]
+        L += exp2_section(s["exp2"], exp2, executors, args.place_speed, "")
+    for speed, pairs in extra.items():
+        L += exp2_section(s["exp2_extra"][speed], pairs, executors, speed,
+                          f" (placing at {speed:g} m/s instead of {args.place_speed:g})")
+    L += goals(s, executors, args.place_speed, args.iterations)
+    L += ["## Per trial", "",
+          "| exp | target | demo | seed | rc | " + " | ".join(
+              f"{LABEL[x]}: collision-free | target err mm | adherence mm | placing cm | cycle s" for x in executors) + " |",
+          "|---" * (5 + 5 * len(executors)) + "|"]
 
     def cell(r, k, f="{:.2f}", scale=1.0):
         v = r.get(k)
         return f.format(v * scale) if isinstance(v, float) else "-"
-    for r in exp1:
-        L.append(f"| 1 | T{r['target']} | {r['demo']} | {r['seed']} | {r['rc']} | {r['collision_free']} | "
-                 f"{cell(r, 'target_error_mm')} | {cell(r, 'adherence_mm', '{:.1f}')} | "
-                 f"{cell(r, 'placing_length_m', '{:.1f}', 100)} | {cell(r, 'cycle_time_s')} |")
-    for p in exp2:
-        for k in ("before", "after"):
-            r = p[k]
-            L.append(f"| 2 {k} | T{r['target']} | {r['demo']} | {r['seed']} | {r['rc']} | {r['collision_free']} | "
-                     f"{cell(r, 'target_error_mm')} | {cell(r, 'adherence_mm', '{:.1f}')} | "
-                     f"{cell(r, 'placing_length_m', '{:.1f}', 100)} | {cell(r, 'cycle_time_s')} |")
+
+    def per(label, r):
+        out = f"| {label} | T{r['target']} | {r['demo']} | {r['seed']} | {r['rc']} | "
+        for x in executors:
+            m = r.get(x, {})
+            out += (f"{m.get('collision_free', False)} | {cell(m, 'target_error_mm')} | "
+                    f"{cell(m, 'adherence_mm', '{:.1f}')} | {cell(m, 'placing_length_m', '{:.1f}', 100)} | "
+                    f"{cell(m, 'cycle_time_s')} | ")
+        return out.rstrip()
+    L += [per("1", r) for r in exp1]
+    L += [per(f"2 {k}", p[k]) for p in exp2 for k in ("before", "after")]
+    L += [per(f"2 {k} @ {speed:g} m/s", p[k]) for speed, pairs in extra.items() for p in pairs for k in ("before", "after")]
+    L += ["", f"Median optimization wall time per trial: {s['timing']['optimize_s_median']:.1f} s."]
     path.write_text("\n".join(L) + "\n")
+
+
+def command_of(args) -> str:
+    """The command that reproduces the figures (where the outputs go left out)."""
+    n = 4 if args.quick else args.trials
+    extra = "".join(f" --also-place-speed {v:g}" for v in args.also_place_speed)
+    where = f" --ray-address {args.ray_address}" if args.ray_address else ""
+    return (f".venv-test/bin/python bench/experiments/cupboard.py --trials {n} --iterations {args.iterations} "
+            f"--waypoints {args.waypoints} --seed-offset {args.seed_offset} --experiment {args.experiment} "
+            f"--executors {args.executors} --place-speed {args.place_speed:g}{extra} --jobs {args.jobs}{where}")
+
+
+def render(saved: Path, out: Path) -> int:
+    """Write the document again from a run's JSON (its command, settings and rows)."""
+    data = json.loads(saved.read_text())
+    meta = data["meta"]
+    executors = tuple(meta["executors"])
+    extra = {float(k): v for k, v in data.get("exp2_extra", {}).items()}
+    s = summarize(data["exp1"], data["exp2"], executors)
+    if extra:
+        s["exp2_extra"] = {speed: summarize([], pairs, executors)["exp2"] for speed, pairs in extra.items()}
+    index = json.loads((DATA / "index.json").read_text())
+    args = argparse.Namespace(**meta["args"])
+    write_doc(out, command_of(args), s, data["exp1"], data["exp2"], args, meta["wall"], index, executors, extra)
+    return 0
 
 
 def main(argv=None) -> int:
@@ -466,25 +706,54 @@ def main(argv=None) -> int:
     ap.add_argument("--waypoints", type=int, default=24)
     ap.add_argument("--seed-offset", type=int, default=0)
     ap.add_argument("--experiment", choices=("1", "2", "both"), default="both")
+    ap.add_argument("--executors", default=",".join(EXECUTORS), help="comma-separated: kinematic, mujoco")
+    ap.add_argument("--place-speed", type=float, default=PLACE_SPEED, help="m/s of every Place (default 0.05)")
+    ap.add_argument("--also-place-speed", type=float, action="append", default=[], metavar="S",
+                    help="run experiment 2 again with every Place at S m/s (repeatable)")
+    ap.add_argument("--jobs", type=int, default=1, help="run the trials as Ray tasks on N local workers")
+    ap.add_argument("--ray-address", default=None, help="run them on this Ray cluster instead")
     ap.add_argument("--make-data", action="store_true", help="(re)write the demonstration CSVs first")
     ap.add_argument("--out", default=str(DOC), help="markdown output ('' for none)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--render", metavar="JSON", help="only write --out again from the --json file of a run")
     args = ap.parse_args(argv)
+    if args.render:
+        return render(Path(args.render), Path(args.out))
+    executors = tuple(x.strip() for x in args.executors.split(",") if x.strip())
+    if not executors or any(x not in EXECUTORS for x in executors):
+        ap.error(f"--executors: choose from {', '.join(EXECUTORS)}")
+    if args.jobs < 1:
+        ap.error("--jobs must be at least 1")
     n = 4 if args.quick else args.trials
     if args.make_data or not (DATA / "index.json").exists():
         make_data()
     index = json.loads((DATA / "index.json").read_text())
     t0 = time.perf_counter()
-    exp1 = experiment1(n, args.seed_offset, args.iterations, args.waypoints) if args.experiment in ("1", "both") else []
-    exp2 = experiment2(n, args.seed_offset, args.iterations, args.waypoints) if args.experiment in ("2", "both") else []
+    exps = ("1", "2") if args.experiment == "both" else (args.experiment,)
+    runs = [("1", args.place_speed)] if "1" in exps else []
+    runs += [("2", speed) for speed in [args.place_speed] + args.also_place_speed] if "2" in exps else []
+    specs = [specs_for(e, n, args.seed_offset, args.iterations, args.waypoints, executors, speed) for e, speed in runs]
+    rows = run_all([x for group in specs for x in group], args.jobs, args.ray_address)   # one batch of tasks
+    results, k = [], 0
+    for group in specs:
+        results.append(rows[k:k + len(group)])
+        k += len(group)
+    exp1 = results.pop(0) if "1" in exps else []
+    exp2 = pairs_of(results.pop(0)) if "2" in exps else []
+    extra = {speed: pairs_of(r) for speed, r in zip(args.also_place_speed, results)}
     wall = time.perf_counter() - t0
-    s = summarize(exp1, exp2)
-    print(json.dumps(s, indent=1))
-    command = ".venv/bin/python bench/experiments/cupboard.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    s = summarize(exp1, exp2, executors)
+    if extra:
+        s["exp2_extra"] = {speed: summarize([], pairs, executors)["exp2"] for speed, pairs in extra.items()}
+    command = command_of(args)
     if args.out:
-        write_doc(Path(args.out), command.strip(), s, exp1, exp2, args, wall, index)
+        write_doc(Path(args.out), command, s, exp1, exp2, args, wall, index, executors, extra)
     if args.json:
-        Path(args.json).write_text(json.dumps({"summary": s, "exp1": exp1, "exp2": exp2}, indent=1, default=str))
+        meta = {"command": command, "args": vars(args), "wall": wall, "executors": executors}
+        Path(args.json).write_text(json.dumps({"meta": meta, "summary": s, "exp1": exp1, "exp2": exp2,
+                                               "exp2_extra": {str(k): v for k, v in extra.items()}},
+                                              indent=1, default=str))
+    print(json.dumps({"wall_s": round(wall, 1), **s}, default=str))
     return 0
 
 

@@ -2,6 +2,7 @@
 
     spidp-train SKILL --data DIR --out MODEL [--epochs N] [--val-frac F] [--seed S]
     spidp-train --generate PROGRAM --scene SCENE --data DIR [--seeds N] [--vary NAME=LO:HI ...]
+                [--start Q] [--executor kinematic|mujoco]
 
 Training prints a tqdm progress bar with the per-epoch train/validation losses, then a table of
 the held-out prediction errors of the prior alone and of prior + residual, and a final JSON line.
@@ -28,22 +29,68 @@ def _parse_program(path: Path, text: str):
     return plugins.frontend_for(path).parse(text, str(path))
 
 
+EXECUTORS = ("kinematic", "mujoco")
+
+
+def _backend(executor: str, robot, start_q, scene, task: dict, seed: int, dt: float, config):
+    """The world a recording runs in: the kinematic executor's or MuJoCo's (the ``sim`` extra)."""
+    from spidp.executor.core import kinematic_world
+
+    if executor == "kinematic":
+        return kinematic_world(robot, start_q, scene, task, seed, dt, config)
+    if executor == "mujoco":
+        from spidp.executor.mujoco import MujocoWorld
+        return MujocoWorld(robot, start_q, scene, task, seed, dt)
+    raise ConfigError(f"unknown executor {executor!r}", notes=[f"executors: {', '.join(EXECUTORS)}"])
+
+
+def _program_robot(program):
+    """The default arm with the program's own TCP offset (its first literal ``set_tcp``) from the
+    start: a world that holds an object at the TCP from the first cycle (MuJoCo's peg) holds it there."""
+    from spidp.app.job import tool_offset_vector
+    from spidp.executor.core import default_robot
+    from spidp.planner.lie import vec_to_pose
+
+    tcp = tool_offset_vector(program, None)
+    robot = default_robot()
+    return robot if tcp is None else robot.with_tcp(vec_to_pose(torch.tensor(tcp, dtype=torch.float64)))
+
+
+def _numeric_args(args) -> dict[str, Any]:
+    """The numbers among a statement's evaluated arguments (a slot computed at run time is left out)."""
+    out: dict[str, Any] = {}
+    for k in args:
+        try:
+            v = args[k]
+        except Exception:       # spidp.executor.interpreter.Unevaluable: computed at run time
+            continue
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            out[k] = float(v)
+        elif isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v):
+            out[k] = [float(x) for x in v]
+    return out
+
+
 def record_dataset(program: str | Path, scene=None, task: dict | None = None, seeds: Sequence[int] = range(8),
                    out_dir: str | Path = "recordings", vary: Mapping[str, tuple[float, float]] | None = None,
-                   start_q=None, robot=None) -> list[Path]:
-    """Run the executor over ``seeds`` and write ``out_dir/run_SEED.csv`` + ``.json`` per run.
+                   start_q=None, robot=None, executor: str = "kinematic", dt: float = 0.008) -> list[Path]:
+    """Run ``program`` once per seed on an executor and write ``out_dir/run_SEED.csv`` + ``.json``.
 
-    ``program`` is a program file; ``vary`` maps a parameter (a variable bound to a literal, as
-    ``--list-params`` names it) to a range ``(lo, hi)``: each run draws every element uniformly
-    from it with ``numpy.random.default_rng(seed)``. The sidecar lists every executed
-    statement with its evaluated arguments (numbers only) and success."""
-    from spidp.lang.splice import Edit, splice
-    from spidp.executor import execute
-    from spidp.executor.core import UR5_HOME, _Runner, default_robot
-    from spidp.lang.numfmt import format_like
-    from spidp.params.find import scan_parameters
+    ``executor`` is ``"kinematic"`` (spidp.executor's world) or ``"mujoco"`` (the MuJoCo judge);
+    both run the shared statement semantics (``spidp.executor.core.run_program``). ``vary`` maps
+    a parameter (a variable bound to a literal, as ``--list-params`` names it) to a range
+    ``(lo, hi)``: each run draws every element uniformly from it with
+    ``numpy.random.default_rng(seed)``. The sidecar lists every executed statement with its
+    evaluated arguments (numbers only) and success, the TCP offset the program set and the executor."""
+    from spidp.executor.core import UR5_HOME, ExecutorConfig, run_program, task_of
     from spidp.executor.rtde import write_rtde_csv
+    from spidp.lang.numfmt import format_like
+    from spidp.lang.splice import Edit, splice
+    from spidp.params.find import scan_parameters
+    from spidp.planner.lie import pose_to_vec
 
+    if executor not in EXECUTORS:
+        raise ConfigError(f"unknown executor {executor!r}", notes=[f"executors: {', '.join(EXECUTORS)}"])
     path = Path(program)
     text = path.read_text()
     base = _parse_program(path, text)
@@ -52,12 +99,12 @@ def record_dataset(program: str | Path, scene=None, task: dict | None = None, se
         if name not in params or not params[name].literals:
             raise ConfigError(f"--vary {name}: not a literal parameter of {path}",
                               notes=[f"parameters: {', '.join(sorted(params))}"])
-    if task is None:
-        task = dict(scene.meta.get("task", {})) if scene is not None and getattr(scene, "meta", None) else {}
-    robot = robot or default_robot()
+    task = task_of(scene, task)
+    robot = robot or _program_robot(base)
     start_q = tuple(float(x) for x in (start_q if start_q is not None else UR5_HOME))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    config = ExecutorConfig()
     written = []
     for seed in seeds:
         rng = np.random.default_rng(seed)
@@ -68,29 +115,18 @@ def record_dataset(program: str | Path, scene=None, task: dict | None = None, se
             edits += [Edit(lit.span, format_like(lit.text, v, is_int=False))
                       for lit, v in zip(params[name].literals, vals)]
         prog = _parse_program(path, splice(text, edits)) if edits else base
-        ex = execute(prog, scene, task, seed=int(seed), robot=robot, start_q=start_q)
-        runner = _Runner(prog, scene, task, int(seed), robot, start_q, 0.008, None)
+        backend = _backend(executor, robot, start_q, scene, task, int(seed), dt, config)
+        ex, interp = run_program(prog, backend, robot, start_q, task, scene, config, None, int(seed))
         calls = list(prog.calls())
-        stmts = []
-        for ri, rec in enumerate(ex.statements):
-            args = {}
-            if 0 <= rec.index < len(calls):
-                bound = runner.bind_args(calls[rec.index])
-                for k in bound:
-                    try:
-                        v = bound[k]
-                    except Exception:
-                        continue
-                    if isinstance(v, (int, float)) and not isinstance(v, bool):
-                        args[k] = float(v)
-                    elif isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v):
-                        args[k] = [float(x) for x in v]
-            stmts.append({"record": ri, "index": rec.index, "name": rec.name, "line": rec.line,
-                          "success": bool(rec.success), "args": args})
+        stmts = [{"record": ri, "index": rec.index, "name": rec.name, "line": rec.line, "success": bool(rec.success),
+                  "args": _numeric_args(interp.bind_args(calls[rec.index])) if 0 <= rec.index < len(calls) else {}}
+                 for ri, rec in enumerate(ex.statements)]
         csv_path = out / f"run_{int(seed):04d}.csv"
         write_rtde_csv(csv_path, ex)
-        side = {"format": SIDECAR_FORMAT, "program": str(path), "seed": int(seed), "start_q": list(start_q),
-                "dt": 0.008, "task": task, "vary": drawn, "statements": stmts}
+        tcp = pose_to_vec(torch.as_tensor(interp.robot.tcp_offset, dtype=torch.float64)).tolist()
+        side = {"format": SIDECAR_FORMAT, "program": str(path), "executor": executor, "seed": int(seed),
+                "start_q": list(start_q), "dt": dt, "task": task, "vary": drawn,
+                "tcp": tcp if any(abs(v) > 1e-12 for v in tcp) else None, "statements": stmts}
         csv_path.with_suffix(".json").write_text(json.dumps(side, indent=1, default=float))
         written.append(csv_path)
     return written
@@ -199,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vary", action="append", default=[], metavar="NAME=LO:HI",
                    help="for --generate: draw parameter NAME uniformly from [LO, HI] per run")
     p.add_argument("--start", metavar="Q", help="for --generate: start joints, comma-separated (default UR5 home)")
+    p.add_argument("--executor", choices=EXECUTORS, default="kinematic",
+                   help="for --generate: the executor that records (mujoco needs the sim extra)")
     return p
 
 
@@ -246,8 +284,9 @@ def _generate(args) -> int:
             raise ConfigError(f"--vary {item!r}: expected NAME=LO:HI") from None
         vary[name] = (lo, hi)
     start = [float(x) for x in args.start.split(",")] if args.start else None
-    files = record_dataset(args.generate, scene, None, range(args.seeds), args.data, vary, start_q=start)
-    print(json.dumps({"recordings": len(files), "data": str(args.data)}))
+    files = record_dataset(args.generate, scene, None, range(args.seeds), args.data, vary, start_q=start,
+                           executor=args.executor)
+    print(json.dumps({"recordings": len(files), "data": str(args.data), "executor": args.executor}))
     return 0
 
 
