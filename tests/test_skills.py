@@ -363,10 +363,10 @@ def test_place_without_sdf_gradients_and_height_above_support_z():
     check(f, start(True), vec, T([10.0, 3.0], True), T([0.05, 0.02], True), atol=1e-4)
     out = place([0.15, 0.25], c=c)
     assert out.terms["place_gap"].tolist() == pytest.approx([0.10, 0.20], abs=1e-6)
-    # duration = move to the target (trapezoid at 0.25 m/s, 1.2 m/s^2) + gap / speed + settle
+    # duration = move to the target (force-controlled: at the placing speed, 1.2 m/s^2) + gap / speed + settle
     tcp0 = ROBOT.tcp_pose(start())[:, :3, 3]
     travel = (T([[0.45, -0.1, 0.15], [0.45, -0.1, 0.25]]) - tcp0).norm(dim=-1)
-    t_move = trapezoid_duration(travel, T([0.25, 0.25]), T([1.2, 1.2]))
+    t_move = trapezoid_duration(travel, T([0.05, 0.05]), T([1.2, 1.2]))
     expect = t_move + T([0.10, 0.20]) / 0.05 + TASK_DEFAULTS["place_settle"]
     assert out.duration.tolist() == pytest.approx(expect.tolist(), abs=1e-4)
     assert float(out.duration[1] - out.duration[0]) > 0.10 / 0.05 - float(t_move[0] - t_move[1]) - 1e-6
@@ -395,7 +395,10 @@ def test_place_with_sdf_measures_the_gap_to_the_support_box(support_sdf):
     c = SkillContext(robot=ROBOT, scene=scene, sdf=sdf, samples=8)
     out = place([0.15, 0.25], c=c)                         # box top at z = 0.05
     assert out.terms["place_gap"].tolist() == pytest.approx([0.10, 0.20], abs=2e-3)
-    assert float(out.duration[1] - out.duration[0]) > 0.10 / 0.05 * 0.9
+    tcp0 = ROBOT.tcp_pose(start())[:, :3, 3]              # the move's own time differs too (at 0.05 m/s)
+    t_move = trapezoid_duration((T([[0.45, -0.1, 0.15], [0.45, -0.1, 0.25]]) - tcp0).norm(dim=-1),
+                                T([0.05, 0.05]), T([1.2, 1.2]))
+    assert float(out.duration[1] - out.duration[0]) > 0.10 / 0.05 * 0.9 - float(t_move[0] - t_move[1])
 
     def f(q0, vec, speed):
         return scalar(Place()(stmt("Place"), {"target": vec_to_pose(vec), "force": T([10.0, 10.0]), "speed": speed},

@@ -120,12 +120,3 @@ def execute(program: ir.Program, scene=None, task: dict | None = None, seed: int
     robot = robot or default_robot()
     backend = kinematic_world(robot, start_q, scene, task, seed, dt, config)
     return run_program(program, backend, robot, start_q, task, scene, config, mapping, seed)[0]
-
-
-def _Runner(program, scene, task, seed, robot, start_q, dt, config) -> Interpreter:
-    """The interpreter of a kinematic-world run, before it runs (spidp.app.train binds the
-    recorded statements' arguments with its ``bind_args``)."""
-    config = config or ExecutorConfig()
-    task = task_of(scene, task)
-    backend = kinematic_world(robot, start_q, scene, task, seed, dt, config)
-    return Interpreter(program, backend, robot, start_q, task, config, scene=scene, mapping=CallMap.build(task))

@@ -27,6 +27,7 @@ from spidp.params.task import object_name
 from spidp.shadow.program import executed_calls
 from ..planner.checker import check_trajectory
 from ..planner.lie import pose_to_vec, vec_to_pose
+from . import contact as cm
 from .backend import ForceMode, InsertCommand, PlaceCommand, SearchCommand, WorldBackend
 from .callmap import IO_CALLS, CallMap, MappedFunction
 from .kinematics import Kinematics
@@ -38,7 +39,6 @@ LINEAR_MOVES = {"movel", "movep", "Approach", "Transfer", "Depart"}
 MOTIONS = JOINT_MOVES | LINEAR_MOVES
 SKILLS = ["SpiralSearch", "Insert", "Place", "Grasp", "Release", "MoveArm", "Approach", "Transfer", "Depart"]
 VIA_DEFAULT_V, VIA_DEFAULT_A = 1.05, 1.4     # movej's defaults: skill-pseudocode vias before a tool-space statement
-PLACE_V, PLACE_A = 0.25, 1.2                 # the move to the placing pose
 
 
 @dataclass
@@ -571,7 +571,8 @@ class Interpreter:
     def place(self, ri: int, args: Args) -> bool:
         target = args["target"]
         pose = target.matrix if _is_pose(target) else self.kin.fk(np.asarray(target, dtype=float)[None])[0]
-        path, ok = self.line_path(pose, PLACE_V, PLACE_A, 0.0)
+        # force-controlled placing is slow all the way: the approach too runs at the Place speed
+        path, ok = self.line_path(pose, float(args["speed"]), float(cm.value(self.task, "place_acceleration")), 0.0)
         if not ok:
             self.records[ri].events.append("IK failed on the way to the placing pose")
             self.log_problem(ri, "linear", "IK failed on the way to the placing pose")

@@ -12,11 +12,14 @@ import torch
 from ..planner.checker import check_trajectory, obstacle_distance
 from ..planner.lie import pose_to_vec
 from ..planner.robot import Attachment
+from ..planner.scene import Scene
 from spidp.params.task import object_name
 from . import contact as cm
 from .backend import Collision, ForceMode, InsertCommand, Outcome, PlaceCommand, Samples, SearchCommand
 from .kinematics import Kinematics
-from .trajectory import line_poses
+
+
+LEAVE_GAP = 0.002   # m: a held object this close to an obstacle at the grasp stood on it (the output check's TOUCH_GAP)
 
 
 class KinematicWorld:
@@ -36,6 +39,7 @@ class KinematicWorld:
         self.world.object_start = cm.standing_pose(self.task, object_name(self.task), rng)
         self.standing = self.world.object_start     # grasp frame of the free task object (None: held, or not placed yet)
         self.grip = np.eye(4)                       # grasp frame of the held object in the TCP frame
+        self.leaving: set[str] = set()              # obstacles the held object stood on (see _first_contact)
         self.start_q = np.asarray(start_q, dtype=float).copy()
         self._q = self.start_q.copy()
         self.T: list[float] = []
@@ -94,9 +98,7 @@ class KinematicWorld:
             return Outcome(True)
         first = start - 1 if start > 0 else start
         q = np.asarray(self.Q[first:])
-        res = check_trajectory(self.kin.robot, self.scene, q, attachment=self.attachment,
-                               max_joint_step=self.max_joint_step, margin=self.margin)
-        c = res.first_contact
+        c = self._first_contact(q)
         if c is None:
             return Outcome(True)
         t = np.asarray(self.T[first:])
@@ -111,6 +113,29 @@ class KinematicWorld:
         self.clock = self.T[-1]
         self._q = self.Q[-1].copy()
         return Outcome(False, stopped=True)
+
+    def _first_contact(self, q: np.ndarray):
+        """The first contact along free-space samples ``q``. The held object may touch the
+        support it was grasped from (``leaving``) during the motions that lift it off, until one
+        ends clear of it (as in the MuJoCo judge and the output check); the arm and the tool may not."""
+        kw = dict(max_joint_step=self.max_joint_step, margin=self.margin)
+        if not self.leaving or self.attachment is None:
+            return check_trajectory(self.kin.robot, self.scene, q, attachment=self.attachment, **kw).first_contact
+        rest = Scene(self.scene.name, [o for o in self.scene.obstacles if o.name not in self.leaving])
+        found = [check_trajectory(self.kin.robot, rest, q, attachment=self.attachment, **kw).first_contact,
+                 check_trajectory(self.kin.robot, self.scene, q, **kw).first_contact]
+        first = min((c for c in found if c is not None), key=lambda c: c.time_fraction, default=None)
+        if first is None:
+            self.leaving = self._object_touches(self.kin.fk(q[-1:])[0]) & self.leaving
+        return first
+
+    def _object_touches(self, tcp: np.ndarray) -> set[str]:
+        """Obstacles within ``LEAVE_GAP`` of the held object's spheres at TCP pose ``tcp``."""
+        if self.attachment is None or self.scene is None:
+            return set()
+        c = self.attachment.centers.numpy() @ tcp[:3, :3].T + tcp[:3, 3]
+        r = self.attachment.radii.numpy()
+        return {o.name for o in self.scene.obstacles if float((obstacle_distance(o, c) - r).min()) <= LEAVE_GAP}
 
     def _contact(self, positions, rot: np.ndarray, forces, statement: int) -> bool:
         """Record a contact phase (TCP positions with a fixed rotation, by IK; not checked)."""
@@ -153,27 +178,30 @@ class KinematicWorld:
                 zs = -zs
             centres = [grip[:3, :3] @ np.array([0.0, 0.0, z]) + grip[:3, 3] for z in zs]
             self.attachment = Attachment.from_spheres(self.holding, centres, [radius] * 3)
+            self.leaving = self._object_touches(self._tcp())
         elif not closed:
             if self.holding not in (None, "object"):
                 events = self._release()
-            self.holding, self.attachment = None, None
+            self.holding, self.attachment, self.leaving = None, None, set()
         out = self.hold(float(cm.value(self.task, "gripper_time")), statement)
         return Outcome(not out.stopped, events, stopped=out.stopped)
 
     def _grasp(self, name: str) -> tuple[np.ndarray | None, list[str]]:
         """The held object's grasp frame in the TCP frame: the gripper closes on the object where
-        it stands (its offset from the TCP carries into the placing error); one that stands
-        farther than half its radius from the TCP is not grasped. Without a standing position
+        it stands, so its offset across the tool axis carries into the placing error (along the
+        axis it hangs from the TCP, as without a standing position); one that stands farther than
+        half its radius from the TCP is not grasped. Without a standing position
         (``object_position``) the object appears at the TCP."""
         if self.standing is None:
             return np.eye(4), []
-        rel = np.linalg.solve(self._tcp(), self.standing)
-        off = rel[:3, 3]
+        off = np.linalg.solve(self._tcp(), self.standing)[:3, 3]
         reach = 0.5 * cm.object_size(self.task, name, self.world)[0]
         if np.linalg.norm(off) > reach:
             return None, [f"nothing to grasp: the {name} is {np.linalg.norm(off) * 1000:.1f} mm from the TCP"]
         self.standing = None
-        return rel, [f"grasped the {name} {np.linalg.norm(off[:2]) * 1000:.2f} mm off centre"]
+        grip = np.eye(4)
+        grip[:2, 3] = off[:2]
+        return grip, [f"grasped the {name} {np.linalg.norm(off[:2]) * 1000:.2f} mm off centre"]
 
     def _held_points(self) -> np.ndarray:
         """The held object's lowest points (``contact.object_points``) in the TCP frame, at its grasp."""
@@ -231,23 +259,12 @@ class KinematicWorld:
             return float(world_pts[:, 2].min() - float(self.task.get("support_z", 0.0)))
         return float(min(obstacle_distance(o, world_pts).min() for o in self.scene.obstacles))
 
-    def _placing_approach(self, command: PlaceCommand) -> np.ndarray | None:
-        """Joint commands of the TCP line to the placing pose at the placing speed (None: IK
-        failed on it), solved from the current joints as the interpreter solved the approach."""
-        poses = line_poses(self._tcp(), command.target, command.speed,
-                           float(cm.value(self.task, "place_acceleration")), 0.0, self.dt)
-        qs, ok = self.kin.ik_batch(poses, self._q)
-        return qs if ok else None
-
     def place(self, command: PlaceCommand, statement: int) -> Outcome:
         """The whole placing motion at the placing speed (``speed``, force-controlled placing is
         slow): the commanded approach's TCP line to the placing pose, at that speed with ramps of
         ``place_acceleration`` and collision-checked as free space, then the descent along the
         tool z until the contact force reaches the commanded one."""
-        approach = self._placing_approach(command)
-        if approach is None:
-            return Outcome(False, ["IK failed on the way to the placing pose"])
-        moved = self._free(approach, statement)
+        moved = self._free(command.approach, statement)
         if moved.stopped:
             return moved
         pose, force, speed = command.target, command.force, command.speed

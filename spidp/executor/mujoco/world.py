@@ -111,6 +111,7 @@ class MujocoWorld:
             else:
                 self._free_body(None)
                 self.present = False
+        self.held_from_start = self.held is not None   # a peg in the gripper before the program runs
         self.servo = JointServo(md, self.d, self.cfg.per_joint(self.cfg.kp, md.dof))
         self.q_cmd = self.start_q.copy()
         self.qd_cmd = np.zeros(md.dof)
@@ -141,6 +142,8 @@ class MujocoWorld:
         self.m.site_quat[site] = quat
         self.m.site_sameframe[site] = 0          # compiled as the body frame: use the new offset
         self.mujoco.mj_kinematics(self.m, self.d)
+        if self.held_from_start:   # a peg held from the start has its tip at the TCP the program sets
+            self._attach(np.linalg.solve(self._tool(), self.tcp_pose()))
 
     def samples(self) -> Samples:
         n = len(self.rec["t"])
@@ -233,6 +236,7 @@ class MujocoWorld:
         self._collides(md.held_geoms, (0, 0))
         self._tool_inertia(None)
         self.held = None
+        self.held_from_start = False
         self._free_body(pose)
 
     def _rotation(self, quat: np.ndarray) -> np.ndarray:
