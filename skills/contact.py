@@ -18,10 +18,12 @@ expected search time (unfound samples take the whole pattern).
 Insert: success = sigmoid((F - F_lo)/w) * sigmoid((F_hi - F)/w) * sigmoid((v_max - speed)/w_v);
 duration = depth / speed + settle.
 
-Place: move linearly to the target, then descend under force control until contact with the
-support surface. The gap between the held object's lowest point and the support is measured in
-the scene's SDF (or against ``support_z``), so the duration grows with the distance from the
-target pose to the surface; success depends on the contact force staying in its band.
+Place: force-controlled placing, slow over the whole placing motion: the line to the target and
+then the descent until contact with the support surface both run at ``speed`` (ramps of
+``place_acceleration``, 1.2 m/s^2 by default, movel's). The gap between the held object's lowest
+point and the support is measured in the scene's SDF (or against ``support_z``), so the duration
+grows with the length of the placing motion (start to target, target to the surface); success
+depends on the contact force staying in its band.
 """
 from __future__ import annotations
 
@@ -39,6 +41,7 @@ from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutpu
 _TABLE = default_table()
 
 TASK_DEFAULTS = SKILL_TASK_DEFAULTS  # the shadow skills' task defaults (spidp.params.task)
+PLACE_ACCELERATION = 1.2             # m/s^2, ramp of the placing motion unless [task] place_acceleration says otherwise
 
 
 def task_value(ctx: SkillContext, key: str):
@@ -65,9 +68,8 @@ class SpiralSearch(ShadowSkill):
         if key not in ctx.cache:
             m = int(task_value(ctx, "monte_carlo_samples"))
             gen = ctx.generator or torch.Generator().manual_seed(0)
-            c0 = centre.detach()[0]
-            holes = [ctx.tensor(h["position"]) for h in ctx.task.get("hole", []) if "position" in h]
-            base = min(holes, key=lambda h: float((h - c0).norm())) if holes else c0
+            hole = self.nearest_hole(ctx, centre, index)
+            base = ctx.tensor(hole["position"]) if hole is not None else centre.detach()[0]
             noise = torch.randn(m, 3, generator=gen, dtype=torch.float64).to(ctx.device, ctx.dtype)
             noise[:, 2] = 0.0
             u = 2.0 * torch.rand(m, 1, generator=gen, dtype=torch.float64).to(ctx.device, ctx.dtype) - 1.0
@@ -75,6 +77,25 @@ class SpiralSearch(ShadowSkill):
             ctx.cache[key] = base + noise * float(task_value(ctx, "hole_sigma")) \
                 + u * float(task_value(ctx, "position_uncertainty")) * axis / axis.norm()
         return ctx.cache[key]
+
+    def nearest_hole(self, ctx: SkillContext, centre: Tensor, index: int = 0) -> dict | None:
+        """The ``[[task.hole]]`` with a ``position`` nearest the initial search centre (None: none declared)."""
+        key = ("nearest_hole", index)
+        if key not in ctx.cache:
+            c0 = centre.detach()[0]
+            holes = [h for h in ctx.task.get("hole", []) if "position" in h]
+            ctx.cache[key] = min(holes, key=lambda h: float((ctx.tensor(h["position"]) - c0).norm())) if holes else None
+        return ctx.cache[key]
+
+    def capture_clearance(self, ctx: SkillContext, hole: dict | None) -> float:
+        """How close the peg must pass the hole's centre to drop in: the radial clearance of the
+        task's one peg (``peg_diameter``) in the hole (its ``diameter``) when both are declared, so
+        a wider hole tolerates a coarser pitch; else ``capture_clearance``. A peg that does not
+        fit gets a vanishing clearance (never found)."""
+        peg = ctx.task.get("peg_diameter")
+        if peg is None or hole is None or "diameter" not in hole:
+            return float(task_value(ctx, "capture_clearance"))
+        return max(0.5 * (float(hole["diameter"]) - float(peg)), 1e-6)
 
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         k = state.q.shape[0]
@@ -96,7 +117,7 @@ class SpiralSearch(ShadowSkill):
         local = (rot.transpose(-1, -2)[:, None] @ d[..., None]).squeeze(-1)
         rho_e = torch.sqrt((local[..., 0] / ex[:, None]) ** 2 + (local[..., 1] / ey[:, None]) ** 2 + 1e-12)
         covered = torch.sigmoid((1.0 - rho_e) / 0.05)
-        cap = float(task_value(ctx, "capture_clearance"))
+        cap = self.capture_clearance(ctx, self.nearest_hole(ctx, centre, stmt.index))
         capture = torch.sigmoid((2.0 * cap - pitch) / (0.1 * cap))
         f_min = float(task_value(ctx, "search_force_min")) + float(task_value(ctx, "search_force_per_speed")) * speed
         force_ok = torch.sigmoid((force - f_min) / 1.0) * torch.sigmoid((float(task_value(ctx, "search_force_max")) - force) / 1.0)
@@ -151,7 +172,7 @@ class Insert(ShadowSkill):
 
 class Place(ShadowSkill):
     signatures = (_TABLE.lookup("Place"),)
-    doc = "move to the target, then descend under force control until contact"
+    doc = "move to the target, then descend until contact: all of it force-controlled at the placing speed"
 
     def support_gap(self, pose: Tensor, state: RobotState, ctx: SkillContext) -> Tensor:
         """Vertical gap (K,) between the held object's (or the TCP's) lowest point and the support."""
@@ -175,7 +196,8 @@ class Place(ShadowSkill):
         speed = self.scalar(args, "speed", ctx, k)
         tcp0 = ctx.robot.tcp_pose(state.q)
         travel = (target[:, :3, 3] - tcp0[:, :3, 3]).norm(dim=-1)
-        t_move = trapezoid_duration(travel, ctx.tensor(0.25).expand(k), ctx.tensor(1.2).expand(k))
+        accel = float(ctx.task.get("place_acceleration", PLACE_ACCELERATION))
+        t_move = trapezoid_duration(travel, speed, ctx.tensor(accel).expand(k))
         gap = self.support_gap(target, state, ctx).clamp_min(0.0)
         duration = t_move + gap / speed + float(task_value(ctx, "place_settle"))
         success = _band(force, float(task_value(ctx, "place_force_min")), float(task_value(ctx, "place_force_max")), 1.0)

@@ -25,20 +25,12 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "peg_in_hole.spi"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
-# The example goes home -> approach_pose in one planned MoveArm. The inverse kinematics of
-# approach_pose seeded at home currently lands on a branch whose goal is in collision, so the
-# example fails as shipped (see the report of this change); going through a joint target above
-# the hole first keeps the example's statements, free parameters and scene.
-ABOVE = "above = joints(2.9843, -1.8391, 2.2779, -2.0096, -1.5708, 1.4135)"
-
-
 @pytest.fixture(scope="module")
 def run():
-    text = EXAMPLE.read_text()
-    text = text.replace("depth = 0.02", "depth = 0.02\n" + ABOVE)
-    text = text.replace("MoveArm(approach_pose, planned=true)", "MoveArm(above, planned=true)\nMoveArm(approach_pose)")
+    # the example as shipped: a planned MoveArm around the fixture to a joint target above the
+    # hole, then the Approach to approach_pose (a free parameter), the search and the insertion
     job = load_job(EXAMPLE, JobOptions(config=ROOT / "examples" / "peg_in_hole.toml", iterations=2,
-                                       write_program=False), text=text)
+                                       write_program=False))
     result = optimize(job.world().shadow, job.free, job.world().start_q, job.weights, job.world().objectives,
                       OptimizerConfig(**job.optimizer))
     return job, result

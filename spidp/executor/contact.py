@@ -20,8 +20,7 @@ DEFAULTS = {
     "friction": 0.3,                    # Coulomb coefficient peg/part surface (mean)
     "friction_sigma": 0.05,             # std. dev. of the coefficient per run (clipped to >= 0.02)
     # peg and hole geometry
-    "peg_diameter": None,               # m; default: hole diameter - 2 * radial_clearance
-    "radial_clearance": 0.00025,        # m, hole radius - peg radius when peg_diameter is not given
+    "peg_diameter": 0.008,              # m, one peg for every hole (as the MuJoCo judge): hole size matters
     "chamfer": 0.0005,                  # m, chamfer width (and depth) at the hole's edge
     "capture_depth": 0.005,             # m, how far the peg sinks when it drops into the hole
     # force control (lateral compliance of the search, force build-up)
@@ -45,6 +44,10 @@ DEFAULTS = {
     "place_force_max": 25.0,            # N, above: damage
     "place_max_travel": 0.1,            # m, descent without contact beyond this fails
     "place_speed_default": 0.05,
+    "place_acceleration": 1.2,          # m/s^2, ramp of the placing motion (movel's default), at the placing speed
+    # where the task object stands before it is grasped (its placing error: the gripper holds it where it is)
+    "object_position": None,            # [x, y, z] base frame, centre of its bottom; None: it appears in the gripper
+    "object_position_sigma": 0.0005,    # m, in-plane std. dev. of that standing position per run
     "gripper_time": 0.5,                # s, close/open time of the gripper
 }
 
@@ -74,6 +77,13 @@ class World:
     friction: float
     jam_force: float
     task: dict = field(default_factory=dict)
+    object_start: np.ndarray | None = None    # (4, 4) grasp frame of the standing task object (``standing_pose``)
+    released: list = field(default_factory=list)   # (4, 4) grasp frame of the object where each release left it
+
+    @property
+    def object_final(self) -> np.ndarray | None:
+        """Where the task object ended up: its last release (None: never released)."""
+        return self.released[-1] if self.released else None
 
     @classmethod
     def sample(cls, task: dict, rng: np.random.Generator) -> "World":
@@ -99,15 +109,16 @@ class World:
             return None
         return min(self.holes, key=lambda h: float(np.linalg.norm((h.nominal - p)[:2])))
 
-    def peg_radius(self, hole: Hole) -> float:
-        d = self.task.get("peg_diameter")
-        if d is not None:
-            return 0.5 * float(d)
-        return 0.5 * hole.diameter - float(value(self.task, "radial_clearance"))
+    def peg_radius(self) -> float:
+        """The one peg of the task, the same for every hole (``peg_diameter``)."""
+        return 0.5 * float(value(self.task, "peg_diameter"))
 
     def capture_radius(self, hole: Hole) -> float:
-        """The peg drops when its centre comes this close to the hole's centre."""
-        return 0.5 * hole.diameter - self.peg_radius(hole) + float(value(self.task, "chamfer"))
+        """The peg drops when its centre comes this close to the hole's centre: the radial
+        clearance plus the chamfer, so a wider hole is easier to find. A peg as wide as the
+        hole or wider never drops (-1)."""
+        clearance = 0.5 * hole.diameter - self.peg_radius()
+        return clearance + float(value(self.task, "chamfer")) if clearance > 0.0 else -1.0
 
     def drop_dwell(self, force: float) -> float:
         """Time the peg centre must stay inside the capture disc to drop in under ``force``: the
@@ -283,8 +294,7 @@ def object_size(task: dict, name: str, world: "World | None" = None) -> tuple[fl
     radius is that of the task's pegs), overridden by ``object_radius`` / ``object_height``."""
     radius, height = OBJECTS.get(name, OBJECTS["cup"])
     if radius is None:
-        hole = world.holes[0] if world is not None and world.holes else None
-        radius = world.peg_radius(hole) if hole is not None else 0.5 * float(task.get("peg_diameter") or 0.009)
+        radius = 0.5 * float(value(task, "peg_diameter"))
     return float(task.get("object_radius", radius)), float(task.get("object_height", height))
 
 
@@ -298,3 +308,22 @@ def object_points(task: dict, holding: str | None, world: "World | None" = None)
     bottom = 0.0 if holding == "peg" else height     # a peg's tip is the TCP
     rim = np.stack((radius * np.cos(a), radius * np.sin(a), np.full(16, bottom)), -1)
     return np.concatenate((rim, [[0.0, 0.0, bottom]]))
+
+
+STANDING = np.diag([1.0, -1.0, -1.0])   # an upright object's grasp frame: z points down (from the rim to the bottom)
+
+
+def standing_pose(task: dict, name: str | None, rng: np.random.Generator) -> np.ndarray | None:
+    """The grasp frame (4, 4) of the task object standing upright at ``object_position`` (its
+    bottom centre), moved in-plane by N(0, ``object_position_sigma``) per axis: drawn after
+    ``World.sample`` from the same generator, as the MuJoCo judge draws it, so both judges stand
+    the object at the same place. None without ``object_position`` (or without an object)."""
+    where = value(task, "object_position")
+    if where is None or name in (None, "none"):
+        return None
+    p = np.asarray(where, dtype=float).reshape(3).copy()
+    p[:2] += rng.normal(0.0, float(value(task, "object_position_sigma")), 2)
+    pose = np.eye(4)
+    pose[:3, :3] = STANDING
+    pose[:3, 3] = p + np.array([0.0, 0.0, 0.0 if name == "peg" else object_size(task, name)[1]])
+    return pose
