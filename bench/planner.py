@@ -6,9 +6,10 @@ until that holds. Success = the plan is collision-free by the exact checker and 
 1 mm / 0.01 rad of the goal. Prints a per-scene table and a final JSON line.
 
     .venv/bin/python bench/planner.py [--quick] [--per-scene N] [--unrolled-per-scene N]
-                                      [--sdf-method {trilinear,gradmean26}]
+                                      [--sdf-method {trilinear,gradmean26}] [--robot NAME]
 
-Drawn problems are cached in bench/data/planner_problems.pt (per scene and size; seeded per
+``--robot`` picks the arm (``Robot.ur(NAME)``, default the UR5; the JSON line then names it).
+Drawn problems are cached in bench/data/planner_problems.pt (per robot, scene and size; seeded per
 scene), so only the first run pays for drawing with the exact checker.
 """
 from __future__ import annotations
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from spidp.lang.diagnostics import ConfigError
 from spidp.planner.checker import check_trajectory
 from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, cpu_threads, plan
 from spidp.planner.lie import so3_log
@@ -114,9 +116,10 @@ def fwd_bwd(robot, problems, cfg):
 
 
 def load_or_draw(robot, name, scene, sdf, per_scene, gen, cache: Path | None):
-    """The scene's problem pairs, from the cache file when it holds this scene and size."""
+    """The scene's problem pairs, from the cache file when it holds this robot, scene and size
+    (the UR5's keys carry no robot name)."""
     data = torch.load(cache) if cache is not None and cache.exists() else {}
-    key = f"{name}/{per_scene}"
+    key = f"{name}/{per_scene}" if robot.name == "ur5" else f"{robot.name}/{name}/{per_scene}"
     if key in data:
         pairs, n_coll = data[key]
         return [(a.clone(), b.clone()) for a, b in pairs], n_coll
@@ -137,6 +140,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=ROOT / "bench" / "data" / "planner_problems.pt",
                     help="drawn problems are kept here (seeded; delete the file to redraw)")
     ap.add_argument("--no-cache", action="store_true")
+    ap.add_argument("--robot", default=None, help="UR model to plan for (default ur5)")
     ap.add_argument("--sdf-method", choices=METHODS, default=DEFAULT_METHOD,
                     help=f"SDF lookup for the planner's collision factor (default {DEFAULT_METHOD}); "
                          "problems are drawn with the default lookup either way")
@@ -145,7 +149,10 @@ def main() -> None:
     cache = None if args.no_cache else args.cache
     torch.set_default_dtype(torch.float64)
     stages = {"imports": rss_mb()}
-    robot = Robot.ur5()
+    try:
+        robot = Robot.ur(args.robot or "ur5")
+    except ConfigError as exc:
+        raise SystemExit(str(exc)) from None
     stages["robot"] = rss_mb()
     cfg = PlannerConfig(sdf_method=args.sdf_method)
     t_start = time.perf_counter()
@@ -196,6 +203,7 @@ def main() -> None:
         print(f"  {k:28s} {cur:6.0f} / {hwm:6.0f}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({
+        **({"robot": robot.name} if args.robot is not None else {}),
         "sdf_method": args.sdf_method,
         "n_problems": len(success_all),
         "success_rate": round(sum(success_all) / len(success_all), 4),

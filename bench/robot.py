@@ -1,6 +1,7 @@
-"""Time the UR5 kinematics (fused FK vs pytorch-kinematics, Jacobians) and IK convergence.
+"""Time a UR arm's kinematics (fused FK vs pytorch-kinematics, Jacobians) and IK convergence.
 
-Usage: python bench/robot.py   (float64, CPU unless --device cuda). Prints figures, then a JSON line.
+Usage: python bench/robot.py [--robot NAME]  (default ur5; float64, CPU unless --device cuda).
+Prints figures, then a JSON line (naming the robot when --robot is given).
 """
 from __future__ import annotations
 
@@ -9,10 +10,6 @@ import json
 import math
 import statistics
 import time
-
-import sys
-from pathlib import Path
-
 
 import torch
 
@@ -35,9 +32,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (small ops stall on more)")
+    ap.add_argument("--robot", default=None, help="UR model (default ur5)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    robot = Robot.ur5().to(device=args.device)
+    robot = Robot.ur(args.robot or "ur5").to(device=args.device)
     chain = robot.chain.to(dtype=torch.float64, device=args.device)
     cup = Attachment.cup().to(device=args.device)
     g = torch.Generator().manual_seed(0)
@@ -78,11 +76,12 @@ def main() -> None:
         out[f"ik_ms_single_target_{key}_median"] = statistics.median(v)
     print(f"IK, one target at a time (median of 8): one seed {out['ik_ms_single_target_one_seed_median']:.1f} ms, "
           f"16 random seeds {out['ik_ms_single_target_16_random_seeds_median']:.1f} ms "
-          f"(closed-form UR5 seeds: {getattr(robot, 'analytic_dh', None) is not None})")
+          f"(closed-form UR seeds: {getattr(robot, 'analytic_dh', None) is not None})")
     print(f"IK, {n} random targets from one random seed each: {100 * out['ik_rate_random_seed']:.1f} % converged "
           f"({out['ik_ms_200_targets']:.0f} ms); with 4 extra random seeds: "
           f"{100 * out['ik_rate_random_seed_plus4']:.1f} % ({out['ik_ms_200_targets_5_seeds']:.0f} ms)")
-    print(json.dumps({"bench": "robot", "device": args.device, "threads": args.threads, **out}))
+    named = {"robot": robot.name} if args.robot is not None else {}
+    print(json.dumps({"bench": "robot", **named, "device": args.device, "threads": args.threads, **out}))
 
 
 if __name__ == "__main__":

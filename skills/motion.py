@@ -3,7 +3,8 @@
 Semantics (documented in docs/skills.md):
 - movej: joint-space move; the target is a joint vector or a pose (solved by IK from the
   current configuration). Duration follows UR's trapezoidal profile on the leading joint's
-  distance with ``v`` (rad/s) and ``a`` (rad/s^2); ``t > 0`` overrides it.
+  distance with ``v`` (rad/s) and ``a`` (rad/s^2), ``v`` capped so that no joint (all moving
+  in sync) exceeds the robot's ``max_velocity``; ``t > 0`` overrides it.
 - movel / movep: straight TCP line; duration from the TCP distance with ``v`` (m/s) and ``a``
   (m/s^2). The predicted TCP samples lie on the line; the joint samples interpolate the start
   and end configurations (an approximation of the controller's Cartesian interpolation).
@@ -28,7 +29,7 @@ from torch import Tensor
 
 from spidp.shadow.ikgrad import collision_free, solve_ik
 from spidp.planner.lie import so3_exp, so3_log
-from spidp.shadow.profile import trapezoid_duration, trapezoid_fraction
+from spidp.shadow.profile import synchronized_speed, trapezoid_duration, trapezoid_fraction
 from spidp.params.signatures import default_table
 from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
 
@@ -110,8 +111,8 @@ class _Motion(ShadowSkill):
             return self._planned_motion(stmt, state, q1, pose, v, a, ctx, args)
         tcp0 = robot.tcp_pose(state.q)
         tcp1 = robot.tcp_pose(q1)
-        if self.joint_space:
-            dist = (q1 - state.q).abs().amax(-1)
+        if self.joint_space:   # the leading joint, at a speed no joint's limit is exceeded by
+            dist, v = synchronized_speed((q1 - state.q).abs(), v, robot.max_velocity)
         else:
             dist = (tcp1[:, :3, 3] - tcp0[:, :3, 3]).norm(dim=-1)
         duration = self._duration(args, dist, v, a, k, ctx)

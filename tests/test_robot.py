@@ -1,6 +1,6 @@
-"""UR5 model: FK vs the DH formula and pytorch-kinematics, Jacobians, spheres, IK, URDF loading."""
+"""UR5 model: FK vs the DH formula and pytorch-kinematics, Jacobians, spheres, IK, URDF loading
+(every shipped UR arm: tests/test_ur_models.py)."""
 import math
-import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
@@ -8,8 +8,8 @@ import torch
 import trimesh
 
 from spidp.lang.diagnostics import ConfigError
-from spidp.planner.robot import Attachment, Robot, _ur5_urdf_path
-from spidp.planner.spheres import collision_meshes, fit_spheres
+from spidp.planner.robot import UR_DH, Attachment, Robot, ur_urdf_path
+from spidp.planner.spheres import fit_spheres
 
 D = torch.float64
 DH_D = [0.089159, 0, 0, 0.10915, 0.09465, 0.0823]
@@ -122,24 +122,6 @@ def test_batch_dims_dtype_and_tcp_offset(robot):
     assert torch.isfinite(q_req.grad).all()
 
 
-def _cylinder_surface(mesh: trimesh.Trimesh, n: int) -> np.ndarray:
-    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=0)
-    return np.concatenate([pts, mesh.vertices])
-
-
-def test_spheres_enclose_the_urdf_collision_primitives(robot):
-    prims = collision_meshes(ET.fromstring(_ur5_urdf_path().read_bytes()), _ur5_urdf_path().parent)
-    sset = robot._sphere_set
-    assert set(prims) <= set(sset.link_names)
-    for link, meshes in prims.items():
-        sel = [i for i, n in enumerate(sset.link_names) if n == link]
-        c, r = sset.centers[sel].numpy(), sset.radii[sel].numpy()
-        for mesh in meshes:
-            pts = _cylinder_surface(mesh, 3000)
-            outside = (np.linalg.norm(pts[:, None] - c[None], axis=-1) - r).min(1)
-            assert outside.max() < 1e-3, (link, outside.max())
-
-
 @pytest.mark.parametrize("shape", ["box", "cylinder", "mesh"])
 def test_fit_spheres_encloses(shape):
     if shape == "box":
@@ -173,10 +155,10 @@ def test_ik_converges_and_is_accurate(robot):
 
 
 def test_analytic_ur5_ik_gives_the_eight_exact_solutions(robot):
-    from spidp.planner.robot import UR5_DH, _ur_analytic_ik
+    from spidp.planner.robot import _ur_analytic_ik
     q_true = rand_q(100, seed=8) / 2                         # within +-pi
     target = robot.tcp_pose(q_true)
-    sols = _ur_analytic_ik(target, UR5_DH)                   # (8, 100, 6)
+    sols = _ur_analytic_ik(target, UR_DH["ur5"])                   # (8, 100, 6)
     valid = ~torch.isnan(sols).any(-1)
     assert valid.double().mean().item() > 0.8
     reached = robot.tcp_pose(torch.where(valid[..., None], sols, 0.0))
@@ -186,7 +168,7 @@ def test_analytic_ur5_ik_gives_the_eight_exact_solutions(robot):
 
 
 def test_ik_returns_the_solution_nearest_the_seed(robot):
-    from spidp.planner.robot import UR5_DH, _ur_analytic_ik
+    from spidp.planner.robot import _ur_analytic_ik
     g = torch.Generator().manual_seed(9)
     q_true = (torch.rand(30, 6, generator=g, dtype=D) * 2 - 1) * math.pi
     target = robot.tcp_pose(q_true)
@@ -200,7 +182,7 @@ def test_ik_returns_the_solution_nearest_the_seed(robot):
     assert bool(ok.all())
     reached = robot.tcp_pose(q)
     assert (reached[:, :3, 3] - target[:, :3, 3]).norm(dim=-1).max().item() < 1e-9
-    sols = _ur_analytic_ik(target, UR5_DH)
+    sols = _ur_analytic_ik(target, UR_DH["ur5"])
     k = torch.round((far - sols) / (2 * math.pi))
     cand = sols + 2 * math.pi * k
     cand = torch.where(cand > robot.upper, cand - 2 * math.pi, cand)
@@ -216,7 +198,7 @@ def test_ik_returns_the_solution_nearest_the_seed(robot):
 
 
 def test_generic_lm_ik_without_the_closed_form():
-    generic = Robot.from_urdf(_ur5_urdf_path(), "tool0")          # same arm, no analytic_dh
+    generic = Robot.from_urdf(ur_urdf_path("ur5"), "tool0")          # same arm, no analytic_dh
     assert generic.analytic_dh is None
     g = torch.Generator().manual_seed(11)
     q_true = (torch.rand(20, 6, generator=g, dtype=D) * 2 - 1) * math.pi
@@ -281,7 +263,7 @@ def test_plain_chains_are_read_without_pytorch_kinematics(tmp_path, which):
     imports matplotlib, is loaded only for ``robot.chain``); it equals the pytorch-kinematics path."""
     from spidp.planner.robot import _FusedChain, _load_chain, _xml_joints
     if which == "ur5":
-        path, end = _ur5_urdf_path(), "tool0"
+        path, end = ur_urdf_path("ur5"), "tool0"
     else:
         path, end = tmp_path / "two.urdf", "l2"
         path.write_text(URDF_TWO_LINK)

@@ -4,7 +4,7 @@ A plain serial URDF chain (revolute and fixed joints) is read from the XML; anyt
 described by pytorch-kinematics (imported only then, or for ``Robot.chain``). The per-joint static
 transforms and axes are folded into a short fused chain (one matmul per joint), which is several
 times faster for the planner's small batches. Tests check the fused path against
-pytorch-kinematics and UR's DH formula. IK uses the UR closed form for the shipped UR5 and
+pytorch-kinematics and UR's DH formula. IK uses the UR closed form for the shipped UR arms and
 Levenberg-Marquardt. All methods are batched over leading dims and keep the input's dtype and
 device.
 """
@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 import torch
 import trimesh
 from torch import Tensor
@@ -24,11 +25,12 @@ from spidp.lang.diagnostics import ConfigError
 from .lie import hat, pose_to_vec, rotation_error, so3_exp, so3_log, vec_to_pose
 from .spheres import SphereSet, fit_link_spheres, fit_spheres, load_sphere_toml
 
-__all__ = ["Robot", "Attachment", "pose_to_vec", "vec_to_pose", "so3_log", "so3_exp"]
+__all__ = ["Robot", "Attachment", "UR_MODELS", "UR_DH", "ur_urdf_path", "pose_to_vec", "vec_to_pose", "so3_log", "so3_exp"]
 
 
-def _ur5_urdf_path() -> Path:
-    return Path(str(resources.files("spidp.data") / "robots" / "ur5" / "ur5.urdf"))
+def ur_urdf_path(model: str) -> Path:
+    """The shipped URDF of a UR model (``UR_MODELS``); its sphere sidecar lies beside it."""
+    return Path(str(resources.files("spidp.data") / "robots" / model / f"{model}.urdf"))
 
 
 def _read_urdf(urdf: Path, end_link: str, base_link: str | None) -> tuple[bytes, ET.Element]:
@@ -192,8 +194,9 @@ class Attachment:
 
     @classmethod
     def from_spheres(cls, name: str, centers, radii) -> "Attachment":
-        c = torch.as_tensor(centers, dtype=torch.float64).reshape(-1, 3)
-        r = torch.as_tensor(radii, dtype=torch.float64).reshape(-1)
+        as64 = lambda x: torch.as_tensor(x if isinstance(x, Tensor) else np.asarray(x, dtype=np.float64),  # noqa: E731
+                                         dtype=torch.float64)   # (a list of arrays: one copy, no warning)
+        c, r = as64(centers).reshape(-1, 3), as64(radii).reshape(-1)
         if c.shape[0] != r.shape[0] or bool((r <= 0).any()):
             raise ConfigError(f"attachment '{name}': need one positive radius per centre")
         return cls(name, c, r)
@@ -259,7 +262,20 @@ class Attachment:
 
 TOOL_LINK = "tool"  # the link name of the spheres of the flange-mounted tool
 
-UR5_DH = (0.089159, -0.425, -0.39225, 0.10915, 0.09465, 0.0823)  # d1, a2, a3, d4, d5, d6 (m), UR CB3
+# UR's published DH parameters (d1, a2, a3, d4, d5, d6 in metres; alpha = (pi/2, 0, 0, pi/2, -pi/2, 0),
+# all other a and d zero) of every shipped arm: CB3 first, then e-Series and the UR20/UR30.
+UR_DH: dict[str, tuple[float, float, float, float, float, float]] = {
+    "ur3": (0.1519, -0.24365, -0.21325, 0.11235, 0.08535, 0.0819),
+    "ur5": (0.089159, -0.425, -0.39225, 0.10915, 0.09465, 0.0823),
+    "ur10": (0.1273, -0.612, -0.5723, 0.163941, 0.1157, 0.0922),
+    "ur3e": (0.15185, -0.24355, -0.2132, 0.13105, 0.08535, 0.0921),
+    "ur5e": (0.1625, -0.425, -0.3922, 0.1333, 0.0997, 0.0996),
+    "ur10e": (0.1807, -0.6127, -0.57155, 0.17415, 0.11985, 0.11655),
+    "ur16e": (0.1807, -0.4784, -0.36, 0.17415, 0.11985, 0.11655),
+    "ur20": (0.2363, -0.862, -0.7287, 0.201, 0.1593, 0.1543),
+    "ur30": (0.2363, -0.637, -0.5037, 0.201, 0.1593, 0.1543),
+}
+UR_MODELS = tuple(UR_DH)
 
 
 def _ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
@@ -333,7 +349,7 @@ def _cross(a: Tensor, b: Tensor) -> Tensor:
 
 
 class Robot:
-    """A serial-chain arm with collision spheres. Build with ``Robot.ur5()`` or ``Robot.from_urdf``."""
+    """A serial-chain arm with collision spheres. Build with ``Robot.ur(name)`` or ``Robot.from_urdf``."""
 
     def __init__(self, name: str, joint_names: list[str], lower: Tensor, upper: Tensor, max_velocity: Tensor,
                  fused: _FusedChain, spheres: SphereSet, tcp_offset: Tensor, chain=None,
@@ -347,7 +363,7 @@ class Robot:
         self._chain = chain  # the pytorch-kinematics chain (reference / tests), built lazily from ``urdf``
         self._urdf = urdf
         self.end_link = end_link
-        self.analytic_dh = analytic_dh  # UR DH constants: closed-form IK seeds (the shipped UR5 only)
+        self.analytic_dh = analytic_dh  # UR DH constants: closed-form IK seeds (the shipped UR arms)
         self._fused = fused
         self._sphere_set = spheres
         # Sphere centres expressed in the frame of the joint that moves them. Spheres fixed to the
@@ -391,17 +407,27 @@ class Robot:
 
     # ----------------------------------------------------------------------------- builders
     @classmethod
-    def ur5(cls, tcp_offset: Tensor | None = None, elbow_limit: float | None = None) -> "Robot":
-        """The shipped UR5 (CB3) in the controller's BASE frame; ``elbow_limit`` e.g. ``math.pi``."""
-        path = _ur5_urdf_path()
-        robot = cls.from_urdf(path, "tool0", spheres=path.with_name("ur5_spheres.toml"))
-        robot.name = "ur5"
-        robot.analytic_dh = UR5_DH
+    def ur(cls, name: str, tcp_offset: Tensor | None = None, elbow_limit: float | None = None) -> "Robot":
+        """A shipped UR arm by model name (``UR_MODELS``, any case) in the controller's BASE frame,
+        with its own kinematics, joint limits, joint speed limits and collision spheres;
+        ``elbow_limit`` e.g. ``math.pi``. An unknown name is a ConfigError listing the known ones."""
+        model = name.strip().lower() if isinstance(name, str) else name
+        if model not in UR_DH:
+            raise ConfigError(f"unknown robot model '{name}'", notes=[f"known models: {', '.join(UR_MODELS)}"])
+        path = ur_urdf_path(model)
+        robot = cls.from_urdf(path, "tool0", spheres=path.with_name(f"{model}_spheres.toml"))
+        robot.name = model
+        robot.analytic_dh = UR_DH[model]
         if elbow_limit is not None:
             robot.lower = robot.lower.clone()
             robot.upper = robot.upper.clone()
             robot.lower[2], robot.upper[2] = -abs(elbow_limit), abs(elbow_limit)
         return robot.with_tcp(tcp_offset) if tcp_offset is not None else robot
+
+    @classmethod
+    def ur5(cls, tcp_offset: Tensor | None = None, elbow_limit: float | None = None) -> "Robot":
+        """The shipped UR5 (CB3): ``Robot.ur("ur5", ...)``, the default arm."""
+        return cls.ur("ur5", tcp_offset=tcp_offset, elbow_limit=elbow_limit)
 
     @classmethod
     def from_urdf(cls, path: str | Path, end_link: str, spheres: str | Path | None = None,
@@ -559,7 +585,7 @@ class Robot:
         (sum of absolute joint differences) wins. Returns ``(q, converged)`` where converged means
         the squared error norm [position; rotation] is below ``tol``.
 
-        For the shipped UR5 (``analytic_dh`` set) the candidates are the 8 closed-form solutions,
+        For the shipped UR arms (``analytic_dh`` set) the candidates are the 8 closed-form solutions,
         each joint moved by 2 pi k nearest the seed within the limits, polished by LM; they cover
         every solution, so LM from ``q_seed`` runs only where none converged or the wrist is
         singular, and the ``n_random_seeds`` uniform seeds only for targets still unsolved. Other

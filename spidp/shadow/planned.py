@@ -3,7 +3,8 @@
 One call plans the K multi-start variants of a statement as one batch. The previous outer
 iteration's plan (cached per statement and start index) warm-starts the next one, as in the
 paper. The duration of a planned motion follows the trapezoidal profile on the leading joint's
-path length (joint-space motions: movej, MoveArm; ``v`` in rad/s) or on the TCP path length
+path length (joint-space motions: movej, MoveArm; ``v`` in rad/s, capped so that no joint
+exceeds the robot's ``max_velocity``) or on the TCP path length
 (tool-space motions planned on request: movel, Approach, Transfer, Depart; ``v`` in m/s), so a
 shorter planned path is a faster motion.
 
@@ -23,7 +24,7 @@ from torch import Tensor
 
 from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, plan
 from spidp.planner.demo import load_demo_csv
-from spidp.shadow.profile import trapezoid_duration
+from spidp.shadow.profile import synchronized_speed, trapezoid_duration
 from spidp.shadow.skill import RobotState, SkillContext, SkillOutput, Statement
 
 DEFAULT_WAYPOINTS = 32
@@ -69,9 +70,10 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
     with torch.no_grad():
         if tool_space:
             straight = (robot.tcp_pose(q_goal)[:, :3, 3] - robot.tcp_pose(state.q)[:, :3, 3]).norm(dim=-1)
+            v_est = v
         else:
-            straight = (q_goal - state.q).abs().amax(-1)
-        est = trapezoid_duration(straight, v, a).clamp_min(0.2)
+            straight, v_est = synchronized_speed((q_goal - state.q).abs(), v, robot.max_velocity)
+        est = trapezoid_duration(straight, v_est, a).clamp_min(0.2)
     problems = []
     for i in range(k):
         init = ctx.cache.get(("plan", stmt.index, i))
@@ -93,8 +95,8 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
     if tool_space:
         p = robot.tcp_pose(q)[..., :3, 3]
         path_len = (p[:, 1:] - p[:, :-1]).norm(dim=-1).sum(1)
-    else:
-        path_len = (q[:, 1:] - q[:, :-1]).abs().sum(1).amax(-1)
+    else:   # per joint path lengths: the longest leads, at a speed no joint's limit is exceeded by
+        path_len, v = synchronized_speed((q[:, 1:] - q[:, :-1]).abs().sum(1), v, robot.max_velocity)
     duration = trapezoid_duration(path_len, v, a)
     terms = {}
     if ctx.sdf is not None:

@@ -3,7 +3,8 @@
 A move over distance ``d`` with speed limit ``v`` and acceleration ``a`` takes
 ``d/v + v/a`` when it reaches cruise speed (``d >= v^2/a``) and ``2*sqrt(d/a)`` when it does
 not. Both branches meet with equal value and slope at ``d = v^2/a``, so the duration is C1 in
-all three quantities and safe for gradient descent.
+all three quantities and safe for gradient descent. A joint move's leading speed is capped so that
+no joint exceeds the robot's limit (``synchronized_speed``).
 """
 from __future__ import annotations
 
@@ -40,3 +41,15 @@ def trapezoid_fraction(s: Tensor, v: Tensor, a: Tensor, distance: Tensor) -> Ten
     dec = d - 0.5 * a * rem * rem
     x = torch.where(t < t_acc, acc, torch.where(t < t_dec0, cruise, dec))
     return (x / d).clamp(0.0, 1.0)
+
+
+def synchronized_speed(distance: Tensor, v: Tensor, vmax: Tensor) -> tuple[Tensor, Tensor]:
+    """A joint move as UR's controller runs it (movej): every joint follows the leading joint's
+    profile scaled to its own distance, joint j at ``s * d_j / d_lead`` while the leading joint
+    moves at ``s``. Returns the leading distance ``d_lead = max_j d_j`` and the leading speed,
+    ``v`` capped so that no joint exceeds its limit: ``min(v, d_lead / max_j (d_j / vmax_j))``
+    (the same cap as the executor's ``leading_speed_cap``). With ``v`` within every joint's limit
+    it is ``v``. ``distance`` (..., dof), ``v`` (...), ``vmax`` (dof,)."""
+    lead = distance.amax(-1)
+    slowest = (distance / vmax.to(distance)).amax(-1)      # time at full speed of the slowest joint
+    return lead, torch.minimum(v, lead / slowest.clamp_min(1e-300))
