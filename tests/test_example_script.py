@@ -7,20 +7,19 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from spidp.app.job import JobOptions, load_job
 from spidp.executor import execute
 from spidp.executor.callmap import CallMap
 from spidp.executor.motions import check_motions
 from spidp.params.config import load_config
 from spidp.frontends.urscript import parse
-from spidp.planner.scene import load_scene
 from spidp.testing import run_cli
 
 EXAMPLES = Path(__file__).parents[1] / "examples"
 
 
-def _run(path: Path, scene) -> object:
-    task = dict(scene.meta.get("task", {}), object="peg")
-    return execute(parse(path.read_text(), str(path)), scene, task, seed=0)
+def _run(path: Path, scene, robot, task) -> object:
+    return execute(parse(path.read_text(), str(path)), scene, task, seed=0, robot=robot)
 
 
 def test_planned_transfer_turns_a_colliding_export_into_a_working_program(tmp_path: Path) -> None:
@@ -33,16 +32,19 @@ def test_planned_transfer_turns_a_colliding_export_into_a_working_program(tmp_pa
     assert result.exit_code == 0, result.stderr
     text = out.read_text()
     assert text.count("# >>> spidp:plan:movej[2]") == 1 and "movej([" in text
-    scene = load_scene(EXAMPLES / "scenes" / "engine_block.toml")
-    before, after = _run(EXAMPLES / "peg_in_hole.script", scene), _run(out, scene)
+    # the judge runs the robot the job planned for: its TCP and the peg gripper of the config
+    world = load_job(tmp_path / "peg_in_hole.script", JobOptions(config=tmp_path / "peg_in_hole.script.toml",
+                                                                  iterations=0, write_program=False)).world()
+    scene, task = world.scene, world.task
+    before = _run(EXAMPLES / "peg_in_hole.script", scene, world.robot, task)
+    after = _run(out, scene, world.robot, task)
     assert not before.collision_free
     assert after.collision_free and after.success
     # the output check sees the planned transfer as its via-point block, certified free, and the
     # mapped spiral def as a contact phase
     program = parse(text, str(out))
-    task = dict(scene.meta.get("task", {}), object="peg")
     mapping = CallMap.from_config(program, load_config(tmp_path / "peg_in_hole.script.toml"))
-    checks = {(c.label, c.kind): c for c in check_motions(program, None, scene, task, mapping=mapping)}
+    checks = {(c.label, c.kind): c for c in check_motions(program, world.robot, scene, task, mapping=mapping)}
     assert checks[("movej[2]", "via-block")].ok and checks[("movej[2]", "via-block")].planned
     assert checks[("movej[2]", "joint")].ok and checks[("movej[2]", "joint")].planned
     assert not checks[("spiral_search[1]", "contact")].checked

@@ -206,11 +206,7 @@ class ShadowObjective:
     (one row per candidate, the elements with a non-empty range), evaluated without gradients."""
 
     def __init__(self, job) -> None:
-        import torch
-        from spidp.shadow.objectives import evaluate
-
-        self.torch, self.evaluate = torch, evaluate
-        self.job, self.world = job, job.world()
+        self.job = job
         lo = np.concatenate([p.bounds[0] for p in job.free])
         hi = np.concatenate([p.bounds[1] for p in job.free])
         x0 = np.concatenate([p.initial() for p in job.free])
@@ -235,12 +231,9 @@ class ShadowObjective:
         return {p.name: [float(v) for v in c] for p, c in zip(self.job.free, parts)}
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
-        torch = self.torch
-        x = torch.as_tensor(self.x(np.asarray(z)), dtype=torch.float64)
-        vals = {p.name: c for p, c in zip(self.job.free, torch.split(x, self.sizes, dim=-1))}
-        with torch.no_grad():
-            traj = self.world.shadow.forward(vals, self.world.start_q.expand(len(x), -1))
-            total, _ = self.evaluate(traj, self.world.shadow.ctx, self.job.weights, self.world.objectives)
+        x = self.x(np.asarray(z))
+        parts = np.split(x, np.cumsum(self.sizes)[:-1], axis=1)
+        total, _ = self.job.objective({p.name: c for p, c in zip(self.job.free, parts)})
         f = total.cpu().numpy().astype(float)
         return np.where(np.isfinite(f), f, np.inf)
 
@@ -289,8 +282,6 @@ def run_baselines(exp: Experiment, trial: int, evals: int, candidates: int | Non
                   executors=EXECUTORS) -> dict:
     """SPI-DP, CMA-ES and random search on trial ``trial``'s initial program; each final result
     transpiled and run on the judges with ``evals`` seeds."""
-    from spidp.planner.dgpmp2 import cpu_threads
-
     init_seed = INIT_SEED + trial
     text = exp.program_text(exp.draw(init_seed))
     result = exp.job(text, seed=init_seed).optimize()
@@ -298,11 +289,10 @@ def run_baselines(exp: Experiment, trial: int, evals: int, candidates: int | Non
     budget = opt.wall_s
     per_it = opt.wall_s / max(1, len(opt.history))
     finals = {"SPI-DP": ([(per_it * (i + 1), h) for i, h in enumerate(opt.history)], result.text, len(opt.history))}
-    with cpu_threads(1):   # as the optimizer runs: one torch thread
-        for name, fn in (("CMA-ES", run_cma), ("random search", run_random)):
-            obj = ShadowObjective(exp.job(text, seed=init_seed))
-            trace, z, count = fn(obj, None if candidates else budget, init_seed, candidates)
-            finals[name] = (trace, exp.transpile_fixed(exp.program_text(obj.values(z))), count)
+    for name, fn in (("CMA-ES", run_cma), ("random search", run_random)):   # candidates by Job.objective
+        obj = ShadowObjective(exp.job(text, seed=init_seed))
+        trace, z, count = fn(obj, None if candidates else budget, init_seed, candidates)
+        finals[name] = (trace, exp.transpile_fixed(exp.program_text(obj.values(z))), count)
     out = {"trial": trial, "init_seed": init_seed, "budget_s": budget, "candidates": candidates, "methods": {}}
     for name, (trace, final_text, count) in finals.items():
         m = {"trace": trace, "objective": trace[-1][1], "evaluations": count}

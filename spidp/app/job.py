@@ -138,6 +138,22 @@ class Job:
         from spidp.app.run import run_job
         return run_job(self)
 
+    def objective(self, values: Mapping[str, Any]):
+        """The job's weighted objective (K,) and its terms for K candidate values of the free
+        parameters (name -> (K, size) values), without gradients and with one torch thread, as
+        the optimizer evaluates it: what another search method (CMA-ES, random search) compares."""
+        import torch
+
+        from spidp.planner.dgpmp2 import cpu_threads
+        from spidp.shadow.objectives import evaluate
+
+        world = self.world()
+        vals = {name: torch.as_tensor(v, dtype=torch.float64, device=world.start_q.device) for name, v in values.items()}
+        k = next(iter(vals.values())).shape[0] if vals else 1
+        with torch.no_grad(), cpu_threads(1 if world.start_q.device.type == "cpu" else None):
+            traj = world.shadow.forward(vals, world.start_q.expand(k, -1))
+            return evaluate(traj, world.shadow.ctx, self.weights, world.objectives)
+
 
 # ---------------------------------------------------------------- loading
 def load_job(path: str | os.PathLike, options: JobOptions | None = None, *, text: str | None = None) -> Job:

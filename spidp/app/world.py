@@ -58,9 +58,10 @@ def build_world(job: "Job") -> World:
         j = int(((start_q < lo) | (start_q > hi)).nonzero()[0])
         raise InfeasibleError(f"the start configuration is outside the joint limits of {robot.name}: joint {j + 1} "
                               f"is {float(start_q[j]):.4f} rad, limits [{float(lo[j]):.4f}, {float(hi[j]):.4f}]")
+    held = _held_at_start(task, dev)
     if sdf is not None:
         sdf = sdf.to(device=dev)
-        centers, radii = robot.spheres(start_q)
+        centers, radii = robot.spheres(start_q, held[1] if held else None)
         clearance = sdf.query(centers)[0] - radii
         worst = int(clearance.argmin())
         if float(clearance[worst]) < 0:
@@ -72,8 +73,23 @@ def build_world(job: "Job") -> World:
     from spidp.skills.opaque import Opaque
     shadow = ShadowProgram.build(job.program, job.params, skills, job.table, ctx, Opaque(), job.plan,
                                  mapped=job.mapped)
+    if held:
+        shadow.start_holding, shadow.start_attachment = held
     objectives = {n: o.function for n, o in plugins.objectives().items()}
     return World(robot, scene, sdf, start_q, shadow, objectives, task, skills, tool, notes)
+
+
+def _held_at_start(task: dict, device) -> tuple[str, Any] | None:
+    """The task object in the gripper before the program runs (name, attachment), or None."""
+    from spidp.params.task import held_at_start, object_name
+    if not held_at_start(task):
+        return None
+    from spidp.skills.gripper import OBJECTS
+    name = object_name(task)
+    if name not in OBJECTS:
+        raise ConfigError(f"[task] object {name!r} is held at the start, but no such object is known",
+                          notes=[f"known objects: {', '.join(sorted(OBJECTS))}"])
+    return name, OBJECTS[name]().to(device=device, dtype=torch.float64)
 
 
 def _with_residuals(job: "Job") -> dict[str, Any]:

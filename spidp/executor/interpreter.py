@@ -23,7 +23,7 @@ import torch
 
 from spidp.lang import ir
 from spidp.params.signatures import REQUIRED, bind, default_table
-from spidp.params.task import object_name
+from spidp.params.task import held_at_start, object_name
 from spidp.shadow.program import executed_calls
 from ..planner.checker import check_trajectory
 from ..planner.lie import pose_to_vec, vec_to_pose
@@ -141,7 +141,7 @@ class Interpreter:
         self.records: list[StatementRecord] = []
         self.motions: list[CommandedMotion] = []
         self.blender = Blender()
-        self.holding: str | None = None
+        self.holding: str | None = object_name(self.task) if held_at_start(self.task) else None
         self.wrench_mode: np.ndarray | None = None
         self.completed = False
         self.vias = self._via_blocks()

@@ -13,7 +13,7 @@ from ..planner.checker import check_trajectory, obstacle_distance
 from ..planner.lie import pose_to_vec
 from ..planner.robot import Attachment
 from ..planner.scene import Scene
-from spidp.params.task import object_name
+from spidp.params.task import held_at_start, object_name
 from . import contact as cm
 from .backend import Collision, ForceMode, InsertCommand, Outcome, PlaceCommand, Samples, SearchCommand
 from .kinematics import Kinematics
@@ -49,6 +49,8 @@ class KinematicWorld:
         self.clock = 0.0
         self.attachment: Attachment | None = None
         self.holding: str | None = None
+        if held_at_start(self.task):      # a peg in the gripper before the program runs
+            self._hold(object_name(self.task), np.eye(4))
         self.in_hole = False
         self._collision: Collision | None = None
 
@@ -116,8 +118,9 @@ class KinematicWorld:
 
     def _first_contact(self, q: np.ndarray):
         """The first contact along free-space samples ``q``. The held object may touch the
-        support it was grasped from (``leaving``) during the motions that lift it off, until one
-        ends clear of it (as in the MuJoCo judge and the output check); the arm and the tool may not."""
+        support it was grasped from, or the part a contact phase left it in (``leaving``: a peg in
+        its hole), during the motions that take it away, until one ends clear of it (as in the
+        MuJoCo judge and the output check); the arm and the tool may not."""
         kw = dict(max_joint_step=self.max_joint_step, margin=self.margin)
         if not self.leaving or self.attachment is None:
             return check_trajectory(self.kin.robot, self.scene, q, attachment=self.attachment, **kw).first_contact
@@ -144,6 +147,8 @@ class KinematicWorld:
         poses[:, :3, 3] = np.asarray(positions)
         qs, ok = self.kin.ik_batch(poses, self._q)
         self._record(qs, statement, np.asarray(forces))
+        if len(qs):   # what the held object touches now, it leaves in the next free motion
+            self.leaving |= self._object_touches(self.kin.fk(np.asarray(qs)[-1:])[0])
         return ok
 
     def _tcp(self) -> np.ndarray:
@@ -171,13 +176,7 @@ class KinematicWorld:
             if grip is None:
                 out = self.hold(float(cm.value(self.task, "gripper_time")), statement)
                 return Outcome(False, events, stopped=out.stopped)
-            self.holding, self.grip = name, grip
-            radius, height = cm.object_size(self.task, name, self.world)
-            zs = np.linspace(radius, max(radius, height - radius), 3)
-            if name == "peg":               # the peg's tip is the TCP; its body runs back towards the flange
-                zs = -zs
-            centres = [grip[:3, :3] @ np.array([0.0, 0.0, z]) + grip[:3, 3] for z in zs]
-            self.attachment = Attachment.from_spheres(self.holding, centres, [radius] * 3)
+            self._hold(name, grip)
             self.leaving = self._object_touches(self._tcp())
         elif not closed:
             if self.holding not in (None, "object"):
@@ -185,6 +184,16 @@ class KinematicWorld:
             self.holding, self.attachment, self.leaving = None, None, set()
         out = self.hold(float(cm.value(self.task, "gripper_time")), statement)
         return Outcome(not out.stopped, events, stopped=out.stopped)
+
+    def _hold(self, name: str, grip: np.ndarray) -> None:
+        """The object ``name`` held at ``grip`` (its frame in the TCP frame), as spheres."""
+        self.holding, self.grip = name, grip
+        radius, height = cm.object_size(self.task, name, self.world)
+        zs = np.linspace(radius, max(radius, height - radius), 3)
+        if name == "peg":               # the peg's tip is the TCP; its body runs back towards the flange
+            zs = -zs
+        centres = [grip[:3, :3] @ np.array([0.0, 0.0, z]) + grip[:3, 3] for z in zs]
+        self.attachment = Attachment.from_spheres(name, centres, [radius] * 3)
 
     def _grasp(self, name: str) -> tuple[np.ndarray | None, list[str]]:
         """The held object's grasp frame in the TCP frame: the gripper closes on the object where

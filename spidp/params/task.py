@@ -43,6 +43,8 @@ OTHER_TASK_KEYS: dict[str, str] = {
     "spiral_search": "the user function that performs a spiral search (executors)",
     "object_radius": "radius of the held object (m)",
     "object_height": "height of the held object (m)",
+    "held_at_start": "the task object is in the gripper before the program runs (default: a peg with no "
+                     "object_position)",
 }
 
 #: modules whose module-level dict (``module:NAME``) lists more task keys (executors' models)
@@ -75,3 +77,13 @@ def object_name(task: Mapping[str, Any]) -> str:
     """The object a grasp picks up: ``[task] object``, else a peg when the task declares holes
     (a peg-in-hole task), else a cup. One default for the shadow skills and every executor."""
     return str(task.get("object") or ("peg" if task.get("hole") else "cup"))
+
+
+def held_at_start(task: Mapping[str, Any]) -> bool:
+    """Whether the task object is in the gripper before the program runs: ``[task]
+    held_at_start``, else true for a peg that has nowhere to stand (no ``object_position``), as a
+    peg-in-hole cell feeds it. The shadow program, the output check and every executor start
+    from this one rule, so a held peg is in every collision model from the first motion."""
+    if "held_at_start" in task:
+        return bool(task["held_at_start"])
+    return object_name(task) == "peg" and task.get("object_position") is None

@@ -158,6 +158,8 @@ class ShadowProgram:
         self.params = params
         self.statements = statements
         self.ctx = ctx
+        self.start_attachment = None      # the object held before the program runs (spidp.params.task.held_at_start)
+        self.start_holding: str | None = None
 
     @classmethod
     def build(cls, program: ir.Program, params: list[Parameter], skills: Mapping[str, ShadowSkill],
@@ -220,7 +222,7 @@ class ShadowProgram:
     def forward(self, values: Mapping[str, Tensor], start_q: Tensor) -> ProgramTrajectory:
         """Chain every statement from ``start_q`` (K, dof); ``values`` maps free parameter names
         to their flat values (K, size)."""
-        state = RobotState(start_q)
+        state = RobotState(start_q, self.start_attachment, self.start_holding)
         segments = []
         for b in self.statements:
             try:

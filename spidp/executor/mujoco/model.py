@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from spidp.lang.diagnostics import ConfigError
+from spidp.params.task import held_at_start
 from ...planner.robot import TOOL_LINK
 from ..contact import value as contact_value
 from . import parts
@@ -382,5 +383,5 @@ def build(robot, scene, task: dict, world, rng: np.random.Generator, cfg: Mujoco
         model.object_geoms = np.flatnonzero(m.geom_bodyid == model.object_body)
         model.held_geoms = np.flatnonzero(held)
         model.object_start = start
-        model.held_at_start = start is None and obj.name == "peg"
+        model.held_at_start = start is None and held_at_start(task)
     return model
