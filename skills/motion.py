@@ -9,7 +9,11 @@ Semantics (documented in docs/skills.md):
   (m/s^2). The predicted TCP samples lie on the line; the joint samples interpolate the start
   and end configurations (an approximation of the controller's Cartesian interpolation).
 - A blend radius ``r > 0`` lets the robot pass the target without stopping: the saved time is
-  modelled as ``v/(2a) * (1 - exp(-r a / v^2))``, at most the deceleration phase.
+  modelled as ``v/(2a) * (1 - exp(-r a / v^2))``, at most the deceleration phase. ``r`` is a TCP
+  distance; a joint move takes it in leading-joint radians (``r`` times the move's joint distance
+  per metre of TCP travel), so the formula never mixes metres with rad/s.
+- movel / movep / Approach / Transfer / Depart are never faster than their slowest joint allows:
+  the duration is at least ``max_j |dq_j| / vmax_j`` of the robot model.
 - MoveArm / Approach / Transfer / Depart: MoveArm moves in joint space (``v`` in rad/s and
   ``a`` in rad/s^2 of the leading joint, movej's defaults 1.05 / 1.4) and plans by default;
   Approach, Depart and Transfer move the tool linearly (m/s, m/s^2) unless planned.
@@ -70,7 +74,6 @@ class _Motion(ShadowSkill):
     target_slot = "q"
     joint_space = True       # duration from joint distance (rad) instead of TCP distance (m)
     plans_by_default = False
-    bounds = {"a": (0.05, 3.0), "v": (0.01, 3.14), "t": (0.0, 10.0), "r": (0.0, 0.05)}
 
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         robot = ctx.robot
@@ -111,11 +114,16 @@ class _Motion(ShadowSkill):
             return self._planned_motion(stmt, state, q1, pose, v, a, ctx, args)
         tcp0 = robot.tcp_pose(state.q)
         tcp1 = robot.tcp_pose(q1)
+        tcp_dist = (tcp1[:, :3, 3] - tcp0[:, :3, 3]).norm(dim=-1)
         if self.joint_space:   # the leading joint, at a speed no joint's limit is exceeded by
             dist, v = synchronized_speed((q1 - state.q).abs(), v, robot.max_velocity)
+            per_metre = dist / tcp_dist.clamp_min(1e-9)     # leading-joint rad per metre of TCP travel
         else:
-            dist = (tcp1[:, :3, 3] - tcp0[:, :3, 3]).norm(dim=-1)
-        duration = self._duration(args, dist, v, a, k, ctx)
+            dist, per_metre = tcp_dist, torch.ones_like(tcp_dist)
+        duration = self._duration(args, dist, v, a, k, ctx, per_metre)
+        if not self.joint_space:   # a TCP line is no faster than its slowest joint allows
+            floor = ((q1 - state.q).abs() / robot.max_velocity.to(q1)).amax(-1)
+            duration = torch.maximum(duration, floor)
         s = torch.linspace(0.0, 1.0, ctx.samples, dtype=state.q.dtype, device=state.q.device).expand(k, -1)
         frac = trapezoid_fraction(s, v, a, dist)
         q = state.q[:, None] + frac[..., None] * (q1 - state.q)[:, None]
@@ -128,11 +136,15 @@ class _Motion(ShadowSkill):
         return slot is not None and slot.default is None
 
     # ------------------------------------------------------------------ pieces
-    def _duration(self, args, dist, v, a, k, ctx) -> Tensor:
+    def _duration(self, args, dist, v, a, k, ctx, per_metre) -> Tensor:
+        """The trapezoid time on ``dist`` (rad of the leading joint, or m of TCP travel) minus what
+        a blend saves. The blend radius is a TCP distance (m): ``per_metre`` turns it into the
+        units of ``dist`` (rad per metre for a joint move), so v, a and r agree in units."""
         duration = trapezoid_duration(dist, v, a)
         r = args.get("r", args.get("blend"))      # URScript r; the MoveArm family calls it blend
         if r is not None:
-            duration = duration - _blend_saving(ctx.tensor(r).reshape(-1).expand(k), v, a)
+            r_move = torch.minimum(ctx.tensor(r).reshape(-1).expand(k) * per_metre, dist)
+            duration = duration - _blend_saving(r_move, v, a)
         if "t" in args:
             t = ctx.tensor(args["t"]).expand(k)
             duration = torch.where(t > 0, t, duration)
@@ -158,50 +170,40 @@ class _Motion(ShadowSkill):
 
 
 class MoveJ(_Motion):
-    names = ("movej",)
     signatures = (_TABLE.lookup("movej"),)
     doc = "joint-space move with a trapezoidal profile on the leading joint"
 
 
 class MoveL(_Motion):
-    names = ("movel",)
     signatures = (_TABLE.lookup("movel"),)
     target_slot = "pose"
     joint_space = False
-    bounds = {"a": (0.05, 3.0), "v": (0.005, 1.0), "t": (0.0, 10.0), "r": (0.0, 0.05)}
     doc = "linear TCP move with a trapezoidal profile on the TCP distance"
 
 
 class MoveP(MoveL):
-    names = ("movep",)
     signatures = (_TABLE.lookup("movep"),)
     doc = "process move: linear TCP move at constant speed with blends"
 
 
 class MoveArm(_Motion):
-    names = ("MoveArm",)
     signatures = (_TABLE.lookup("MoveArm"),)
     target_slot = "target"
     plans_by_default = True
-    bounds = {"a": (0.05, 3.0), "v": (0.01, 3.14), "blend": (0.0, 0.05), "offset": ("rel", 0.0)}
     doc = "move to a target in joint space (v in rad/s of the leading joint); planned by default"
 
 
 class Approach(MoveL):
-    names = ("Approach",)
     signatures = (_TABLE.lookup("Approach"),)
     target_slot = "target"
-    bounds = {"a": (0.05, 3.0), "v": (0.005, 1.0), "blend": (0.0, 0.05), "offset": ("rel", 0.0)}
     doc = "linear move towards an object, stopping offset back from it along the tool z axis"
 
 
 class Depart(Approach):
-    names = ("Depart",)
     signatures = (_TABLE.lookup("Depart"),)
     doc = "linear move away from an object; without a target, offset back along the tool z axis"
 
 
 class Transfer(Approach):
-    names = ("Transfer",)
     signatures = (_TABLE.lookup("Transfer"),)
     doc = "carry an object to a target (plan it with planned=true for a collision-free path)"

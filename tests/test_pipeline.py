@@ -1,5 +1,7 @@
-"""What the job takes from the program and the config: the TCP offset, residual models."""
+"""What the job takes from the program and the config: the TCP offset, residual models, planner settings."""
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 import torch
@@ -46,3 +48,16 @@ def test_config_residual_models_attach_to_this_jobs_skills_only(tmp_path) -> Non
     job = load_job(tmp_path / "prog.script", JobOptions(config=tmp_path / "c.toml", write_program=False))
     assert isinstance(job.world().skills["Insert"].residual, ResidualModel)
     assert job.skills["Insert"].residual is None and plugins.skills()["Insert"].skill.residual is None
+
+
+def test_planner_table_sets_the_waypoints_of_planned_motions(tmp_path) -> None:
+    scene = Path(__file__).resolve().parents[1] / "examples" / "scenes" / "cluttered_cell.toml"
+    (tmp_path / "p.script").write_text(
+        "def p():\n  movej([0, -1.5708, 1.5708, -1.5708, -1.5708, 0], a=1.4, v=1.05)\n"
+        "  movej([0.2, -1.4, 1.5, -1.7, -1.5708, 0.2], a=1.4, v=1.05)\nend\n")
+    (tmp_path / "c.toml").write_text(f'[scene]\nfile = "{scene}"\n[plan]\n"movej[2]" = {{}}\n'
+                                     '[planner]\nwaypoints = 12\nqc = 0.5\n')
+    job = load_job(tmp_path / "p.script", JobOptions(config=tmp_path / "c.toml", write_program=False))
+    assert job.world().shadow.ctx.planner_config.qc == 0.5 and job.world().shadow.ctx.waypoints == 12
+    result = job.optimize()
+    assert [c["via_points"]["planned_waypoints"] for c in result.checks] == [12]

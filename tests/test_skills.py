@@ -113,7 +113,13 @@ def test_movej_blend_radius_saves_time():
     blended = MoveJ()(stmt("movej"), {**base, "r": T([0.02, 0.05])}, RobotState(start()), ctx()).duration
     saving = plain - blended
     ramp = 0.5 / (2 * 1.4)
-    assert saving.tolist() == pytest.approx([ramp * (1 - math.exp(-r * 1.4 / 0.25)) for r in (0.02, 0.05)])
+    # the blend radius is a TCP distance: a joint move turns it into leading-joint radians by the
+    # move's own ratio of joint distance to TCP travel, so r, v and a agree in units
+    q0, q1 = start(), T(QT)
+    lead = (q1 - q0).abs().amax(-1)
+    travel = (ROBOT.tcp_pose(q1)[:, :3, 3] - ROBOT.tcp_pose(q0)[:, :3, 3]).norm(dim=-1)
+    r_rad = [min(r * float(lead[i] / travel[i]), float(lead[i])) for i, r in enumerate((0.02, 0.05))]
+    assert saving.tolist() == pytest.approx([ramp * (1 - math.exp(-r * 1.4 / 0.25)) for r in r_rad])
 
 
 def test_movel_joint_target_gradients_and_tcp_distance_duration():

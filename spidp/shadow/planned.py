@@ -48,10 +48,13 @@ def _demo(stmt: Statement, ctx: SkillContext, arg: Any = None) -> Tensor | None:
     return ctx.robot.tcp_pose(q.reshape(-1, ctx.robot.dof))
 
 
-def _waypoints(stmt: Statement, arg: Any) -> int:
+def _waypoints(stmt: Statement, arg: Any, ctx: SkillContext) -> int:
+    """The statement's option, else the skill's argument, else ``[planner] waypoints``, else 32."""
     n = stmt.options.get("waypoints")
     if n is None and arg is not None:
         n = arg.flatten()[0].item() if isinstance(arg, Tensor) else arg
+    if n is None:
+        n = ctx.waypoints
     return int(n) if n is not None else DEFAULT_WAYPOINTS
 
 
@@ -64,7 +67,7 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
     ``tool_space`` times the path by its TCP length with ``v``/``a`` in m/s, m/s^2."""
     robot = ctx.robot
     k = state.q.shape[0]
-    n = _waypoints(stmt, waypoints)
+    n = _waypoints(stmt, waypoints, ctx)
     config = ctx.planner_config or PlannerConfig()
     demo = _demo(stmt, ctx, demo)
     with torch.no_grad():

@@ -62,6 +62,7 @@ class SkillContext:
     scene: Any = None                            # spidp.planner.scene.Scene or None
     sdf: Any = None                              # spidp.planner.sdf.SDF or None
     planner_config: Any = None                   # spidp.planner.dgpmp2.PlannerConfig or None
+    waypoints: int | None = None                 # planner waypoints of a planned motion ([planner] waypoints)
     task: Mapping[str, Any] = field(default_factory=dict)  # task/scene meta (hole uncertainty, ...)
     samples: int = 16                            # trajectory samples per statement
     dtype: torch.dtype | None = None             # default torch.float64

@@ -1,0 +1,211 @@
+"""The safety benchmark: planning and certifying where "collision-free" is easy to get wrong.
+
+Problems (seeded): thin walls (2-5 cm thick, 0.30 m high) between start and goal, narrow passages
+(a wall with a gap a little wider than the tool), and random start/goal pairs in the shipped
+scenes; every problem carries a tool (the parallel-gripper preset, or the capsule assumed for a
+bare TCP offset) and most a held object (peg, cup or box). Each is planned by DGPMP2-ND at the
+default waypoint count and its plan certified by ``spidp.planner.certify.certify_path``; every
+plan certified free is swept densely with FCL (``spidp.planner.fcl_reference``, every point moving
+<= 2 mm between samples): ``false_free`` counts plans certified free that FCL finds colliding.
+A success is a plan certified free that reaches its goal.
+
+Targets (issue 8): false_free = 0, success >= 99 % at the default waypoint count.
+
+Prints a row per kind and a final JSON line.
+
+    .venv/bin/python bench/safety.py [--quick] [--per-kind N] [--seed S] [--waypoints N]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from spidp.planner.certify import certify_path
+from spidp.planner.checker import Clearance
+from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, cpu_threads, plan
+from spidp.planner.fcl_reference import FclRobot, obstacle_object, sweep
+from spidp.planner.robot import Attachment, Robot
+from spidp.planner.scene import Obstacle, Scene, load_scene, make_pose, rotvec_to_matrix
+from spidp.planner.sdf import SDF
+from spidp.planner.tool import Tool
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ["table_cupboard", "engine_block", "cluttered_cell"]
+TABLE = [Obstacle("table_front", "box", make_pose((0.675, 0.0, -0.025)), (0.85, 1.2, 0.05)),
+         Obstacle("table_back", "box", make_pose((-0.375, 0.0, -0.025)), (0.25, 1.2, 0.05)),
+         Obstacle("table_left", "box", make_pose((0.0, 0.425, -0.025)), (0.5, 0.35, 0.05)),
+         Obstacle("table_right", "box", make_pose((0.0, -0.425, -0.025)), (0.5, 0.35, 0.05))]
+SEED_Q = torch.tensor([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0], dtype=torch.float64)
+MIN_END_CLEARANCE = 0.01   # m: start and goal are this far from everything (exact checker)
+
+
+@dataclass
+class Problem:
+    kind: str
+    scene: Scene
+    robot: Robot
+    attachment: Attachment | None
+    start: torch.Tensor
+    goal: torch.Tensor
+
+
+def _tool_robot(rng: np.random.Generator) -> tuple[Robot, str]:
+    tcp = torch.eye(4, dtype=torch.float64)
+    if rng.random() < 0.5:
+        tcp[2, 3] = 0.15
+        return Robot.ur5(tcp_offset=tcp).with_tool(Tool.preset("parallel_gripper")), "gripper"
+    tcp[2, 3] = 0.10
+    return Robot.ur5(tcp_offset=tcp).with_tool(Tool.assumed_capsule(tcp)), "capsule"
+
+
+def _held(rng: np.random.Generator) -> tuple[Attachment | None, str]:
+    pick = rng.integers(4)
+    if pick == 0:
+        return None, "nothing"
+    if pick == 1:
+        return Attachment.cylinder("peg", radius=0.004, height=0.04, offset=(0.0, 0.0, -0.02), n_spheres=4), "peg"
+    if pick == 2:
+        return Attachment.cup(), "cup"
+    return Attachment.box("box", (0.06, 0.04, 0.08), offset=(0.0, 0.0, 0.04)), "box"
+
+
+def _ik_free(robot: Robot, scene: Scene, attachment, xyz, yaw: float) -> torch.Tensor | None:
+    """A collision-free configuration with the tool pointing down at ``xyz``, or None."""
+    pose = np.eye(4)
+    pose[:3, :3] = rotvec_to_matrix([math.pi, 0.0, 0.0]) @ rotvec_to_matrix([0.0, 0.0, yaw])
+    pose[:3, 3] = xyz
+    q, ok = robot.inverse_kinematics(torch.from_numpy(pose), SEED_Q)
+    if not bool(ok):
+        return None
+    clearance = Clearance(robot, scene, attachment)(q[None].numpy())[0]
+    return q if float(clearance[0]) > MIN_END_CLEARANCE else None
+
+
+def _across(kind: str, obstacles: list[Obstacle], rng, tries: int = 200) -> Problem | None:
+    """Start and goal on either side of the plane y = 0 (where the wall stands)."""
+    for _ in range(tries):
+        robot, _ = _tool_robot(rng)
+        attachment, _ = _held(rng)
+        scene = Scene(kind, TABLE + obstacles)
+        x = rng.uniform(0.35, 0.55)
+        z = rng.uniform(0.12, 0.22)
+        a = _ik_free(robot, scene, attachment, (x, -rng.uniform(0.18, 0.3), z), rng.uniform(-0.5, 0.5))
+        b = _ik_free(robot, scene, attachment, (x + rng.uniform(-0.05, 0.05), rng.uniform(0.18, 0.3), z),
+                     rng.uniform(-0.5, 0.5))
+        if a is not None and b is not None:
+            return Problem(kind, scene, robot, attachment, a, b)
+    return None
+
+
+def thin_wall(rng) -> Problem | None:
+    w = rng.uniform(0.02, 0.05)
+    wall = Obstacle("wall", "box", make_pose((0.45, 0.0, 0.15)), (0.45, w, 0.30))
+    return _across(f"thin wall {w * 100:.1f} cm", [wall], rng)
+
+
+def narrow_passage(rng) -> Problem | None:
+    """A 3 cm wall across y = 0, from x = 0.25 m (clear of the robot's base) to 0.85 m, with a gap
+    around x = 0.45 m a little wider than the tool (the open gripper is 0.15 m across, the
+    assumed capsule 0.08 m)."""
+    gap, height, x0, x1, mid = rng.uniform(0.20, 0.26), 0.45, 0.25, 0.85, 0.45
+    sides = [Obstacle(name, "box", make_pose(((a + b) / 2, 0.0, height / 2)), (b - a, 0.03, height))
+             for name, a, b in (("left", x0, mid - gap / 2), ("right", mid + gap / 2, x1))]
+    return _across(f"passage {gap * 100:.0f} cm", sides, rng)
+
+
+def shipped(rng, name: str) -> Problem | None:
+    scene = load_scene(ROOT / "examples" / "scenes" / f"{name}.toml")
+    for _ in range(300):
+        robot, _ = _tool_robot(rng)
+        attachment, _ = _held(rng)
+        ends = [_ik_free(robot, scene, attachment, (rng.uniform(0.25, 0.6) * rng.choice([-1, 1]),
+                                                    rng.uniform(-0.5, 0.5), rng.uniform(0.1, 0.5)),
+                         rng.uniform(-math.pi, math.pi)) for _ in range(2)]
+        if all(e is not None for e in ends):
+            return Problem(name, scene, robot, attachment, ends[0], ends[1])
+    return None
+
+
+def problems(per_kind: int, seed: int) -> list[Problem]:
+    rng = np.random.default_rng(seed)
+    out: list[Problem] = []
+    makers = [thin_wall, narrow_passage] + [lambda r, n=n: shipped(r, n) for n in SHIPPED]
+    for make in makers:
+        found = 0
+        while found < per_kind:
+            p = make(rng)
+            if p is not None:
+                out.append(p)
+                found += 1
+    return out
+
+
+def run(problem: Problem, config: PlannerConfig, waypoints: int, cache: Path) -> dict:
+    sdf = SDF.build(problem.scene, cache_dir=cache)
+    t0 = time.perf_counter()
+    res = plan(problem.robot, [PlanProblem(problem.start, goal_q=problem.goal, sdf=sdf,
+                                           attachment=problem.attachment, n_waypoints=waypoints, duration=3.0)],
+               config)[0]
+    forward_ms = 1000 * (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    cert = certify_path(problem.robot, problem.scene, res.q, attachment=problem.attachment)
+    certify_ms = 1000 * (time.perf_counter() - t0)
+    reached = res.goal_error.get("joint", 0.0) < 0.01
+    false_free = False
+    if cert.collision_free:
+        model = FclRobot(problem.robot, problem.attachment)
+        collide, _ = sweep(model, res.q.numpy(), [obstacle_object(o) for o in problem.scene.obstacles
+                                                  if o.kind != "plane"], step=0.002)
+        false_free = bool(collide)
+    return {"kind": problem.kind.split(" ")[0] if problem.kind.startswith(("thin", "passage")) else problem.kind,
+            "detail": problem.kind, "success": bool(cert.collision_free and reached), "free": cert.collision_free,
+            "planner_free": bool(res.collision_free), "false_free": false_free,
+            "clearance_mm": 1000 * cert.min_clearance, "forward_ms": forward_ms, "certify_ms": certify_ms,
+            "iterations": res.iterations}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="2 problems per kind")
+    ap.add_argument("--per-kind", type=int, default=12, help="problems per kind (5 kinds)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--waypoints", type=int, default=32, help="planner waypoints (the default is 32)")
+    args = ap.parse_args()
+    per_kind = 2 if args.quick else args.per_kind
+    torch.set_num_threads(1)
+    config = PlannerConfig()
+    with tempfile.TemporaryDirectory(prefix="spidp-safety-sdf-") as tmp, cpu_threads(1):
+        rows = [run(p, config, args.waypoints, Path(tmp)) for p in problems(per_kind, args.seed)]
+    kinds = sorted({r["kind"] for r in rows}, key=lambda k: [r["kind"] for r in rows].index(k))
+    print(f"{'kind':<16} {'n':>3} {'success':>8} {'false free':>10} {'min clear mm':>12} {'fwd ms':>8} {'cert ms':>8}")
+    for k in kinds:
+        rs = [r for r in rows if r["kind"] == k]
+        print(f"{k:<16} {len(rs):>3} {sum(r['success'] for r in rs):>4}/{len(rs):<3} {sum(r['false_free'] for r in rs):>10} "
+              f"{min(r['clearance_mm'] for r in rs):12.1f} {statistics.median(r['forward_ms'] for r in rs):8.1f} "
+              f"{statistics.median(r['certify_ms'] for r in rs):8.1f}")
+    failures = [r["detail"] for r in rows if not r["success"]]
+    if failures:
+        print("not certified free or goal missed:", "; ".join(failures))
+    out = {"problems": len(rows), "waypoints": args.waypoints, "seed": args.seed,
+           "success_rate": round(sum(r["success"] for r in rows) / len(rows), 4),
+           "false_free": sum(r["false_free"] for r in rows),
+           "planner_free_but_not_certified": sum(r["planner_free"] and not r["free"] for r in rows),
+           "median_forward_ms": round(statistics.median(r["forward_ms"] for r in rows), 1),
+           "median_certify_ms": round(statistics.median(r["certify_ms"] for r in rows), 1),
+           "min_clearance_mm": round(min(r["clearance_mm"] for r in rows), 2),
+           "by_kind": {k: {"n": sum(r["kind"] == k for r in rows),
+                           "success": sum(r["success"] for r in rows if r["kind"] == k)} for k in kinds}}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
