@@ -79,15 +79,25 @@ def test_normal_equations_match_dense_gauss_newton(robot, wall):
     """(D, L, g) equal J^T J and J^T r of the stacked whitened residuals, J by autograd."""
     _, sdf = wall
     goal_pose = robot.tcp_pose(GOAL)
-    cfg = PlannerConfig()
+    cfg = PlannerConfig(interp_step=0.1)   # fewer interpolated states (autograd's Jacobian is row by row)
     batch = _prepare(robot, [PlanProblem(START, goal_pose=goal_pose, sdf=sdf, n_waypoints=6)], [0], cfg)
     theta = batch.init + 0.05 * torch.randn(batch.init.shape, generator=torch.Generator().manual_seed(0))
-    ne, coll, _ = _linearize(robot, batch, theta, cfg)
+    ne, coll, _, _, _ = _linearize(robot, batch, theta, cfg)
     assert coll.item() > 0, "the test iterate should touch the wall"
+    assert ne.costs["collision_interp"].item() > 0, "and so should states between its waypoints"
     d, l, g = ne.assemble()
 
+    def parts(th):
+        return _linearize(robot, batch, th[None], cfg, keep_residuals=True).ne.residuals
+
+    # the last two parts are the hinges (waypoints, interpolated states): where a hinge is
+    # inactive its residual and its Jacobian row are zero, so only the active ones are kept
+    at = parts(theta[0])
+    keep = torch.cat([p[0] != 0 if k >= len(at) - 2 else torch.ones_like(p[0], dtype=torch.bool)
+                      for k, p in enumerate(at)])
+
     def residuals(th):
-        return torch.cat(_linearize(robot, batch, th[None], cfg, keep_residuals=True)[0].residuals, -1)[0]
+        return torch.cat(parts(th), -1)[0][keep]
 
     jac = torch.autograd.functional.jacobian(residuals, theta[0]).reshape(-1, theta[0].numel())
     r = residuals(theta[0])
@@ -217,15 +227,16 @@ def movable(tmp_path_factory):
     return out, torch.tensor(center)
 
 
-@pytest.mark.parametrize("mode,kind,tol", [("unrolled", "box", 0.02), ("implicit", "box", 0.1),
-                                           ("unrolled", "sphere", 0.02), ("implicit", "sphere", 0.3)])
+@pytest.mark.parametrize("mode,kind,tol", [("unrolled", "box", 0.02), ("implicit", "box", 0.15),
+                                           ("unrolled", "sphere", 0.02), ("implicit", "sphere", 0.15)])
 def test_gradient_wrt_movable_obstacle_pose_matches_finite_differences(robot, movable, mode, kind, tol):
     """d(loss of the plan)/d(obstacle position) through obstacle_poses, against central differences.
 
     Unrolled is the exact derivative of the iterations (2 % of the largest entry). Implicit uses the
-    Gauss-Newton matrix as the optimality Jacobian, dropping the curvature of the active hinges:
-    small for the flat box (10 %), but the ball's distance field is curved (1/radius), measured
-    23 % off on its largest entry; tested at 30 % so the approximation stays what docs/planner.md says.
+    Gauss-Newton matrix as the optimality Jacobian, dropping the curvature of the active hinges
+    (waypoints and interpolated states): measured 10.8 % off on the largest entry for the box and
+    10.3 % for the ball (before the interpolated factors: under 10 % and 23 %); tested at 15 %, so
+    the approximation stays what docs/planner.md says.
     """
     scenes, center = movable
     scene, sdf = scenes[kind]

@@ -192,3 +192,36 @@ def test_gram_backward_matches_autograd():
     x = torch.randn(2, 3, 5, 4, generator=torch.Generator().manual_seed(5)).requires_grad_(True)
     assert torch.allclose(_gram(x), x.mT @ x)
     assert torch.autograd.gradcheck(_gram, (x,))
+
+
+def test_interval_normal_equals_dense_rows_on_both_neighbours():
+    """States between waypoints, each q(tau) = e . [q_i, qd_i, q_{i+1}, qd_{i+1}] with q-Jacobian
+    rows J: the blocks and gradient equal sum R^T W R and R^T W h of the dense rows R = [e_0 J,
+    e_1 J | e_2 J, e_3 J] on the two neighbouring states, in both problems of the batch."""
+    gen = torch.Generator().manual_seed(7)
+    b, t, p, m = 2, 5, 6, 3
+    n = 2 * DOF
+    interval = torch.tensor([0, 0, 3, 5, 6, 7])                    # flat b (T-1) + i
+    coef = torch.randn(p, 4, generator=gen)
+    jac = torch.randn(p, m, DOF, generator=gen)
+    w = torch.rand(p, m, generator=gen) + 0.5
+    h = torch.randn(p, m, generator=gen)
+    ne = NormalEquations(b, t, DOF, torch.zeros(b, t, n))
+    jtwj = jac.mT @ (w[..., None] * jac)
+    jtwh = (jac.mT @ (w * h)[..., None]).squeeze(-1)
+    problem = (interval // (t - 1))[:, None].expand(p, m).flatten()
+    ne.add_interval_normal("interp", h.flatten(), w.flatten(), problem, jtwj, jtwh, interval, coef)
+    d, l, g = ne.assemble()
+    a_ref, g_ref = torch.zeros(b, t * n, t * n), torch.zeros(b, t * n)
+    for k in range(p):
+        bb, i = divmod(int(interval[k]), t - 1)
+        row = torch.zeros(m, t * n)
+        for slot in range(4):                                      # [q_i, qd_i, q_{i+1}, qd_{i+1}]
+            start = (i + slot // 2) * n + (slot % 2) * DOF
+            row[:, start:start + DOF] = coef[k, slot] * jac[k]
+        a_ref[bb] += row.T @ (w[k][:, None] * row)
+        g_ref[bb] += row.T @ (w[k] * h[k])
+    assert torch.allclose(dense_from_blocks(d, l), a_ref, atol=1e-10)
+    assert torch.allclose(g.flatten(1), g_ref, atol=1e-10)
+    assert torch.allclose(ne.total_cost(), torch.stack([(0.5 * w * h * h)[interval // (t - 1) == k].sum()
+                                                        for k in range(b)]))

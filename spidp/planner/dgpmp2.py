@@ -7,20 +7,25 @@ they are grouped by (waypoint count, attachment) and each group is one batched s
 group every problem keeps its own step rate, stopping state and scene (SDF queries are grouped by
 SDF object). Two gradient modes: ``unrolled`` (autograd through every iteration) and ``implicit``
 (no-grad iterations, then one adjoint solve at the solution through the optimality residual).
+The collision hinge acts on the waypoints and on GP-interpolated states between them, as many per
+interval as keep every sphere's motion between checked states within ``interp_step``
+(``_choose_states``); those couple only neighbouring waypoints, so the system stays
+block-tridiagonal.
 """
 from __future__ import annotations
 
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from spidp.lang.diagnostics import ConfigError, InfeasibleError
 from .blocktri import _BlockTriSolve, damp, factor, solve
-from .factors import NormalEquations, collision_error, gp_matrices, gp_prior_error, limit_error, pose_error, \
-    collision_normal
+from .factors import NormalEquations, collision_normal, gp_interpolation, gp_matrices, gp_prior_error, \
+    gp_speed_bound, limit_error, pose_error
 from .lie import so3_log
 
 __all__ = ["PlanProblem", "PlannerConfig", "PlanResult", "plan", "cpu_threads"]
@@ -62,6 +67,11 @@ class PlannerConfig:
     sigma_limit: float = 1e-3       # joint position / velocity limits
     sigma_demo: float = 0.05        # demonstration prior (m, rad)
     epsilon: float = 0.03           # safety distance of the collision hinge (m)
+    interpolate: bool = True        # collision hinge also on GP-interpolated states between waypoints
+    interp_step: float | None = None  # bound on any sphere centre's path between checked states (m);
+    # None: epsilon. Intervals get as many interpolated states as that takes (docs/planner.md)
+    interp_max: int = 64            # most interpolated states per interval (PlanResult.check_spacing
+    # reports the spacing reached, above interp_step only when this cap was hit)
     velocity_limits: bool = True
     r0: float = 1.0                 # paper: 0.3 (needs ~3x the iterations, same success)
     schedule_margin: float = 0.0    # r is held while some sphere's SDF clearance is below this (m).
@@ -109,6 +119,9 @@ class PlanResult:
     converged: bool
     final_step: float = 0.0         # max |dtheta| (full GN step) at the last iteration: distance
                                     # from stationarity, which bounds how exact implicit gradients are
+    check_spacing: float = 0.0      # bound (m) on the path of any sphere centre that can come within
+    # epsilon of an obstacle between consecutive checked states (waypoints and interpolated states)
+    # of the result's GP mean; <= interp_step (default epsilon) unless interpolation is off or capped
 
 
 @dataclass
@@ -126,6 +139,7 @@ class _Batch:
     has_demo: Tensor       # (B,)
     phi: Tensor            # (B, 1, n, n)
     qinv: Tensor           # (B, 1, n, n)
+    dt: Tensor             # (B,) time between waypoints
     sdf_groups: list[tuple[object, dict | None, list[int]]]
     has_sdf: Tensor        # (B,)
     attachment: object | None
@@ -133,6 +147,7 @@ class _Batch:
     init: Tensor           # (B, T, n)
     sphere_layout: tuple[Tensor, Tensor, Tensor] = ()  # (frame index, local centre, radius) per sphere
     joint_mask: Tensor | None = None  # (S, dof) 1 where joint j moves sphere s
+    lever: Tensor | None = None       # (S, dof) bound on sphere s's distance from joint axis j
     inputs: list[Tensor] = field(default_factory=list)   # tensors that require grad
 
 
@@ -243,13 +258,49 @@ def _prepare(robot, probs: list, idx: list[int], cfg: PlannerConfig) -> _Batch:
     inputs = [x for p in probs for x in (p.start, p.goal_q, p.goal_pose, p.demo) if x is not None and x.requires_grad]
     inputs += [v for p in probs if p.obstacle_poses for v in p.obstacle_poses.values() if v.requires_grad]
     batch = _Batch(idx, t, start, goal_q, has_pose.new_tensor([p.goal_q is not None for p in probs]), goal_pose,
-                   has_pose, demo, has_demo, phi[:, None], qinv[:, None], list(sdf_groups.values()), has_sdf,
+                   has_pose, demo, has_demo, phi[:, None], qinv[:, None], dt, list(sdf_groups.values()), has_sdf,
                    probs[0].attachment, _moving_spheres(robot, probs[0].attachment, start), init, inputs=inputs)
     idx_s, local_s, radii_s = robot._all_spheres(batch.attachment, start)
     batch.sphere_layout = (idx_s, local_s, radii_s)
     batch.joint_mask = (torch.arange(robot.dof, device=dev)[None, :] <= idx_s[:, None]).to(dtype)
+    batch.lever = _lever_bounds(robot, batch.attachment, batch.sphere_layout, start)
     _check_endpoints(robot, batch, cfg)
     return batch
+
+
+def _lever_bounds(robot, attachment, layout: tuple[Tensor, Tensor, Tensor], like: Tensor) -> Tensor:
+    """(S, dof): a bound, over all configurations, on the distance of sphere s's centre from the
+    axis of joint j (0 where j does not move s), so a joint step dq_j moves it at most R_sj |dq_j|.
+
+    Between frames the chain is rigid: |o_{m+1} - o_m| and the distance of o_{j+1} from axis j
+    are the same in every configuration, so for a sphere on frame k > j the triangle inequality
+    gives dist(axis_j, o_{j+1}) + sum_{j<m<k} |o_{m+1} - o_m| + |c - o_k|; on frame k = j the
+    distance is exact (one FK at q = 0 gives all these constants). Cached on the robot.
+    """
+    cache = robot.__dict__.setdefault("_dgpmp2_lever", [])   # [(attachment, device, dtype, bounds)]
+    for att, dev, dtype, bounds in cache:
+        if att is attachment and dev == like.device and dtype == like.dtype:
+            return bounds
+    idx, local, _ = layout
+    dof = robot.dof
+    with torch.no_grad():
+        frames = robot.fk(like.new_zeros(dof).detach())               # (dof+1, 4, 4)
+        z, o = _axes_origins(robot, frames)                           # (dof, 3)
+        origin = frames[:, :3, 3]                                     # o_0 .. o_{dof-1}, TCP
+        seg = (origin[1:] - origin[:-1]).norm(dim=-1)                 # (dof,)
+        off_axis = _cross(z, origin[1:] - o).norm(dim=-1)             # o_{j+1} from axis j
+        c = robot._place(frames, idx, local)                          # (S, 3)
+        k = idx.clamp_min(0)
+        own = (c - origin[k]).norm(dim=-1)
+        cum = torch.cat((seg.new_zeros(1), seg.cumsum(0)))
+        j = torch.arange(dof, device=like.device)
+        far = off_axis[None, :] + (cum[k][:, None] - cum[j + 1][None, :]) + own[:, None]
+        kj = k.clamp_max(dof - 1)
+        same = _cross(z[kj], c - o[kj]).norm(dim=-1)
+        lever = torch.where(j[None] < k[:, None], far, torch.where(j[None] == k[:, None], same[:, None], 0.0))
+        lever = lever * (idx >= 0).to(lever.dtype)[:, None]
+    cache[:] = cache[-7:] + [(attachment, like.device, like.dtype, lever)]
+    return lever
 
 
 def _moving_spheres(robot, attachment, like: Tensor) -> Tensor:
@@ -340,14 +391,58 @@ def _axes_origins(robot, frames: Tensor) -> tuple[Tensor, Tensor]:
     return robot._axes_origins(frames)
 
 
-def _sphere_centers(robot, batch: "_Batch", frames: Tensor) -> tuple[Tensor, Tensor]:
-    idx, local, radii = batch.sphere_layout
-    return robot._place(frames, idx, local), radii
+class _Support(NamedTuple):
+    """What choosing interpolated states needs from a linearization's waypoints (detached): the
+    configurations (B, T, dof), clearances (B, T, S; +inf where not checked) and the distances of
+    the sphere centres from the joint axes (B, T, S, dof)."""
+
+    q: Tensor
+    gap: Tensor
+    lever: Tensor
 
 
-def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
-               keep_residuals: bool = False) -> tuple[NormalEquations, Tensor, Tensor]:
-    """All factors at ``theta``; returns the normal equations, collision error (B,) and clearance (B,)."""
+class _Interp(NamedTuple):
+    """Interpolated states of one linearization and the (state, sphere) pairs evaluated on them."""
+
+    interval: Tensor   # (P,) flat interval index b (T-1) + i of each state
+    prob: Tensor       # (P,) its problem
+    coef: Tensor       # (P, 4) gp_interpolation: q(tau) from [q_i, qd_i, q_{i+1}, qd_{i+1}]
+    share: Tensor      # (P,) 1 / (K + 1), the state's share of its interval (factor weight)
+    state: Tensor      # (N,) the state of each pair
+    sphere: Tensor     # (N,) its sphere
+
+    def q(self, theta: Tensor) -> Tensor:
+        d = theta.shape[-1] // 2
+        pairs = torch.cat((theta[:, :-1], theta[:, 1:]), -1).flatten(0, 1)[self.interval]   # (P, 2n)
+        return (self.coef[:, :, None] * pairs.reshape(-1, 4, d)).sum(1)
+
+    def only(self, keep: Tensor) -> "_Interp":
+        """The pairs ``keep`` (indices) and just the states they use."""
+        rows, state = torch.unique(self.state[keep], return_inverse=True)
+        return _Interp(self.interval[rows], self.prob[rows], self.coef[rows], self.share[rows], state,
+                       self.sphere[keep])
+
+
+class _Linearization(NamedTuple):
+    ne: NormalEquations
+    coll: Tensor        # (B,) hinge sum over waypoints and interpolated states
+    clearance: Tensor   # (B,) smallest SDF clearance over the evaluated (state, sphere) pairs
+    spacing: Tensor     # (B,) check spacing (``_choose_states``)
+    support: _Support | None
+
+
+def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, keep_residuals: bool = False,
+               prior: _Support | None = None, prune: bool = True) -> _Linearization:
+    """All factors at ``theta``.
+
+    The interpolated collision states are chosen from the waypoints' clearances. Without
+    ``prior`` those are this linearization's own (one FK and SDF pass for the waypoints, then one
+    for the interpolated states). With ``prior`` (the previous iterate's ``support``) they are the
+    prior's, lowered by how far the step from ``prior.q`` can have moved every sphere, so both go
+    through one FK and one SDF pass; the choice is as safe either way (``_choose_states``). With
+    ``prune`` the same lowered clearances also skip the SDF lookup of waypoint spheres whose hinge
+    they prove inactive (their rows are zero either way; their clearance is then the bound).
+    """
     b, t, n = theta.shape
     d = n // 2
     q = theta[..., :d]
@@ -374,34 +469,25 @@ def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
     ne.add_diag_factor("limits", h, jd, torch.full_like(h, 1.0 / cfg.sigma_limit**2))
     coll = theta.new_zeros(b)
     clearance = theta.new_full((b,), math.inf)
-    frames = None
+    spacing = theta.new_zeros(b)
+    frames = support = None
     if batch.sdf_groups:
-        frames = robot.fk(q)                                              # (B, T, dof+1, 4, 4)
-        z, o = _axes_origins(robot, frames)                               # (B, T, dof, 3)
-        centers, radii = _sphere_centers(robot, batch, frames)            # (B, T, S, 3), (S,)
-        dist = torch.full(centers.shape[:-1], 1e3, dtype=theta.dtype, device=theta.device)
-        grad = torch.zeros_like(centers)
-        for sdf, poses, members in batch.sdf_groups:
-            if len(members) == b:
-                dist, grad = _query(sdf, centers, poses, cfg)
-                continue
-            m = torch.tensor(members, device=theta.device)
-            dd, gg = _query(sdf, centers[m], poses, cfg)
-            dist = dist.index_copy(0, m, dd)
-            grad = grad.index_copy(0, m, gg)
-        hc = (cfg.epsilon + radii - dist).clamp_min(0.0) * batch.moving   # collision_error's hinge
-        # The collision rows -grad^T dc/dq with dc/dq_j = z_j x (c - o_j) go straight into
-        # J^T W J and J^T W h (factors.collision_normal): two small matmuls per waypoint
-        # (g.(z_j x (c - o_j)) = z_j.(c x g) - g.(z_j x o_j)) instead of the (S, 3, dof) sphere
-        # Jacobian, and a custom backward that keeps only grad, centres, axes and origins per
-        # unrolled iteration (J itself is recomputed there).
-        w = ((batch.has_sdf / cfg.sigma_obs**2)[:, None, None] * batch.moving).expand_as(hc)
-        sw = w.sqrt()
-        jtj, jth = collision_normal(grad, centers, z, o, batch.joint_mask, sw * (hc > 0).to(hc.dtype), sw * hc)
-        ne.add_q_normal("collision", hc, w, jtj, jth)
-        coll = (hc * batch.has_sdf[:, None, None]).flatten(1).sum(1)
-        gap = torch.where(batch.moving > 0, dist - radii, math.inf)
-        clearance = torch.where(batch.has_sdf > 0, gap.flatten(1).amin(1), clearance)
+        interp = found = lower = near = None
+        if prior is not None:
+            interp, spacing, lower = _choose_states(batch, theta.detach(), prior, cfg)
+            interp, found = _active_only(robot, batch, theta, interp, cfg)
+            near = lower < cfg.epsilon if prune else None
+        frames, sup, pair = _geometry(robot, batch, q, theta, interp, cfg, near)
+        coll, clearance, support = _support_collision(batch, q, sup, ne, cfg, near, lower)
+        if prior is None:
+            interp, spacing, _ = _choose_states(batch, theta.detach(), support, cfg)
+            interp, found = _active_only(robot, batch, theta, interp, cfg)
+            pair = _geometry(robot, batch, None, theta, interp, cfg)[2] if interp is not None else None
+        if interp is not None:
+            found_here = _interp_collision(batch, interp, pair, ne, cfg)
+            found = found or found_here
+        if found is not None:
+            coll, clearance = coll + found[0], torch.minimum(clearance, found[1])
     if bool(batch.has_demo.any()):
         if frames is None:
             pose, jac = robot.tcp_jacobian(q)
@@ -412,7 +498,223 @@ def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
         e, je = pose_error(pose, jac, batch.demo)
         w = (batch.has_demo / cfg.sigma_demo**2)[:, None, None].expand(b, t, 6)
         ne.add_q_factor("demo", e, je, w)
-    return ne, coll, clearance
+    return _Linearization(ne, coll, clearance, spacing, support)
+
+
+def _geometry(robot, batch: _Batch, q: Tensor | None, theta: Tensor, interp: _Interp | None, cfg: PlannerConfig,
+              near: Tensor | None = None):
+    """One FK and one SDF lookup per SDF group for the waypoints ``q`` (B, T, dof; all spheres,
+    or only where ``near`` (B, T, S) is set: elsewhere distance 1e3, no gradient) and the
+    (state, sphere) pairs of ``interp``; either may be None.
+
+    Returns the waypoint frames, the waypoints' [axes, origins, centres, distances, SDF gradients]
+    (B, T, ...) and for the interpolated states [axes, origins] (P, dof, 3) and the pairs'
+    [centre, distance, SDF gradient] (N, ...), None for a part not asked for.
+    """
+    b, t = theta.shape[:2]
+    dev = theta.device
+    idx, local, _ = batch.sphere_layout
+    parts = ([q.flatten(0, 1)] if q is not None else []) + ([interp.q(theta)] if interp is not None else [])
+    every = robot.fk(torch.cat(parts) if len(parts) > 1 else parts[0])
+    z_all, o_all = _axes_origins(robot, every)
+    n_sup = b * t if q is not None else 0
+    frames = sup = pair = picked = None
+    points, owners = [], []
+    if q is not None:
+        frames = every[:n_sup].reshape(b, t, *every.shape[1:])
+        centers = robot._place(frames, idx, local)                              # (B, T, S, 3)
+        sup = [z_all[:n_sup].reshape(b, t, -1, 3), o_all[:n_sup].reshape(b, t, -1, 3), centers]
+        flat = centers.reshape(-1, 3)
+        owner = lambda: torch.arange(b, device=dev).repeat_interleave(t * centers.shape[2])  # noqa: E731
+        if near is not None:
+            picked = near.flatten().nonzero().flatten()
+            flat, owner = flat[picked], (lambda: picked // (t * centers.shape[2]))        # noqa: E731
+        points.append(flat)
+        owners.append(owner)
+    if interp is not None:
+        # each pair's sphere placed by its own frame (a pair's sphere always moves: frame >= 0)
+        frame = every[n_sup:][interp.state, idx[interp.sphere]]                 # (N, 4, 4)
+        centre = (frame[:, :3, :3] @ local[interp.sphere][:, :, None]).squeeze(-1) + frame[:, :3, 3]
+        pair = [z_all[n_sup:], o_all[n_sup:], centre]
+        points.append(centre)
+        owners.append(lambda: interp.prob[interp.state])
+    pts = torch.cat(points) if len(points) > 1 else points[0]
+    dist = pts.new_full(pts.shape[:-1], 1e3)
+    grad = torch.zeros_like(pts)
+    for sdf, poses, members in batch.sdf_groups:
+        if len(members) == b:
+            dist, grad = _query(sdf, pts, poses, cfg)
+            continue
+        who = torch.cat([f() for f in owners])
+        m = torch.isin(who, torch.tensor(members, device=dev)).nonzero().flatten()
+        dd, gg = _query(sdf, pts[m], poses, cfg)
+        dist, grad = dist.index_copy(0, m, dd), grad.index_copy(0, m, gg)
+    dist_s, grad_s = dist[:points[0].shape[0]], grad[:points[0].shape[0]]
+    if sup is not None:
+        if picked is not None:
+            dist_s = centers.new_full(centers.shape[:-1], 1e3).flatten().index_copy(0, picked, dist_s)
+            grad_s = torch.zeros_like(centers).reshape(-1, 3).index_copy(0, picked, grad_s)
+        sup += [dist_s.reshape(centers.shape[:-1]), grad_s.reshape(centers.shape)]
+    if pair is not None:
+        n = centre.shape[0]
+        pair += [dist[-n:], grad[-n:]]
+    return frames, sup, pair
+
+
+def _support_collision(batch: _Batch, q: Tensor, sup: list, ne: NormalEquations, cfg: PlannerConfig,
+                       near: Tensor | None = None, lower: Tensor | None = None) -> tuple[Tensor, Tensor, _Support]:
+    """The collision hinge at the waypoints, added to ``ne``; hinge sum (B,), clearance (B,) and
+    the ``_Support`` for choosing interpolated states. Spheres not ``near`` were not looked up:
+    their clearance is the bound ``lower`` (at least epsilon, so their hinge is zero)."""
+    z, o, centers, dist, grad = sup
+    radii = batch.sphere_layout[2]
+    hc = (cfg.epsilon + radii - dist).clamp_min(0.0) * batch.moving   # collision_error's hinge
+    # The collision rows -grad^T dc/dq with dc/dq_j = z_j x (c - o_j) go straight into
+    # J^T W J and J^T W h (factors.collision_normal): two small matmuls per waypoint
+    # (g.(z_j x (c - o_j)) = z_j.(c x g) - g.(z_j x o_j)) instead of the (S, 3, dof) sphere
+    # Jacobian, and a custom backward that keeps only grad, centres, axes and origins per
+    # unrolled iteration (J itself is recomputed there).
+    w = ((batch.has_sdf / cfg.sigma_obs**2)[:, None, None] * batch.moving).expand_as(hc)
+    sw = w.sqrt()
+    jtj, jth = collision_normal(grad, centers, z, o, batch.joint_mask, sw * (hc > 0).to(hc.dtype), sw * hc)
+    ne.add_q_normal("collision", hc, w, jtj, jth)
+    coll = (hc * batch.has_sdf[:, None, None]).flatten(1).sum(1)
+    gap = torch.where((batch.moving > 0) & (batch.has_sdf[:, None, None] > 0), dist.detach() - radii, math.inf)
+    if near is not None:
+        gap = torch.where(near, gap, lower)
+    clearance = torch.where(batch.has_sdf > 0, gap.flatten(1).amin(1), math.inf)
+    if not cfg.interpolate:   # the spacing reported then needs no more than the bounds R
+        return coll, clearance, _Support(q.detach(), gap, batch.lever.expand(*centers.shape[:-1], -1))
+    with torch.no_grad():   # |z_j x (c - o_j)|^2 = |c - o_j|^2 - (z_j.(c - o_j))^2, as small matmuls
+        c, z, o = centers.detach(), z.detach(), o.detach().contiguous()   # a strided o: bmm loops over T
+        along = c @ z.mT - (z * o).sum(-1)[..., None, :]
+        sq = (c * c).sum(-1)[..., None] - 2 * (c @ o.mT) + (o * o).sum(-1)[..., None, :] - along * along
+        lever = sq.clamp_min(0.0).sqrt() * batch.joint_mask
+    return coll, clearance, _Support(q.detach(), gap, lever)
+
+
+# A bound on how fast the planner's distance field changes along a path (m per m): the trilinear
+# interpolant of distances sampled on a grid has each gradient component a convex combination of
+# grid differences along that axis, each at most 1 in size, so its gradient is at most sqrt(3);
+# the lookup outside the grid, the minimum over grids and rigid obstacle poses keep that bound.
+# Clearances bounded with it are bounds for the field the hinge sees, not only for exact distances.
+_LIPSCHITZ = math.sqrt(3.0)
+
+
+def _after(x: Tensor) -> Tensor:
+    """``sum_{m > j} x_m`` over the last (joint) dim."""
+    return x.sum(-1, keepdim=True) - x.cumsum(-1)
+
+
+@torch.no_grad()
+def _choose_states(batch: _Batch, theta: Tensor, ref: _Support,
+                   cfg: PlannerConfig) -> tuple[_Interp | None, Tensor, Tensor]:
+    """The interpolated states and (state, sphere) pairs for ``theta``, the spacing (B,) and the
+    waypoint clearances (B, T, S) lowered by the step from ``ref.q``.
+
+    Over interval i the GP mean moves sphere s's centre at a speed of at most sum_j V_ij L_sj:
+    V bounds the joint speeds (``gp_speed_bound``) and L_sj the centre's distance from axis j on
+    the interval, the smaller of R_sj (``_lever_bounds``) and its distance at either end plus what
+    the joints after j can add, ``dt sum_{m>j} R_sm V_im``. The centre thus travels at most
+    ``D_is = dt sum_j V_ij L_sj`` over the interval, and at most f D_is over a fraction f of it.
+    For a 1-Lipschitz distance its clearance at s = tau / dt is then at least
+    ``max(gap_i - s D_is, gap_{i+1} - (1 - s) D_is)``, nowhere below
+    ``(gap_i + gap_{i+1} - D_is) / 2``: where that is at least epsilon the hinge cannot act on it
+    there. Interval i gets ``K = ceil(max D_is / step) - 1`` evenly timed states (max over the
+    spheres that can act; step = ``interp_step``, default epsilon; at most ``interp_max``), so
+    every such centre moves at most ``step`` between consecutive checked states; a state
+    evaluates only the spheres the first bound does not already keep out of the band, and states
+    with none are dropped. The spacing reached is ``max D_is / (K + 1)`` over the spheres that can
+    act (0 where none can; K = 0 with interpolation off, so it is then the bound without states).
+
+    ``ref`` holds the waypoint clearances and axis distances at ``ref.q``. When that is the
+    previous iterate, the step to theta can have moved sphere s by at most ``sum_j R_sj |dq_j|``
+    and changed its distance from axis j by at most ``sum_{m>j} R_sm |dq_m|``: the clearances are
+    lowered by ``_LIPSCHITZ`` times the first (a bound for the planner's own field, so the
+    waypoint lookups ``_linearize`` skips with them change nothing) and the distances raised by
+    the second.
+    """
+    b, t, n = theta.shape
+    gap, lever = ref.gap, ref.lever
+    step = (theta[..., :n // 2] - ref.q).abs()
+    if bool(step.any()):
+        gap = gap - _LIPSCHITZ * (step @ batch.lever.mT)
+        lever = lever + _after(batch.lever * step[..., None, :])
+    turn = (gp_speed_bound(theta, batch.dt) * batch.dt[:, None, None])[..., None, :]      # (B, T-1, 1, dof)
+    lever = torch.minimum(torch.minimum(lever[:, :-1], lever[:, 1:]) + _after(batch.lever * turn), batch.lever)
+    travel = (lever * turn).sum(-1)                                                       # D (B, T-1, S)
+    can_act = (gap[:, :-1] + gap[:, 1:] - travel) < 2 * cfg.epsilon
+    worst = torch.where(can_act, travel, 0.0).amax(-1)                                    # (B, T-1)
+    count = (worst / (cfg.interp_step or cfg.epsilon)).ceil().sub(1).clamp(0, cfg.interp_max if cfg.interpolate else 0)
+    spacing = (worst / (count + 1)).amax(-1)
+    flat = count.long().flatten()
+    total = int(flat.sum())
+    if total == 0:
+        return None, spacing, gap
+    dev = theta.device
+    interval = torch.repeat_interleave(torch.arange(flat.shape[0], device=dev), flat, output_size=total)
+    k = torch.arange(1, total + 1, device=dev) - torch.repeat_interleave(flat.cumsum(0) - flat, flat, output_size=total)
+    share = (1.0 / (flat[interval] + 1)).to(theta.dtype)
+    s = (k * share)[:, None]
+    reach = travel.flatten(0, 1)[interval]                                                # (P, S)
+    act = torch.maximum(gap[:, :-1].flatten(0, 1)[interval] - s * reach,
+                        gap[:, 1:].flatten(0, 1)[interval] - (1 - s) * reach) < cfg.epsilon
+    rows = act.any(1).nonzero().flatten()
+    if rows.numel() == 0:
+        return None, spacing, gap
+    interval = interval[rows]
+    prob = torch.div(interval, t - 1, rounding_mode="floor")
+    state, sphere = act[rows].nonzero().unbind(1)
+    return _Interp(interval, prob, gp_interpolation(s[rows, 0], batch.dt[prob]), share[rows], state, sphere), spacing, gap
+
+
+def _active_only(robot, batch: _Batch, theta: Tensor, interp: _Interp | None,
+                 cfg: PlannerConfig) -> tuple[_Interp | None, tuple[Tensor, Tensor] | None]:
+    """With autograd on, evaluate the chosen pairs once without it and keep only those whose hinge
+    is active (the others add nothing to the normal equations), so autograd's graph holds just
+    those; returns them and the hinge sum and clearance (B,) over all chosen pairs. Without
+    autograd (or without pairs) ``interp`` is returned as it is, with None."""
+    if interp is None or not torch.is_grad_enabled():
+        return interp, None
+    with torch.no_grad():
+        pair = _geometry(robot, batch, None, theta, interp, cfg)[2]
+        found = _interp_collision(batch, interp, pair, None, cfg)
+        keep = (pair[3] < cfg.epsilon + batch.sphere_layout[2][interp.sphere]).nonzero().flatten()
+    return (interp.only(keep) if keep.numel() else None), found
+
+
+def _interp_collision(batch: _Batch, interp: _Interp, pair: list, ne: NormalEquations | None,
+                      cfg: PlannerConfig) -> tuple[Tensor, Tensor]:
+    """The collision hinge on the interpolated (state, sphere) pairs, added to ``ne`` (if given):
+    state k of K on interval i is the GP mean at ``tau = k dt / (K + 1)``, so its factor couples
+    only x_i and x_{i+1} (``NormalEquations.add_interval_normal``). Its weight is the state's
+    share of the interval, 1 / (K + 1), over sigma_obs^2: the K states of an interval together
+    weigh about as much as one waypoint, however finely it is checked. Only pairs with an active
+    hinge have a nonzero row; those are laid out per state (zero padded) and summed into
+    ``J^T W J`` and ``J^T W h`` by ``collision_normal``, as the waypoints' are. Returns the hinge
+    sum (B,) and the smallest clearance (B,) over the pairs."""
+    z, o, centers, dist, grad = pair
+    b = batch.has_sdf.shape[0]
+    radii = batch.sphere_layout[2][interp.sphere]
+    hc = (cfg.epsilon + radii - dist).clamp_min(0.0)                           # (N,)
+    prob = interp.prob[interp.state]
+    coll = hc.new_zeros(b).index_add(0, prob, hc.detach())
+    clear = hc.new_full((b,), math.inf).scatter_reduce(0, prob, dist.detach() - radii, reduce="amin")
+    on = (hc.detach() > 0).nonzero().flatten() if ne is not None else None
+    if on is None or on.numel() == 0:
+        return coll, clear
+    states, row, counts = torch.unique_consecutive(interp.state[on], return_inverse=True, return_counts=True)
+    slot = torch.arange(on.shape[0], device=on.device) - (counts.cumsum(0) - counts)[row]
+    sw = (interp.share[interp.state[on]] / cfg.sigma_obs**2).sqrt()
+    h = hc[on]
+    d = z.shape[-2]
+    # the pairs' operands in one (states, width, 8 + dof) layout, zero padded: g, c, sqrt(w), sqrt(w) h, mask
+    rows = torch.cat((grad[on], centers[on], sw[:, None], (sw * h)[:, None], batch.joint_mask[interp.sphere[on]]), -1)
+    lay = rows.new_zeros(states.shape[0], int(counts.max()), 8 + d).index_put((row, slot), rows)
+    jtj, jth = collision_normal(lay[..., :3], lay[..., 3:6], z[states], o[states], lay[..., 8:], lay[..., 6], lay[..., 7])
+    ne.add_interval_normal("collision_interp", h, sw * sw, prob[on], jtj, jth, interp.interval[states],
+                           interp.coef[states])
+    return coll, clear
 
 
 # ------------------------------------------------------------------------------------- solver
@@ -436,12 +738,13 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
     # Stopped problems leave the batch at the next check (their state is written to the outputs,
     # differentiably: a stopped problem's theta no longer changes), so a batch runs at the cost of
     # its live problems.
-    out = [theta, iters, reason, last_step]
+    out = None     # [theta, iters, reason, last_step, *prior] of the full batch, once some problem stopped
     live = torch.arange(b, device=theta.device)
     sub = batch
+    prior = None   # the previous linearization's waypoints: interpolated states in the same FK pass
     with torch.set_grad_enabled(grad_iters):
         for j in range(cfg.j_max):
-            ne, coll, clear = _linearize(robot, sub, theta, cfg)
+            ne, coll, clear, _, prior = _linearize(robot, sub, theta, cfg, prior=prior)
             dd, ll, g = ne.assemble()
             with torch.no_grad():
                 fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
@@ -481,17 +784,22 @@ def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
                 if n_live == 0:
                     break
                 if n_live < active.shape[0]:
-                    out = _scatter(out, live, (theta, iters, reason, last_step))
+                    now = (theta, iters, reason, last_step, *prior)
+                    out = _scatter(out, live, now) if out is not None else list(now)
                     keep = active.nonzero().flatten()
                     theta, r, active, iters, reason, best_coll, since_coll, last_step = (
                         x[keep] for x in (theta, r, active, iters, reason, best_coll, since_coll, last_step))
                     hist = hist[:, keep]
                     live = live[keep]
+                    prior = _Support(*(x[keep] for x in prior)) if prior is not None else None
                     sub = _subset(sub, keep.tolist())
-    theta, iters, reason, last_step = _scatter(out, live, (theta, iters, reason, last_step))
+    if prior is not None:   # (none only with j_max = 0)
+        now = (theta, iters, reason, last_step, *prior)
+        theta, iters, reason, last_step, *ref = _scatter(out, live, now) if out is not None else now
+        prior = _Support(*ref)
     if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():
-        theta = _attach_implicit(robot, batch, theta.detach(), cfg)
-    return _results(robot, batch, theta, cfg, iters, reason, last_step)
+        theta = _attach_implicit(robot, batch, theta.detach(), cfg, prior)
+    return _results(robot, batch, theta, cfg, iters, reason, last_step, prior)
 
 
 def _scatter(out: list, live: Tensor, vals: tuple) -> list:
@@ -508,19 +816,19 @@ def _subset(batch: _Batch, keep: list[int]) -> _Batch:
     groups = [(sdf, poses, [pos[m] for m in members if m in pos]) for sdf, poses, members in batch.sdf_groups]
     return _Batch([batch.idx[i] for i in keep], batch.t, batch.start[k], batch.goal_q[k], batch.has_goal_q[k],
                   batch.goal_pose[k], batch.has_pose[k], batch.demo[k], batch.has_demo[k], batch.phi[k],
-                  batch.qinv[k], [g for g in groups if g[2]], batch.has_sdf[k], batch.attachment, batch.moving,
-                  batch.init[k], sphere_layout=batch.sphere_layout, joint_mask=batch.joint_mask,
-                  inputs=batch.inputs)
+                  batch.qinv[k], batch.dt[k], [g for g in groups if g[2]], batch.has_sdf[k], batch.attachment,
+                  batch.moving, batch.init[k], sphere_layout=batch.sphere_layout, joint_mask=batch.joint_mask,
+                  lever=batch.lever, inputs=batch.inputs)
 
 
-def _attach_implicit(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig) -> Tensor:
+def _attach_implicit(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, prior: _Support | None) -> Tensor:
     """theta* with the implicit-function gradient ``d theta*/dx = -A^-1 dg/dx`` attached.
 
     ``g(theta*, x) = K^-1(theta* - mu) + H^T W h`` is the optimality residual; its Jacobian in theta
     is approximated by the Gauss-Newton matrix ``A`` already used by the solver, so the backward
     pass is one solve with the same block factorization. The value returned is exactly theta*.
     """
-    ne, _, _ = _linearize(robot, batch, theta, cfg)
+    ne = _linearize(robot, batch, theta, cfg, prior=prior).ne
     dd, ll, g = ne.assemble()
     fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
     s = -_BlockTriSolve.apply(damp(dd.detach(), fac.damping, cfg.damping_mode), ll.detach(), g, fac)
@@ -528,12 +836,12 @@ def _attach_implicit(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig) ->
 
 
 def _results(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, iters: Tensor, reason: Tensor,
-             last_step: Tensor) -> list[PlanResult]:
+             last_step: Tensor, prior: _Support | None) -> list[PlanResult]:
     names = {0: "j_max", 1: "step below tolerance", 2: "collision error stalled",
              3: "total error decrease below rel_tol", 4: "converged"}
     d = theta.shape[-1] // 2
     with torch.no_grad():
-        ne, coll, clearance = _linearize(robot, batch, theta.detach(), cfg)
+        ne, coll, clearance, spacing, _ = _linearize(robot, batch, theta.detach(), cfg, prior=prior, prune=False)
         q_end = theta[:, -1, :d].detach()
         pose = robot.tcp_pose(q_end)
         pos_err = (pose[:, :3, 3] - batch.goal_pose[:, :3, 3]).norm(dim=-1)
@@ -549,5 +857,5 @@ def _results(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, iters: Ten
             q=theta[k, :, :d], qd=theta[k, :, d:], errors={n: c[k] for n, c in costs.items()},
             min_clearance=clearance[k].item(), collision_free=bool(clearance[k] > 0), goal_error=goal_err,
             iterations=int(iters[k]), stop_reason=names[rk], converged=last_step[k].item() < cfg.step_tol,
-            final_step=last_step[k].item()))
+            final_step=last_step[k].item(), check_spacing=spacing[k].item()))
     return out

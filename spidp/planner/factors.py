@@ -1,10 +1,11 @@
 """DGPMP2-ND factors: errors, Jacobians and weights, and their sum into the normal equations.
 
 The trajectory is ``theta`` (B, T, n) with states ``x_t = [q_t, qd_t]`` (n = 2 dof). Every factor
-is a least-squares term ``0.5 h^T W h`` whose Jacobian is block-structured: the GP prior couples
-neighbouring states, every other factor touches one waypoint (and only its ``q`` half, except the
-start/goal velocity terms). ``NormalEquations`` sums ``H^T W H`` into the diagonal and sub-diagonal
-blocks and ``H^T W h`` into the gradient, so the dense system never exists.
+is a least-squares term ``0.5 h^T W h`` whose Jacobian is block-structured: the GP prior and the
+factors on GP-interpolated states between waypoints couple neighbouring states, every other factor
+touches one waypoint (and only its ``q`` half, except the start/goal velocity terms).
+``NormalEquations`` sums ``H^T W H`` into the diagonal and sub-diagonal blocks and ``H^T W h`` into
+the gradient, so the dense system never exists.
 """
 from __future__ import annotations
 
@@ -17,8 +18,8 @@ from torch import Tensor
 from .lie import hat, so3_log
 
 __all__ = [
-    "gp_matrices", "gp_prior_error", "so3_right_jacobian_inv", "pose_error", "collision_error",
-    "limit_error", "sphere_jacobian", "collision_normal", "NormalEquations",
+    "gp_matrices", "gp_prior_error", "gp_interpolation", "gp_speed_bound", "so3_right_jacobian_inv", "pose_error",
+    "collision_error", "limit_error", "sphere_jacobian", "collision_normal", "NormalEquations",
 ]
 
 
@@ -37,6 +38,38 @@ def gp_matrices(dt: float | Tensor, qc: Tensor) -> tuple[Tensor, Tensor]:
     qinv = torch.cat((torch.cat((12.0 / dt**3 * inv_qc, -6.0 / dt**2 * inv_qc), -1),
                       torch.cat((-6.0 / dt**2 * inv_qc, 4.0 / dt * inv_qc), -1)), -2)
     return phi, qinv
+
+
+def gp_interpolation(s: Tensor, dt: Tensor) -> Tensor:
+    """Position rows of ``Lambda(tau)`` and ``Psi(tau)`` of the constant-velocity GP, (..., 4).
+
+    The GP posterior mean between support states ``x_i`` (time 0) and ``x_{i+1}`` (time dt) is
+    ``x(tau) = Lambda x_i + Psi x_{i+1}`` with ``Psi = Q(tau) Phi(dt - tau)^T Q(dt)^-1`` and
+    ``Lambda = Phi(tau) - Psi Phi(dt)``. Per joint these are 2x2 blocks on [q, qd] in which ``Qc``
+    cancels, the same for every joint and every diagonal ``Qc``. Their position rows, written out,
+    are the cubic Hermite basis at s = tau / dt: ``q(tau) = e_0 q_i + e_1 qd_i + e_2 q_{i+1} +
+    e_3 qd_{i+1}`` with e = [1 - 3s^2 + 2s^3, dt (s - 2s^2 + s^3), 3s^2 - 2s^3, dt (s^3 - s^2)]
+    (tests/test_planner_continuous.py checks them against the matrix formula). s and dt broadcast.
+    """
+    s, dt = torch.broadcast_tensors(s, torch.as_tensor(dt, dtype=s.dtype, device=s.device))
+    s2 = s * s
+    s3 = s2 * s
+    return torch.stack((1 - 3 * s2 + 2 * s3, dt * (s - 2 * s2 + s3), 3 * s2 - 2 * s3, dt * (s3 - s2)), -1)
+
+
+def gp_speed_bound(theta: Tensor, dt: Tensor) -> Tensor:
+    """A bound on the joint speeds ``|qd_j(tau)|`` over each interval of the GP mean (B, T-1, dof).
+
+    Between support states the mean is the cubic Hermite interpolant, whose velocity is a
+    quadratic Bezier curve with control points ``qd_i``, ``3 (q_{i+1} - q_i) / dt - qd_i -
+    qd_{i+1}`` and ``qd_{i+1}``; it stays in their convex hull, so the largest of their
+    magnitudes bounds it (exact for uniform motion, at most 2x the true peak when both end
+    velocities vanish). ``theta`` (B, T, 2 dof), ``dt`` (B,).
+    """
+    d = theta.shape[-1] // 2
+    v0, v1 = theta[:, :-1, d:], theta[:, 1:, d:]
+    mid = 3 * (theta[:, 1:, :d] - theta[:, :-1, :d]) / dt[:, None, None] - v0 - v1
+    return torch.maximum(torch.maximum(v0.abs(), v1.abs()), mid.abs())
 
 
 def _vecmat(x: Tensor, m: Tensor) -> Tensor:
@@ -281,6 +314,8 @@ class NormalEquations:
     diag: Tensor | float = 0.0     # (B, T, n)
     gdiag: Tensor | float = 0.0    # (B, T, n)
     gp: tuple[Tensor, Tensor, Tensor] | None = None
+    pair: Tensor | float = 0.0     # (B, T-1, 2n, 2n): interval terms on the blocks of [x_i, x_{i+1}]
+    gpair: Tensor | float = 0.0    # (B, T-1, 2n): interval terms on [g_i, g_{i+1}]
     costs: dict[str, Tensor] = field(default_factory=dict)
     keep_residuals: bool = False   # tests: also keep sqrt(W) h per factor (dense reference)
     residuals: list[Tensor] = field(default_factory=list)
@@ -320,6 +355,30 @@ class NormalEquations:
         self.gq = self.gq + _dense_grad(jtwh)
         self._cost(name, h, w)
 
+    def add_interval_normal(self, name: str, h: Tensor, w: Tensor, problem: Tensor, jtwj: Tensor, jtwh: Tensor,
+                            interval: Tensor, coef: Tensor) -> None:
+        """``q`` factors on interpolated states ``q(tau) = e_0 q_i + e_1 qd_i + e_2 q_{i+1} + e_3 qd_{i+1}``
+        (``coef`` e (P, 4), ``gp_interpolation``), given per state as ``J^T W J`` (P, d, d) and
+        ``J^T W h`` (P, d) of their q-Jacobian J; ``interval`` (P,) is the flat index b (T-1) + i.
+        h, w and ``problem`` (N,) are the factors' errors, weights and problems (for the cost).
+
+        On ``[x_i, x_{i+1}]`` the Jacobian is ``[e_0 J, e_1 J, e_2 J, e_3 J]``, so a state adds
+        ``(e e^T) kron J^T W J`` to the blocks (i, i), (i+1, i+1), (i+1, i) and ``e kron J^T W h``
+        to g_i, g_{i+1}: the system stays block-tridiagonal.
+        """
+        b, t, d = self.b, self.t, self.dof
+        p = interval.shape[0]
+        blocks = (coef[:, :, None] * coef[:, None, :])[:, :, None, :, None] * jtwj[:, None, :, None, :]
+        pair = self.like.new_zeros(b * (t - 1), 4 * d, 4 * d).index_add(0, interval, blocks.reshape(p, 4 * d, 4 * d))
+        gpair = self.like.new_zeros(b * (t - 1), 4 * d).index_add(
+            0, interval, (coef[:, :, None] * jtwh[:, None, :]).reshape(p, 4 * d))
+        self.pair = self.pair + pair.reshape(b, t - 1, 4 * d, 4 * d)
+        self.gpair = self.gpair + gpair.reshape(b, t - 1, 4 * d)
+        if self.keep_residuals:   # zero rows for the other problems leave J^T J and J^T r unchanged
+            self.residuals.append((w.sqrt() * h)[None] * (problem[None, :] == torch.arange(b, device=h.device)[:, None]))
+        cost = self.like.new_zeros(b).index_add(0, problem, 0.5 * w * h * h)
+        self.costs[name] = self.costs[name] + cost if name in self.costs else cost
+
     def add_diag_factor(self, name: str, h: Tensor, jdiag: Tensor, w: Tensor, at: int | None = None) -> None:
         """A factor with a diagonal Jacobian on the full state: h, jdiag, w (B, T', n)."""
         wj = w * jdiag
@@ -348,6 +407,11 @@ class NormalEquations:
         if isinstance(self.diag, Tensor):
             dd = dd + torch.diag_embed(self.diag)
             g = g + self.gdiag
+        if isinstance(self.pair, Tensor):   # (B, T-1, 2n, 2n) over [x_i, x_{i+1}]
+            pair, gpair = _dense_grad(self.pair), _dense_grad(self.gpair)
+            dd = dd + F.pad(pair[..., :n, :n], (0, 0, 0, 0, 0, 1)) + F.pad(pair[..., n:, n:], (0, 0, 0, 0, 1, 0))
+            l = l + pair[..., n:, :n]
+            g = g + F.pad(gpair[..., :n], (0, 0, 0, 1)) + F.pad(gpair[..., n:], (0, 0, 1, 0))
         return dd, l, g
 
     def total_cost(self) -> Tensor:

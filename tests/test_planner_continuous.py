@@ -1,0 +1,246 @@
+"""The collision factor between waypoints: GP interpolation, the bounds that size it, the spacing
+guarantee, the thin wall a held object used to tunnel through, and gradients through it (float64)."""
+import math
+
+import pytest
+import torch
+
+from spidp.planner.checker import check_trajectory, fixed_spheres
+from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, _choose_states, _lever_bounds, _linearize, _prepare, plan
+from spidp.planner.factors import gp_interpolation, gp_matrices, gp_speed_bound
+from spidp.planner.robot import Attachment, Robot
+from spidp.planner.scene import Obstacle, Scene, make_pose
+from spidp.planner.sdf import SDF
+
+torch.set_default_dtype(torch.float64)
+WALL_CENTRE = (0.55, 0.0, 0.15)          # 4 cm thick (y), 0.30 m high, 0.6 m long (x), on the floor
+WALL_SIZE = (0.6, 0.04, 0.30)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return Robot.ur5()
+
+
+@pytest.fixture(scope="module")
+def held():
+    """A held bar 2 x 2 x 14 cm hanging from the TCP (the tool points down)."""
+    return Attachment.box("held_bar", (0.02, 0.02, 0.14), offset=(0.0, 0.0, 0.07))
+
+
+def _tool_down(robot, angle: float, radius: float = 0.55, height: float = 0.36) -> torch.Tensor:
+    """A configuration with the TCP at (radius, angle) around the base, ``height`` up, tool down."""
+    c, s = math.cos(angle), math.sin(angle)
+    pose = torch.eye(4)
+    pose[:3, :3] = torch.tensor([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+    pose[:3, 3] = torch.tensor([radius * c, radius * s, height])
+    seed = torch.tensor([angle, -1.2, 1.8, -2.2, -1.5708, 0.0])
+    q, ok = robot.inverse_kinematics(pose, seed)
+    assert bool(ok)
+    return q
+
+
+@pytest.fixture(scope="module")
+def thin_wall(tmp_path_factory):
+    scene = Scene("thin_wall", [Obstacle("wall", "box", make_pose(WALL_CENTRE), size=WALL_SIZE)],
+                  bounds=((-1.0, -1.0, -0.1), (1.0, 1.0, 1.0)), resolution=0.02)
+    return scene, SDF.build(scene, cache_dir=tmp_path_factory.mktemp("sdf_thin_wall"))
+
+
+def test_gp_interpolation_is_the_gp_posterior_mean():
+    """The closed-form rows equal Lambda = Phi(tau) - Psi Phi(dt), Psi = Q(tau) Phi(dt - tau)^T Q(dt)^-1
+    for one joint (Qc cancels), and meet the support states at both ends."""
+    qc = torch.tensor([0.7])
+    for dt in (0.05, 0.3, 2.0):
+        s = torch.tensor([0.0, 0.13, 0.5, 0.77, 1.0])
+        phi_tau, _ = gp_matrices(s * dt, qc)
+        phi_rest, _ = gp_matrices((1 - s) * dt, qc)
+        phi_dt, qinv_dt = gp_matrices(torch.tensor(dt), qc)
+        tau = (s * dt)[:, None, None]
+        q_tau = qc * torch.cat((torch.cat((tau**3 / 3, tau**2 / 2), -1), torch.cat((tau**2 / 2, tau), -1)), -2)
+        psi = q_tau @ phi_rest.mT @ qinv_dt
+        lam = phi_tau - psi @ phi_dt
+        rows = torch.cat((lam[:, 0], psi[:, 0]), -1)               # position rows: [q_i, qd_i, q_j, qd_j]
+        assert torch.allclose(gp_interpolation(s, torch.tensor(dt)), rows, atol=1e-12), dt
+    ends = gp_interpolation(torch.tensor([0.0, 1.0]), torch.tensor(0.2))
+    assert torch.allclose(ends, torch.tensor([[1.0, 0, 0, 0], [0, 0, 1.0, 0]]))
+
+
+def test_speed_bound_covers_the_interpolated_velocity():
+    gen = torch.Generator().manual_seed(0)
+    theta = torch.randn(3, 9, 12, generator=gen)
+    dt = torch.tensor([0.05, 0.2, 1.0])
+    bound = gp_speed_bound(theta, dt)                              # (3, 8, 6)
+    s = torch.linspace(0, 1, 401)
+    h = 1e-6   # velocity of the interpolated position, by central differences in s
+    up, down = (gp_interpolation(s[None].clamp(h, 1 - h) + e, dt[:, None]) for e in (h, -h))
+    x = torch.cat((theta[:, :-1], theta[:, 1:]), -1).reshape(3, 8, 4, 6)
+    pos = lambda c: torch.einsum("bsk,bikd->bisd", c, x)  # noqa: E731
+    vel = (pos(up) - pos(down)) / (2 * h * dt[:, None, None, None])
+    true_peak = vel.abs().amax(2)
+    assert (bound >= true_peak - 1e-5).all()
+    uniform = torch.zeros(1, 3, 12)                                # constant velocity: the bound is exact
+    uniform[0, :, 6:] = 0.5
+    uniform[0, :, :6] = 0.5 * 0.1 * torch.arange(3.0)[:, None]
+    assert torch.allclose(gp_speed_bound(uniform, torch.tensor([0.1])), torch.full((1, 2, 6), 0.5))
+
+
+def test_lever_bounds_hold_in_every_configuration(robot, held):
+    """R_sj bounds |z_j x (c_s - o_j)| (how fast joint j moves sphere s) in random configurations,
+    attachment spheres included, and is 0 for joints that do not move the sphere."""
+    q0 = torch.zeros(6)
+    layout = robot._all_spheres(held, q0)
+    bound = _lever_bounds(robot, held, layout, q0)                 # (S, dof)
+    gen = torch.Generator().manual_seed(1)
+    q = (torch.rand(500, 6, generator=gen) * 2 - 1) * math.pi
+    centers, _, jac = robot.sphere_jacobian(q, held)               # (500, S, 3, dof)
+    speed = jac.norm(dim=-2)                                       # |z_j x (c - o_j)|, masked
+    assert (speed <= bound + 1e-9).all()
+    assert ((speed.amax(0) > 0.5 * bound) | (bound == 0)).float().mean() > 0.9   # and not loose
+    idx = layout[0]
+    assert (bound[torch.arange(6)[None, :] > idx[:, None]] == 0).all()
+
+
+class ExactBox:
+    """An exact signed distance to one box (1-Lipschitz, unlike a sampled grid), as a planner SDF."""
+
+    def __init__(self, centre, size):
+        self.c, self.h = torch.tensor(centre), torch.tensor(size) / 2
+
+    def query(self, points, **_):
+        p = points - self.c.to(points)
+        q = p.abs() - self.h.to(points)
+        out = q.clamp_min(0.0)
+        n_out = out.norm(dim=-1)
+        inside = q.amax(-1).clamp_max(0.0)
+        g_out = out / n_out.clamp_min(1e-12)[..., None]
+        g_in = torch.nn.functional.one_hot(q.argmax(-1), 3).to(points)
+        grad = torch.where((n_out > 0)[..., None], g_out, g_in) * torch.where(p < 0, -1.0, 1.0)
+        return n_out + inside, grad
+
+
+def test_spacing_guarantee_on_the_interpolated_path(robot, held):
+    """With an exact distance, no sphere on the continuous GP mean (sampled 100x per interval) comes
+    closer than min(epsilon, checked minimum) - check_spacing / 2, and the spacing is at most
+    epsilon; with interpolation off the spacing reported is the whole interval's bound."""
+    box = ExactBox(WALL_CENTRE, WALL_SIZE)
+    start, goal = _tool_down(robot, -1.15), _tool_down(robot, 1.15)
+    cfg = PlannerConfig()
+    res = plan(robot, [PlanProblem(start, goal_q=goal, sdf=box, attachment=held)], cfg)[0]
+    assert 0 < res.check_spacing <= cfg.epsilon + 1e-12
+    assert res.errors.get("collision_interp", 0.0) >= 0 and res.collision_free
+    theta = torch.cat((res.q, res.qd), -1)
+    dt = torch.tensor(2.0 / 31)
+    coef = gp_interpolation(torch.linspace(0, 1, 101), dt)          # (101, 4)
+    x = torch.cat((theta[:-1], theta[1:]), -1).reshape(31, 4, 6)
+    q = torch.einsum("sk,ikd->isd", coef, x).reshape(-1, 6)
+    centers, radii = robot.spheres(q, held)
+    dist, _ = box.query(centers)
+    moving = torch.ones_like(radii, dtype=torch.bool)
+    moving[torch.as_tensor(fixed_spheres(robot, held), dtype=torch.long)] = False
+    lowest = (dist - radii)[:, moving].min().item()
+    assert lowest >= min(cfg.epsilon, res.min_clearance) - res.check_spacing / 2 - 1e-9, (lowest, res.min_clearance)
+    off = plan(robot, [PlanProblem(start, goal_q=goal, sdf=box, attachment=held)], PlannerConfig(interpolate=False))[0]
+    assert off.check_spacing > cfg.epsilon
+
+
+def test_skipped_lookups_change_nothing(robot, held, thin_wall):
+    """From the previous iterate's clearances, lowered by what the step can have moved each sphere,
+    most waypoint spheres are proven out of the hinge band and not looked up: the normal equations
+    are those with every sphere looked up (and the interpolated states are the same)."""
+    _, sdf = thin_wall
+    cfg = PlannerConfig()
+    batch = _prepare(robot, [PlanProblem(_tool_down(robot, -1.15), goal_q=_tool_down(robot, 1.15), sdf=sdf,
+                                         attachment=held)], [0], cfg)
+    before = _linearize(robot, batch, batch.init, cfg)
+    theta = batch.init + 0.02 * torch.randn(batch.init.shape, generator=torch.Generator().manual_seed(2))
+    skipped = _linearize(robot, batch, theta, cfg, prior=before.support)
+    full = _linearize(robot, batch, theta, cfg, prior=before.support, prune=False)
+    for a, b in zip(skipped.ne.assemble(), full.ne.assemble()):
+        assert torch.equal(a, b)
+    assert skipped.ne.costs["collision_interp"] > 0 and torch.equal(skipped.coll, full.coll)
+    lower = _choose_states(batch, theta, before.support, cfg)[2]
+    looked_up = (lower < cfg.epsilon).float().mean().item()
+    assert 0 < looked_up < 0.2, looked_up
+
+
+def _straddles(robot, held, q):
+    """Intervals where the held bar is below the wall top and on opposite sides at the two ends."""
+    centers, _ = robot.spheres(q, held)
+    bar = centers[:, -held.radii.shape[0]:]
+    side = torch.sign(bar[..., 1].mean(-1))
+    low = bar[..., 2].amin(-1) < WALL_SIZE[2]
+    return [i for i in range(len(q) - 1) if side[i] != side[i + 1] and bool(low[i] | low[i + 1])]
+
+
+def test_thin_wall_is_not_tunnelled_through(robot, held, thin_wall):
+    """Issue 8's case: a 4 cm x 0.30 m wall between start and goal, a held object, 32 waypoints.
+    Without the interpolated factor two consecutive waypoints sit on either side of the wall and
+    the bar passes through it (the exact checker finds the contact); with it the plan goes
+    around, collision-free by the exact checker at 0.002 rad steps."""
+    scene, sdf = thin_wall
+    start, goal = _tool_down(robot, -1.15), _tool_down(robot, 1.15)
+    assert not check_trajectory(robot, scene, torch.stack((start, goal)), held, max_joint_step=0.002).collision_free
+    problem = PlanProblem(start, goal_q=goal, sdf=sdf, attachment=held)
+    old = plan(robot, [problem], PlannerConfig(interpolate=False))[0]
+    exact_old = check_trajectory(robot, scene, old.q, held, max_joint_step=0.002)
+    assert old.collision_free and not exact_old.collision_free     # free at the waypoints, not between
+    assert exact_old.first_contact.link == "held_bar" and _straddles(robot, held, old.q)
+    new = plan(robot, [problem], PlannerConfig())[0]
+    exact = check_trajectory(robot, scene, new.q, held, max_joint_step=0.002)
+    assert exact.collision_free and exact.min_distance > 0.01, exact.min_distance
+    assert new.collision_free and new.goal_error["joint"] < 1e-3 and not _straddles(robot, held, new.q)
+
+
+def test_batch_with_masks_equals_one_by_one(robot, held, thin_wall):
+    """A batch mixing the wall problem, its reverse and a problem without a scene gives each problem
+    what it gets alone (interpolated states are per problem; none without an SDF)."""
+    _, sdf = thin_wall
+    a, b = _tool_down(robot, -1.15), _tool_down(robot, 1.15)
+    problems = [PlanProblem(a, goal_q=b, sdf=sdf, attachment=held), PlanProblem(b, goal_q=a, sdf=sdf, attachment=held),
+                PlanProblem(a, goal_q=b, attachment=held)]
+    batched = plan(robot, problems)
+    assert batched[0].errors["collision_interp"] > 0 and batched[2].errors.get("collision_interp", 0.0) == 0
+    assert batched[2].check_spacing == 0.0
+    for p, rb in zip(problems, batched):
+        r1 = plan(robot, [p])[0]
+        assert r1.iterations == rb.iterations and torch.allclose(r1.q, rb.q, atol=1e-9)
+
+
+@pytest.mark.parametrize("mode,tol", [("unrolled", 0.02), ("implicit", 0.2)])
+def test_gradients_through_active_interpolated_factors(robot, held, mode, tol):
+    """d(loss)/d(goal) and d(loss)/d(wall position, movable) against central differences, with
+    only interpolated hinges active at the solution (12 waypoints, so the intervals are long).
+    Unrolled is the exact derivative of the iterations: measured 1e-6 of the largest entry,
+    tested at 2 %. Implicit uses the Gauss-Newton matrix, which drops the hinges' curvature: the
+    matrices differ by 1e-8 of their largest entry, but along the wall's height the solve
+    amplifies it, measured 0.5 % (goal) and 12 % (wall) off; with the exact Hessian (autograd)
+    the implicit formula matches the differences. Tested at 20 %."""
+    scene = Scene("thin_wall_movable", [Obstacle("wall", "box", make_pose(WALL_CENTRE), size=WALL_SIZE, movable=True)],
+                  bounds=((-1.0, -1.0, -0.1), (1.0, 1.0, 1.0)), resolution=0.02)
+    sdf = SDF.build(scene, use_cache=False)
+    cfg = PlannerConfig(r0=0.5, decay=1.0, step_tol=1e-10, rel_tol=0.0, j_max=150, patience=300, free_window=None,
+                        grad_mode=mode)
+    start, goal0 = _tool_down(robot, -0.5), _tool_down(robot, 0.5)
+    w = torch.randn(12, 6, generator=torch.Generator().manual_seed(5))
+    centre = torch.tensor(WALL_CENTRE)
+
+    def run(goal, xyz):
+        pose = torch.cat((torch.cat((torch.eye(3), xyz[:, None]), 1), torch.tensor([[0.0, 0, 0, 1]])))
+        return plan(robot, [PlanProblem(start, goal_q=goal, sdf=sdf, attachment=held, n_waypoints=12,
+                                        obstacle_poses={"wall": pose})], cfg)[0]
+
+    g, c = goal0.clone().requires_grad_(True), centre.clone().requires_grad_(True)
+    res = run(g, c)
+    assert res.final_step < 1e-8, (res.stop_reason, res.final_step)
+    assert res.errors["collision_interp"] > 0          # interpolated hinges are active at the optimum
+    grads = torch.autograd.grad((w * res.q).sum(), (g, c))
+    def central(f, x, eps=1e-5):
+        return torch.stack([(f(x + e) - f(x - e)) / (2 * eps) for e in torch.eye(x.numel()) * eps])
+
+    with torch.no_grad():
+        fds = (central(lambda x: (w * run(x, centre).q).sum(), goal0),
+               central(lambda x: (w * run(goal0, x).q).sum(), centre))
+    for grad, fd in zip(grads, fds):
+        assert fd.abs().max() > 1e-2, fd
+        assert ((grad - fd).abs() <= tol * fd.abs().max()).all(), (grad, fd)
