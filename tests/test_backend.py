@@ -247,13 +247,13 @@ def test_replace_block_reports_broken_markers() -> None:
         replace_block("x", "two words", "y")
 
 
-def test_write_atomic_gives_new_files_the_umask_mode(tmp_path) -> None:
+def test_committed_outputs_get_the_umask_mode(tmp_path) -> None:
     import os
-    from spidp.lang.source import write_atomic
+    from spidp.app.outputs import commit
 
     umask = os.umask(0o022)
     try:
-        write_atomic(tmp_path / "new.script", b"sleep(1)\n")
+        commit({tmp_path / "new.script": b"sleep(1)\n"})
     finally:
         os.umask(umask)
     assert (tmp_path / "new.script").stat().st_mode & 0o777 == 0o644

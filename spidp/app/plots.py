@@ -6,7 +6,7 @@
   on the x-y and x-z planes of the robot base frame, one colour per skill; planned motions are
   highlighted; the scene's obstacles (if any) are drawn as their bounding rectangles.
 
-Every file is written atomically (``spidp.source.write_atomic``). See docs/report.md.
+The files are returned as bytes; ``spidp.app.outputs.commit`` writes them with the job's other outputs. See docs/report.md.
 """
 from __future__ import annotations
 

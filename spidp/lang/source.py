@@ -1,4 +1,4 @@
-"""Source text that round-trips byte for byte, with line/column lookup and atomic writes.
+"""Source text that round-trips byte for byte, with line/column lookup.
 
 Files are decoded as UTF-8 with ``surrogateescape`` and without newline translation, so
 ``SourceText.read(p).encode() == p.read_bytes()`` for every file, valid UTF-8 or not.
@@ -8,7 +8,6 @@ from __future__ import annotations
 import bisect
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,28 +70,3 @@ class SourceText:
 
 def encode_text(text: str) -> bytes:
     return text.encode(ENCODING, ERRORS)
-
-
-def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename, so a reader never
-    sees a half-written file and a crash leaves the old file in place."""
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        if target.exists():
-            os.chmod(tmp, target.stat().st_mode & 0o7777)
-        else:  # mkstemp makes 0600 files; a new output gets the usual mode under the umask
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
