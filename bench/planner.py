@@ -50,10 +50,7 @@ def draw_problems(robot, scene, sdf, n: int, gen: torch.Generator, max_draws: in
         if len(colliding) >= need_coll and len(colliding) + len(free) >= n:
             break
         a, b = (Q_LO + torch.rand(6, generator=gen, dtype=torch.float64) * (Q_HI - Q_LO) for _ in range(2))
-        if not all(check_trajectory(robot, scene, q[None]).collision_free for q in (a, b)):
-            continue
-        # the planner's own start/goal check uses its SDF: skip configurations it calls touching
-        if float(sdf_clearance(robot, sdf, torch.stack((a, b)))) <= 0:
+        if not endpoints_free(robot, scene, sdf, a, b):
             continue
         line_free = check_trajectory(robot, scene, torch.stack((a, b)), max_joint_step=0.02).collision_free
         if not line_free and len(colliding) < n - min(len(free), n - need_coll):
@@ -64,6 +61,14 @@ def draw_problems(robot, scene, sdf, n: int, gen: torch.Generator, max_draws: in
     if len(probs) < n or len(colliding) < need_coll:
         raise RuntimeError(f"could only draw {len(probs)} problems ({len(colliding)} colliding)")
     return probs[:n], len(colliding)
+
+
+def endpoints_free(robot, scene, sdf, a, b) -> bool:
+    """Start and goal free by the exact checker and by the planner's own SDF start/goal check
+    (which raises InfeasibleError on a configuration it calls touching)."""
+    if not all(check_trajectory(robot, scene, q[None]).collision_free for q in (a, b)):
+        return False
+    return float(sdf_clearance(robot, sdf, torch.stack((a, b)))) > 0
 
 
 def sdf_clearance(robot, sdf, q):
@@ -122,7 +127,10 @@ def load_or_draw(robot, name, scene, sdf, per_scene, gen, cache: Path | None):
     key = f"{name}/{per_scene}" if robot.name == "ur5" else f"{robot.name}/{name}/{per_scene}"
     if key in data:
         pairs, n_coll = data[key]
-        return [(a.clone(), b.clone()) for a, b in pairs], n_coll
+        # a cache drawn for other spheres or scenes can hold endpoints that collide now: redraw
+        if all(endpoints_free(robot, scene, sdf, a, b) for a, b in pairs):
+            return [(a.clone(), b.clone()) for a, b in pairs], n_coll
+        print(f"{key}: cached problems have colliding endpoints with this model; redrawing", file=sys.stderr)
     pairs, n_coll = draw_problems(robot, scene, sdf, per_scene, gen)
     if cache is not None:
         data[key] = (pairs, n_coll)

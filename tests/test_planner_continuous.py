@@ -6,13 +6,13 @@ import pytest
 import torch
 
 from spidp.planner.checker import check_trajectory, fixed_spheres
-from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, _choose_states, _lever_bounds, _linearize, _prepare, plan
+from spidp.planner.dgpmp2 import PlannerConfig, PlanProblem, _lever_bounds, _linearize, _lowered, _prepare, plan
 from spidp.planner.factors import gp_interpolation, gp_matrices, gp_speed_bound
 from spidp.planner.robot import Attachment, Robot
 from spidp.planner.scene import Obstacle, Scene, make_pose
 from spidp.planner.sdf import SDF
 
-torch.set_default_dtype(torch.float64)
+pytestmark = pytest.mark.usefixtures("float64")
 WALL_CENTRE = (0.55, 0.0, 0.15)          # 4 cm thick (y), 0.30 m high, 0.6 m long (x), on the floor
 WALL_SIZE = (0.6, 0.04, 0.30)
 
@@ -159,7 +159,7 @@ def test_skipped_lookups_change_nothing(robot, held, thin_wall):
     for a, b in zip(skipped.ne.assemble(), full.ne.assemble()):
         assert torch.equal(a, b)
     assert skipped.ne.costs["collision_interp"] > 0 and torch.equal(skipped.coll, full.coll)
-    lower = _choose_states(batch, theta, before.support, cfg)[2]
+    lower = _lowered(batch, theta, before.support)[0]
     looked_up = (lower < cfg.epsilon).float().mean().item()
     assert 0 < looked_up < 0.2, looked_up
 
@@ -173,11 +173,14 @@ def _straddles(robot, held, q):
     return [i for i in range(len(q) - 1) if side[i] != side[i + 1] and bool(low[i] | low[i + 1])]
 
 
-def test_thin_wall_is_not_tunnelled_through(robot, held, thin_wall):
+@pytest.mark.parametrize("from_start", [False, True])
+def test_thin_wall_is_not_tunnelled_through(robot, held, thin_wall, from_start):
     """Issue 8's case: a 4 cm x 0.30 m wall between start and goal, a held object, 32 waypoints.
     Without the interpolated factor two consecutive waypoints sit on either side of the wall and
     the bar passes through it (the exact checker finds the contact); with it the plan goes
-    around, collision-free by the exact checker at 0.002 rad steps."""
+    around, collision-free by the exact checker at 0.002 rad steps: by default the waypoints-only
+    phase tunnels and the phase with the interpolated states goes on from there; with
+    ``interp_from_start`` they act from the first iteration."""
     scene, sdf = thin_wall
     start, goal = _tool_down(robot, -1.15), _tool_down(robot, 1.15)
     assert not check_trajectory(robot, scene, torch.stack((start, goal)), held, max_joint_step=0.002).collision_free
@@ -186,10 +189,23 @@ def test_thin_wall_is_not_tunnelled_through(robot, held, thin_wall):
     exact_old = check_trajectory(robot, scene, old.q, held, max_joint_step=0.002)
     assert old.collision_free and not exact_old.collision_free     # free at the waypoints, not between
     assert exact_old.first_contact.link == "held_bar" and _straddles(robot, held, old.q)
-    new = plan(robot, [problem], PlannerConfig())[0]
+    new = plan(robot, [problem], PlannerConfig(interp_from_start=from_start))[0]
     exact = check_trajectory(robot, scene, new.q, held, max_joint_step=0.002)
     assert exact.collision_free and exact.min_distance > 0.01, exact.min_distance
     assert new.collision_free and new.goal_error["joint"] < 1e-3 and not _straddles(robot, held, new.q)
+
+
+def test_waypoint_plan_is_kept_where_the_interpolated_states_add_nothing(robot, held, thin_wall):
+    """A motion on one side of the wall: the waypoints-only phase ends with no hinge active
+    between waypoints, so the plan is the one without interpolation (bit for bit), and it carries
+    the check of its interpolated states (spacing within epsilon, no interpolated cost)."""
+    _, sdf = thin_wall
+    problem = PlanProblem(_tool_down(robot, -1.15), goal_q=_tool_down(robot, -0.6), sdf=sdf, attachment=held)
+    off = plan(robot, [problem], PlannerConfig(interpolate=False))[0]
+    on = plan(robot, [problem])[0]
+    assert torch.equal(on.q, off.q) and torch.equal(on.qd, off.qd) and on.iterations == off.iterations
+    assert 0 < on.check_spacing <= PlannerConfig().epsilon
+    assert on.errors["collision_interp"] == 0 and on.collision_free
 
 
 def test_batch_with_masks_equals_one_by_one(robot, held, thin_wall):

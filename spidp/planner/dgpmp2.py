@@ -72,6 +72,9 @@ class PlannerConfig:
     # None: epsilon. Intervals get as many interpolated states as that takes (docs/planner.md)
     interp_max: int = 64            # most interpolated states per interval (PlanResult.check_spacing
     # reports the spacing reached, above interp_step only when this cap was hit)
+    interp_from_start: bool = False  # False: the waypoints only until the stopping rules stop every
+    # problem, then the interpolated states are checked and the problems where they matter go on
+    # with them (docs/planner.md, "Phases"); True: interpolated states in every iteration
     velocity_limits: bool = True
     r0: float = 1.0                 # paper: 0.3 (needs ~3x the iterations, same success)
     schedule_margin: float = 0.0    # r is held while some sphere's SDF clearance is below this (m).
@@ -148,6 +151,7 @@ class _Batch:
     sphere_layout: tuple[Tensor, Tensor, Tensor] = ()  # (frame index, local centre, radius) per sphere
     joint_mask: Tensor | None = None  # (S, dof) 1 where joint j moves sphere s
     lever: Tensor | None = None       # (S, dof) bound on sphere s's distance from joint axis j
+    warm: Tensor | None = None        # (B,) bool: the problem has an ``init`` (warm start)
     inputs: list[Tensor] = field(default_factory=list)   # tensors that require grad
 
 
@@ -262,6 +266,7 @@ def _prepare(robot, probs: list, idx: list[int], cfg: PlannerConfig) -> _Batch:
                    probs[0].attachment, _moving_spheres(robot, probs[0].attachment, start), init, inputs=inputs)
     idx_s, local_s, radii_s = robot._all_spheres(batch.attachment, start)
     batch.sphere_layout = (idx_s, local_s, radii_s)
+    batch.warm = torch.tensor([p.init is not None for p in probs], device=dev)
     batch.joint_mask = (torch.arange(robot.dof, device=dev)[None, :] <= idx_s[:, None]).to(dtype)
     batch.lever = _lever_bounds(robot, batch.attachment, batch.sphere_layout, start)
     _check_endpoints(robot, batch, cfg)
@@ -393,12 +398,15 @@ def _axes_origins(robot, frames: Tensor) -> tuple[Tensor, Tensor]:
 
 class _Support(NamedTuple):
     """What choosing interpolated states needs from a linearization's waypoints (detached): the
-    configurations (B, T, dof), clearances (B, T, S; +inf where not checked) and the distances of
-    the sphere centres from the joint axes (B, T, S, dof)."""
+    configurations (B, T, dof), clearances (B, T, S; +inf where not checked), the sphere centres
+    (B, T, S, 3) and the joint axes and origins (B, T, dof, 3), from which ``_axis_distances``
+    gives the centres' distances from the axes when states are chosen."""
 
     q: Tensor
     gap: Tensor
-    lever: Tensor
+    centers: Tensor
+    z: Tensor
+    o: Tensor
 
 
 class _Interp(NamedTuple):
@@ -432,8 +440,9 @@ class _Linearization(NamedTuple):
 
 
 def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, keep_residuals: bool = False,
-               prior: _Support | None = None, prune: bool = True) -> _Linearization:
-    """All factors at ``theta``.
+               prior: _Support | None = None, prune: bool = True, interp_on: Tensor | None = None) -> _Linearization:
+    """All factors at ``theta``; interpolated collision states only for the problems ``interp_on``
+    (B,) (None: all, and the spacing is computed; otherwise it is 0 where a problem has none).
 
     The interpolated collision states are chosen from the waypoints' clearances. Without
     ``prior`` those are this linearization's own (one FK and SDF pass for the waypoints, then one
@@ -473,14 +482,17 @@ def _linearize(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, keep_res
     frames = support = None
     if batch.sdf_groups:
         interp = found = lower = near = None
+        choose = interp_on is None or bool(interp_on.any())
         if prior is not None:
-            interp, spacing, lower = _choose_states(batch, theta.detach(), prior, cfg)
-            interp, found = _active_only(robot, batch, theta, interp, cfg)
+            lower = _lowered(batch, theta.detach(), prior)
+            if choose:
+                interp, spacing = _states_for(batch, theta.detach(), lower, prior, cfg, interp_on)
+                interp, found = _active_only(robot, batch, theta, interp, cfg)
             near = lower < cfg.epsilon if prune else None
         frames, sup, pair = _geometry(robot, batch, q, theta, interp, cfg, near)
         coll, clearance, support = _support_collision(batch, q, sup, ne, cfg, near, lower)
-        if prior is None:
-            interp, spacing, _ = _choose_states(batch, theta.detach(), support, cfg)
+        if prior is None and choose:
+            interp, spacing = _states_for(batch, theta.detach(), support.gap, support, cfg, interp_on)
             interp, found = _active_only(robot, batch, theta, interp, cfg)
             pair = _geometry(robot, batch, None, theta, interp, cfg)[2] if interp is not None else None
         if interp is not None:
@@ -583,14 +595,18 @@ def _support_collision(batch: _Batch, q: Tensor, sup: list, ne: NormalEquations,
     if near is not None:
         gap = torch.where(near, gap, lower)
     clearance = torch.where(batch.has_sdf > 0, gap.flatten(1).amin(1), math.inf)
-    if not cfg.interpolate:   # the spacing reported then needs no more than the bounds R
-        return coll, clearance, _Support(q.detach(), gap, batch.lever.expand(*centers.shape[:-1], -1))
-    with torch.no_grad():   # |z_j x (c - o_j)|^2 = |c - o_j|^2 - (z_j.(c - o_j))^2, as small matmuls
-        c, z, o = centers.detach(), z.detach(), o.detach().contiguous()   # a strided o: bmm loops over T
-        along = c @ z.mT - (z * o).sum(-1)[..., None, :]
-        sq = (c * c).sum(-1)[..., None] - 2 * (c @ o.mT) + (o * o).sum(-1)[..., None, :] - along * along
-        lever = sq.clamp_min(0.0).sqrt() * batch.joint_mask
-    return coll, clearance, _Support(q.detach(), gap, lever)
+    return coll, clearance, _Support(q.detach(), gap, centers.detach(), z.detach(), o.detach())
+
+
+@torch.no_grad()
+def _axis_distances(batch: _Batch, ref: _Support) -> Tensor:
+    """The distances (B, T, S, dof) of the sphere centres from the joint axes at ``ref``'s
+    waypoints (0 where the joint does not move the sphere)."""
+    # |z_j x (c - o_j)|^2 = |c - o_j|^2 - (z_j.(c - o_j))^2, as small matmuls
+    c, z, o = ref.centers, ref.z, ref.o.contiguous()   # a strided o: bmm loops over T
+    along = c @ z.mT - (z * o).sum(-1)[..., None, :]
+    sq = (c * c).sum(-1)[..., None] - 2 * (c @ o.mT) + (o * o).sum(-1)[..., None, :] - along * along
+    return sq.clamp_min(0.0).sqrt() * batch.joint_mask
 
 
 # A bound on how fast the planner's distance field changes along a path (m per m): the trilinear
@@ -607,10 +623,45 @@ def _after(x: Tensor) -> Tensor:
 
 
 @torch.no_grad()
-def _choose_states(batch: _Batch, theta: Tensor, ref: _Support,
-                   cfg: PlannerConfig) -> tuple[_Interp | None, Tensor, Tensor]:
-    """The interpolated states and (state, sphere) pairs for ``theta``, the spacing (B,) and the
-    waypoint clearances (B, T, S) lowered by the step from ``ref.q``.
+def _lowered(batch: _Batch, theta: Tensor, ref: _Support) -> Tensor:
+    """The waypoint clearances (B, T, S) of ``ref`` lowered by how far the step from ``ref.q`` to
+    ``theta`` can have moved each sphere (``_choose_states``)."""
+    step = (theta[..., :theta.shape[-1] // 2] - ref.q).abs()
+    return ref.gap - _LIPSCHITZ * (step @ batch.lever.mT) if bool(step.any()) else ref.gap
+
+
+@torch.no_grad()
+def _states_for(batch: _Batch, theta: Tensor, gap: Tensor, ref: _Support, cfg: PlannerConfig,
+                on: Tensor | None = None) -> tuple[_Interp | None, Tensor]:
+    """``_choose_states`` for the problems ``on`` (B,) only (None: all; the others get no states
+    and spacing 0), with ``ref``'s axis distances raised by the step from ``ref.q`` to ``theta``
+    and ``gap`` the clearances that hold at ``theta`` (``_lowered``)."""
+    b, t, n = theta.shape
+    rows = None if on is None or bool(on.all()) else on.nonzero().flatten()
+    if rows is not None and rows.numel() == 0:
+        return None, theta.new_zeros(b)
+    if rows is not None:   # the choice costs per problem: leave the others out
+        batch, theta, gap, ref = _subset(batch, rows.tolist()), theta[rows], gap[rows], _Support(*(x[rows] for x in ref))
+    lever = _axis_distances(batch, ref)
+    step = (theta[..., :n // 2] - ref.q).abs()
+    if bool(step.any()):
+        lever = lever + _after(batch.lever * step[..., None, :])
+    interp, spacing = _choose_states(batch, theta, gap, lever, cfg)
+    if rows is None:
+        return interp, spacing
+    spacing = spacing.new_zeros(b).index_copy(0, rows, spacing)
+    if interp is None:
+        return None, spacing
+    prob = rows[interp.prob]
+    return interp._replace(interval=prob * (t - 1) + interp.interval % (t - 1), prob=prob), spacing
+
+
+@torch.no_grad()
+def _choose_states(batch: _Batch, theta: Tensor, gap: Tensor, lever: Tensor,
+                   cfg: PlannerConfig) -> tuple[_Interp | None, Tensor]:
+    """The interpolated states and (state, sphere) pairs for ``theta`` and the spacing (B,), from
+    waypoint clearances ``gap`` (B, T, S) and axis distances ``lever`` (B, T, S, dof) that hold at
+    ``theta`` (``_states_for``).
 
     Over interval i the GP mean moves sphere s's centre at a speed of at most sum_j V_ij L_sj:
     V bounds the joint speeds (``gp_speed_bound``) and L_sj the centre's distance from axis j on
@@ -627,19 +678,13 @@ def _choose_states(batch: _Batch, theta: Tensor, ref: _Support,
     with none are dropped. The spacing reached is ``max D_is / (K + 1)`` over the spheres that can
     act (0 where none can; K = 0 with interpolation off, so it is then the bound without states).
 
-    ``ref`` holds the waypoint clearances and axis distances at ``ref.q``. When that is the
-    previous iterate, the step to theta can have moved sphere s by at most ``sum_j R_sj |dq_j|``
-    and changed its distance from axis j by at most ``sum_{m>j} R_sm |dq_m|``: the clearances are
-    lowered by ``_LIPSCHITZ`` times the first (a bound for the planner's own field, so the
-    waypoint lookups ``_linearize`` skips with them change nothing) and the distances raised by
-    the second.
+    When the clearances and distances are a previous iterate's (``_Support``), the step to theta
+    can have moved sphere s by at most ``sum_j R_sj |dq_j|`` and changed its distance from axis j
+    by at most ``sum_{m>j} R_sm |dq_m|``: ``_lowered`` lowers the clearances by ``_LIPSCHITZ``
+    times the first (a bound for the planner's own field, so the waypoint lookups ``_linearize``
+    skips with them change nothing) and ``_states_for`` raises the distances by the second.
     """
     b, t, n = theta.shape
-    gap, lever = ref.gap, ref.lever
-    step = (theta[..., :n // 2] - ref.q).abs()
-    if bool(step.any()):
-        gap = gap - _LIPSCHITZ * (step @ batch.lever.mT)
-        lever = lever + _after(batch.lever * step[..., None, :])
     turn = (gp_speed_bound(theta, batch.dt) * batch.dt[:, None, None])[..., None, :]      # (B, T-1, 1, dof)
     lever = torch.minimum(torch.minimum(lever[:, :-1], lever[:, 1:]) + _after(batch.lever * turn), batch.lever)
     travel = (lever * turn).sum(-1)                                                       # D (B, T-1, S)
@@ -650,7 +695,7 @@ def _choose_states(batch: _Batch, theta: Tensor, ref: _Support,
     flat = count.long().flatten()
     total = int(flat.sum())
     if total == 0:
-        return None, spacing, gap
+        return None, spacing
     dev = theta.device
     interval = torch.repeat_interleave(torch.arange(flat.shape[0], device=dev), flat, output_size=total)
     k = torch.arange(1, total + 1, device=dev) - torch.repeat_interleave(flat.cumsum(0) - flat, flat, output_size=total)
@@ -661,11 +706,11 @@ def _choose_states(batch: _Batch, theta: Tensor, ref: _Support,
                         gap[:, 1:].flatten(0, 1)[interval] - (1 - s) * reach) < cfg.epsilon
     rows = act.any(1).nonzero().flatten()
     if rows.numel() == 0:
-        return None, spacing, gap
+        return None, spacing
     interval = interval[rows]
     prob = torch.div(interval, t - 1, rounding_mode="floor")
     state, sphere = act[rows].nonzero().unbind(1)
-    return _Interp(interval, prob, gp_interpolation(s[rows, 0], batch.dt[prob]), share[rows], state, sphere), spacing, gap
+    return _Interp(interval, prob, gp_interpolation(s[rows, 0], batch.dt[prob]), share[rows], state, sphere), spacing
 
 
 def _active_only(robot, batch: _Batch, theta: Tensor, interp: _Interp | None,
@@ -719,87 +764,179 @@ def _interp_collision(batch: _Batch, interp: _Interp, pair: list, ne: NormalEqua
 
 # ------------------------------------------------------------------------------------- solver
 def _solve(robot, batch: _Batch, cfg: PlannerConfig) -> list[PlanResult]:
+    """Gauss-Newton iterations in phases (unless ``interp_from_start``; docs/planner.md):
+    0, the waypoints only, until a stopping rule fires for every problem; then the interpolated
+    states of each are checked, and a problem where they touch, or where their hinges cost more
+    than rel_tol of the total (going on could lower it by more than the stopping rules accept),
+    goes on with them from where it is (1); one that phase 1 leaves in contact starts over from
+    its initialization with them (2). A warm start (``problem.init``), likely near an optimum
+    with interpolated states, has them from its first iteration (2), as every problem has with
+    ``interp_from_start``. Every phase has its own stopping state and ``j_max`` iterations."""
     robot = _robot_like(robot, batch.start.device, batch.start.dtype)
     theta = batch.init
     if cfg.grad_mode == "implicit":
         theta = theta.detach()
+    b, dev = theta.shape[0], theta.device
+    iters = torch.zeros(b, dtype=torch.long, device=dev)
+    reason = torch.zeros(b, dtype=torch.long, device=dev)
+    last_step = theta.new_zeros(b)
+    costs: dict[str, Tensor] = {}     # per problem where its last phase ended: factor costs,
+    clearance, spacing = theta.new_full((b,), math.inf), theta.new_zeros(b)   # clearance, spacing
+    interp_on = torch.full((b,), cfg.interpolate, dtype=torch.bool, device=dev)   # in each one's last phase
+    two_phase = cfg.interpolate and not cfg.interp_from_start and bool(batch.sdf_groups)
+    everyone = torch.ones(b, dtype=torch.bool, device=dev)
+    runs = [(~batch.warm, 0), (batch.warm, 2)] if two_phase else [(everyone, 2 if cfg.interpolate else 0)]
+    with torch.set_grad_enabled(cfg.grad_mode == "unrolled" and torch.is_grad_enabled()):
+        while runs:
+            which, phase = runs.pop(0)
+            rows = which.nonzero().flatten()
+            if rows.numel() == 0:
+                continue
+            sub = batch if rows.numel() == b else _subset(batch, rows.tolist())
+            th, it, why, step, cost = _iterate(robot, sub, theta[rows], cfg, phase)
+            theta, iters, reason, last_step = (theta.index_copy(0, rows, th), iters.index_add(0, rows, it),
+                                               reason.index_copy(0, rows, why), last_step.index_copy(0, rows, step))
+            interp_on = interp_on.index_fill(0, rows, phase > 0)
+            end = _evaluate(robot, sub, th.detach(), cfg)   # the waypoints and the interpolated states
+            for name, c in end.costs.items():
+                costs[name] = costs.get(name, c.new_zeros(b)).index_copy(0, rows, c)
+            clearance, spacing = clearance.index_copy(0, rows, end.clearance), spacing.index_copy(0, rows, end.spacing)
+            if not two_phase or phase == 2 or not sub.sdf_groups:
+                continue
+            if phase == 0:
+                go = (end.between <= 0) | (end.costs["collision_interp"] > cfg.rel_tol * cost)
+            else:   # left in contact (at the waypoints or between): phase 2 from the initialization
+                go = end.clearance <= 0
+                theta = theta.index_copy(0, rows[go], batch.init[rows[go]])
+            runs.append((torch.zeros_like(which).index_fill(0, rows[go], True), phase + 1))
+    if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():
+        theta = _attach_implicit(robot, batch, theta.detach(), cfg, interp_on)
+    return _results(robot, batch, theta, cfg, iters, reason, last_step, costs, clearance, spacing)
+
+
+class _End(NamedTuple):
+    """Where a phase ends: every factor's cost (B,), the interpolated states' as
+    ``collision_interp``; the smallest clearance over the waypoints (all spheres looked up) and
+    the interpolated pairs, over the pairs alone (+inf: none), and the spacing (B,)."""
+
+    costs: dict[str, Tensor]
+    clearance: Tensor
+    between: Tensor
+    spacing: Tensor
+
+
+@torch.no_grad()
+def _evaluate(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig) -> _End:
+    """All factors at ``theta`` with the waypoints looked up exactly, then the interpolated
+    states (every problem's, chosen from those waypoints) checked without their normal equations."""
+    none = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
+    ne, _, clearance, spacing, support = _linearize(robot, batch, theta, cfg, interp_on=none)
+    costs, between = dict(ne.costs), torch.full_like(clearance, math.inf)
+    if support is not None:
+        costs["collision_interp"], between, spacing = _interp_check(robot, batch, theta, support, cfg)
+    return _End(costs, torch.minimum(clearance, between), between, spacing)
+
+
+def _iterate(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig,
+             phase: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """One phase (``_solve``) of Gauss-Newton iterations from ``theta`` for every problem of
+    ``batch``: the interpolated collision states off in phase 0, on otherwise; in phase 1 (going
+    on from a stopped plan) the cost after the first step stands for the ``free_window`` past.
+    Returns theta, the iterations, stop reasons, last full steps and the last linearization's
+    total costs."""
     b = theta.shape[0]
+    dev = theta.device
     r = theta.new_full((b,), cfg.r0)
-    active = torch.ones(b, dtype=torch.bool, device=theta.device)
-    iters = torch.zeros(b, dtype=torch.long, device=theta.device)
-    reason = torch.zeros(b, dtype=torch.long, device=theta.device)  # 0 j_max, 1 conv, 2 coll stall, 3 rel
+    active = torch.ones(b, dtype=torch.bool, device=dev)
+    iters = torch.zeros(b, dtype=torch.long, device=dev)
+    reason = torch.zeros(b, dtype=torch.long, device=dev)  # 0 j_max, 1 conv, 2 coll stall, 3 rel, 4 stationary
     best_coll = theta.new_full((b,), math.inf)
-    since_coll = torch.zeros(b, dtype=torch.long, device=theta.device)
+    since_coll = torch.zeros(b, dtype=torch.long, device=dev)
     window = cfg.rel_window or cfg.patience
     hist = theta.new_full((max(window, cfg.free_window or 0) + 1, b), math.inf)
     last_step = theta.new_zeros(b)
-    check_every = cfg.check_every or (1 if theta.device.type == "cpu" else 5)
-    grad_iters = cfg.grad_mode == "unrolled" and torch.is_grad_enabled()
+    check_every = cfg.check_every or (1 if dev.type == "cpu" else 5)
+    last_cost = theta.new_zeros(b)
     # Stopped problems leave the batch at the next check (their state is written to the outputs,
     # differentiably: a stopped problem's theta no longer changes), so a batch runs at the cost of
     # its live problems.
-    out = None     # [theta, iters, reason, last_step, *prior] of the full batch, once some problem stopped
-    live = torch.arange(b, device=theta.device)
+    out = None     # [theta, iters, reason, last_step, last_cost] of the full batch, once some problem stopped
+    live = torch.arange(b, device=dev)
     sub = batch
     prior = None   # the previous linearization's waypoints: interpolated states in the same FK pass
-    with torch.set_grad_enabled(grad_iters):
-        for j in range(cfg.j_max):
-            ne, coll, clear, _, prior = _linearize(robot, sub, theta, cfg, prior=prior)
-            dd, ll, g = ne.assemble()
-            with torch.no_grad():
-                fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
-            if theta.requires_grad or dd.requires_grad or g.requires_grad:
-                step = -_BlockTriSolve.apply(damp(dd, fac.damping, cfg.damping_mode), ll, g, fac)
-            else:
-                step = -solve(fac, g)
-            rate = torch.where(active, r, torch.zeros_like(r))
-            theta = theta + rate[:, None, None] * step
-            with torch.no_grad():
-                cost = ne.total_cost().detach()
-                coll = coll.detach()
-                touching = clear.detach() < cfg.schedule_margin  # spheres closer than this: hold r
-                full = step.detach().abs().flatten(1).amax(1)
-                last_step = torch.where(active, full, last_step)
-                iters = iters + active.long()
-                improved = coll < best_coll - 1e-12
-                best_coll = torch.minimum(best_coll, coll)
-                since_coll = torch.where(improved, 0, since_coll + 1)
-                hist = torch.cat((hist[1:], cost[None]))
-                old = hist[-1 - window]
-                stationary = full < cfg.step_tol
-                converged = stationary | (~touching & (rate * full < cfg.step_tol))
-                stall = (coll > 0) & (since_coll >= cfg.patience)
-                slow = torch.isfinite(old) & ((old - cost) < cfg.rel_tol * old)
-                if cfg.free_window:
-                    old_f = hist[-1 - cfg.free_window]
-                    slow = slow | ((clear.detach() > 0) & torch.isfinite(old_f)
-                                   & ((old_f - cost) < cfg.rel_tol * old_f))
-                stop = active & (converged | stall | slow)
-                reason = torch.where(stop, torch.where(stationary, 4, torch.where(converged, 1, torch.where(stall, 2, 3))),
-                                     reason)
-                active = active & ~stop
-                r = torch.where(touching, r, (r * cfg.decay).clamp_min(cfg.r_min))
-            if (j + 1) % check_every == 0:
-                n_live = int(active.sum())
-                if n_live == 0:
-                    break
-                if n_live < active.shape[0]:
-                    now = (theta, iters, reason, last_step, *prior)
-                    out = _scatter(out, live, now) if out is not None else list(now)
-                    keep = active.nonzero().flatten()
-                    theta, r, active, iters, reason, best_coll, since_coll, last_step = (
-                        x[keep] for x in (theta, r, active, iters, reason, best_coll, since_coll, last_step))
-                    hist = hist[:, keep]
-                    live = live[keep]
-                    prior = _Support(*(x[keep] for x in prior)) if prior is not None else None
-                    sub = _subset(sub, keep.tolist())
-    if prior is not None:   # (none only with j_max = 0)
-        now = (theta, iters, reason, last_step, *prior)
-        theta, iters, reason, last_step, *ref = _scatter(out, live, now) if out is not None else now
-        prior = _Support(*ref)
-    if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():
-        theta = _attach_implicit(robot, batch, theta.detach(), cfg, prior)
-    return _results(robot, batch, theta, cfg, iters, reason, last_step, prior)
+    for j in range(cfg.j_max):
+        off = None if phase > 0 else torch.zeros(theta.shape[0], dtype=torch.bool, device=dev)
+        ne, coll, clear, _, prior = _linearize(robot, sub, theta, cfg, prior=prior, interp_on=off)
+        dd, ll, g = ne.assemble()
+        with torch.no_grad():
+            fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
+        if theta.requires_grad or dd.requires_grad or g.requires_grad:
+            step = -_BlockTriSolve.apply(damp(dd, fac.damping, cfg.damping_mode), ll, g, fac)
+        else:
+            step = -solve(fac, g)
+        rate = torch.where(active, r, torch.zeros_like(r))
+        theta = theta + rate[:, None, None] * step
+        with torch.no_grad():
+            cost = ne.total_cost().detach()
+            coll = coll.detach()
+            touching = clear.detach() < cfg.schedule_margin  # spheres closer than this: hold r
+            full = step.detach().abs().flatten(1).amax(1)
+            last_step = torch.where(active, full, last_step)
+            last_cost = torch.where(active, cost, last_cost)
+            iters = iters + active.long()
+            improved = coll < best_coll - 1e-12
+            best_coll = torch.minimum(best_coll, coll)
+            since_coll = torch.where(improved, 0, since_coll + 1)
+            hist = torch.cat((hist[1:], cost[None]))
+            if phase == 1 and j == 1 and cfg.free_window:   # the cost after the phase's first step stands for its past
+                hist[-cfg.free_window:] = cost
+            old = hist[-1 - window]
+            stationary = full < cfg.step_tol
+            converged = stationary | (~touching & (rate * full < cfg.step_tol))
+            stall = (coll > 0) & (since_coll >= cfg.patience)
+            slow = torch.isfinite(old) & ((old - cost) < cfg.rel_tol * old)
+            if cfg.free_window:
+                old_f = hist[-1 - cfg.free_window]
+                slow = slow | ((clear.detach() > 0) & torch.isfinite(old_f)
+                               & ((old_f - cost) < cfg.rel_tol * old_f))
+            stop = active & (converged | stall | slow)
+            reason = torch.where(stop, torch.where(stationary, 4, torch.where(converged, 1, torch.where(stall, 2, 3))),
+                                 reason)
+            active = active & ~stop
+            r = torch.where(touching, r, (r * cfg.decay).clamp_min(cfg.r_min))
+        if (j + 1) % check_every == 0:
+            n_live = int(active.sum())
+            if n_live == 0:
+                break
+            if n_live < active.shape[0]:
+                now = (theta, iters, reason, last_step, last_cost)
+                out = _scatter(out, live, now) if out is not None else list(now)
+                keep = active.nonzero().flatten()
+                theta, r, active, iters, reason, best_coll, since_coll, last_step, last_cost = (
+                    x[keep] for x in (theta, r, active, iters, reason, best_coll, since_coll, last_step, last_cost))
+                hist = hist[:, keep]
+                live = live[keep]
+                prior = _Support(*(x[keep] for x in prior)) if prior is not None else None
+                sub = _subset(sub, keep.tolist())
+    now = (theta, iters, reason, last_step, last_cost)
+    return tuple(_scatter(out, live, now)) if out is not None else now
+
+
+@torch.no_grad()
+def _interp_check(robot, batch: _Batch, theta: Tensor, ref: _Support, cfg: PlannerConfig,
+                  which: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """The interpolated collision factors at ``theta`` for the problems ``which`` (None: all),
+    evaluated only: their cost (B,), the smallest clearance over their (state, sphere) pairs (B,;
+    +inf where none) and the spacing (B,), the states chosen from ``ref`` as ``_linearize`` does."""
+    b = theta.shape[0]
+    interp, spacing = _states_for(batch, theta, _lowered(batch, theta, ref), ref, cfg, which)
+    if interp is None:
+        return theta.new_zeros(b), theta.new_full((b,), math.inf), spacing
+    pair = _geometry(robot, batch, None, theta, interp, cfg)[2]
+    h = (cfg.epsilon + batch.sphere_layout[2][interp.sphere] - pair[3]).clamp_min(0.0)
+    w = interp.share[interp.state] / cfg.sigma_obs**2
+    cost = theta.new_zeros(b).index_add(0, interp.prob[interp.state], 0.5 * w * h * h)
+    return cost, _interp_collision(batch, interp, pair, None, cfg)[1], spacing
 
 
 def _scatter(out: list, live: Tensor, vals: tuple) -> list:
@@ -818,17 +955,19 @@ def _subset(batch: _Batch, keep: list[int]) -> _Batch:
                   batch.goal_pose[k], batch.has_pose[k], batch.demo[k], batch.has_demo[k], batch.phi[k],
                   batch.qinv[k], batch.dt[k], [g for g in groups if g[2]], batch.has_sdf[k], batch.attachment,
                   batch.moving, batch.init[k], sphere_layout=batch.sphere_layout, joint_mask=batch.joint_mask,
-                  lever=batch.lever, inputs=batch.inputs)
+                  lever=batch.lever, warm=batch.warm[k], inputs=batch.inputs)
 
 
-def _attach_implicit(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, prior: _Support | None) -> Tensor:
+def _attach_implicit(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, interp_on: Tensor) -> Tensor:
     """theta* with the implicit-function gradient ``d theta*/dx = -A^-1 dg/dx`` attached.
 
     ``g(theta*, x) = K^-1(theta* - mu) + H^T W h`` is the optimality residual; its Jacobian in theta
     is approximated by the Gauss-Newton matrix ``A`` already used by the solver, so the backward
     pass is one solve with the same block factorization. The value returned is exactly theta*.
+    The residual is that of the objective each problem was last optimized on: with the
+    interpolated factors where they were on (``interp_on``), without where it stopped before.
     """
-    ne = _linearize(robot, batch, theta, cfg, prior=prior).ne
+    ne = _linearize(robot, batch, theta, cfg, interp_on=interp_on).ne
     dd, ll, g = ne.assemble()
     fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
     s = -_BlockTriSolve.apply(damp(dd.detach(), fac.damping, cfg.damping_mode), ll.detach(), g, fac)
@@ -836,18 +975,18 @@ def _attach_implicit(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, pr
 
 
 def _results(robot, batch: _Batch, theta: Tensor, cfg: PlannerConfig, iters: Tensor, reason: Tensor,
-             last_step: Tensor, prior: _Support | None) -> list[PlanResult]:
+             last_step: Tensor, costs: dict[str, Tensor], clearance: Tensor, spacing: Tensor) -> list[PlanResult]:
+    """The plans, with the costs, clearances and spacings ``_evaluate`` gave where they ended."""
     names = {0: "j_max", 1: "step below tolerance", 2: "collision error stalled",
              3: "total error decrease below rel_tol", 4: "converged"}
     d = theta.shape[-1] // 2
     with torch.no_grad():
-        ne, coll, clearance, spacing, _ = _linearize(robot, batch, theta.detach(), cfg, prior=prior, prune=False)
         q_end = theta[:, -1, :d].detach()
         pose = robot.tcp_pose(q_end)
         pos_err = (pose[:, :3, 3] - batch.goal_pose[:, :3, 3]).norm(dim=-1)
         rot_err = so3_log(batch.goal_pose[:, :3, :3].mT @ pose[:, :3, :3]).norm(dim=-1)
         joint_err = (q_end - batch.goal_q).abs().amax(-1)
-        costs = {k: v.tolist() for k, v in ne.costs.items()}
+        costs = {k: v.tolist() for k, v in costs.items()}
     out = []
     for k in range(theta.shape[0]):
         goal_err = ({"position": pos_err[k].item(), "rotation": rot_err[k].item()} if batch.has_pose[k] > 0
