@@ -55,3 +55,16 @@ def no_third_party_plugins(monkeypatch: pytest.MonkeyPatch):
     plugins.get_plugin_manager.cache_clear()
     yield
     plugins.get_plugin_manager.cache_clear()
+
+
+@pytest.fixture(scope="module")
+def float64():
+    """float64 as torch's default dtype for one module (``usefixtures`` it per module), restored
+    after: set at import, it would leak into every later module and make in-process results
+    differ from those of Ray workers, which start with float32."""
+    import torch
+
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)

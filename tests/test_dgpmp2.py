@@ -12,9 +12,9 @@ from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, make_pose
 from spidp.planner.sdf import SDF
 
-torch.set_default_dtype(torch.float64)
-START = torch.tensor([0.0, -1.5, 1.5, -1.5, -1.5, 0.0])
-GOAL = torch.tensor([1.5, -1.2, 1.2, -1.5, -1.5, 0.0])
+pytestmark = pytest.mark.usefixtures("float64")
+START = torch.tensor([0.0, -1.5, 1.5, -1.5, -1.5, 0.0], dtype=torch.float64)
+GOAL = torch.tensor([1.5, -1.2, 1.2, -1.5, -1.5, 0.0], dtype=torch.float64)
 # Tight schedule for known answers and gradients: full Gauss-Newton steps, no decay.
 TIGHT = PlannerConfig(r0=0.5, decay=1.0, step_tol=1e-9, rel_tol=0.0, j_max=100, patience=200, free_window=None)
 

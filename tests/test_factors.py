@@ -1,4 +1,5 @@
 """Each factor's Jacobian against central finite differences or autograd (float64)."""
+import pytest
 import torch
 
 from spidp.planner.factors import (NormalEquations, collision_error, gp_matrices, gp_prior_error,
@@ -6,7 +7,7 @@ from spidp.planner.factors import (NormalEquations, collision_error, gp_matrices
 from spidp.planner.blocktri import dense_from_blocks
 from spidp.planner.lie import so3_exp, so3_log
 
-torch.set_default_dtype(torch.float64)
+pytestmark = pytest.mark.usefixtures("float64")
 DOF = 3
 
 
