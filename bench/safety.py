@@ -78,12 +78,14 @@ def _held(rng: np.random.Generator) -> tuple[Attachment | None, str]:
     return Attachment.box("box", (0.06, 0.04, 0.08), offset=(0.0, 0.0, 0.04)), "box"
 
 
-def _ik_free(robot: Robot, scene: Scene, attachment, xyz, yaw: float) -> torch.Tensor | None:
-    """A collision-free configuration with the tool pointing down at ``xyz``, or None."""
+def _ik_free(robot: Robot, scene: Scene, attachment, xyz, yaw: float,
+             seed: torch.Tensor = SEED_Q) -> torch.Tensor | None:
+    """A collision-free configuration with the tool pointing down at ``xyz`` (the solution nearest
+    ``seed``), or None."""
     pose = np.eye(4)
     pose[:3, :3] = rotvec_to_matrix([math.pi, 0.0, 0.0]) @ rotvec_to_matrix([0.0, 0.0, yaw])
     pose[:3, 3] = xyz
-    q, ok = robot.inverse_kinematics(torch.from_numpy(pose), SEED_Q)
+    q, ok = robot.inverse_kinematics(torch.from_numpy(pose), seed)
     if not bool(ok):
         return None
     clearance = Clearance(robot, scene, attachment)(q[None].numpy())[0]
@@ -91,7 +93,11 @@ def _ik_free(robot: Robot, scene: Scene, attachment, xyz, yaw: float) -> torch.T
 
 
 def _across(kind: str, obstacles: list[Obstacle], rng, tries: int = 200) -> Problem | None:
-    """Start and goal on either side of the plane y = 0 (where the wall stands)."""
+    """Start and goal on either side of the plane y = 0 (where the wall stands). The goal is the
+    IK solution nearest the start: nearest ``SEED_Q`` it can lie on the start's branch with the
+    shoulder pan a full turn away (-5 rad instead of +1.3), and then the joint line swings the arm
+    round the back, where the upper arm's shoulder-side sphere (0.227-0.236 m from the base axis
+    at any shoulder lift, 0.06-0.15 m high) cannot pass the wall's end at x = 0.225 m: no plan."""
     for _ in range(tries):
         robot, _ = _tool_robot(rng)
         attachment, _ = _held(rng)
@@ -99,8 +105,8 @@ def _across(kind: str, obstacles: list[Obstacle], rng, tries: int = 200) -> Prob
         x = rng.uniform(0.35, 0.55)
         z = rng.uniform(0.12, 0.22)
         a = _ik_free(robot, scene, attachment, (x, -rng.uniform(0.18, 0.3), z), rng.uniform(-0.5, 0.5))
-        b = _ik_free(robot, scene, attachment, (x + rng.uniform(-0.05, 0.05), rng.uniform(0.18, 0.3), z),
-                     rng.uniform(-0.5, 0.5))
+        xyz_b, yaw_b = (x + rng.uniform(-0.05, 0.05), rng.uniform(0.18, 0.3), z), rng.uniform(-0.5, 0.5)
+        b = None if a is None else _ik_free(robot, scene, attachment, xyz_b, yaw_b, seed=a)
         if a is not None and b is not None:
             return Problem(kind, scene, robot, attachment, a, b)
     return None

@@ -3,7 +3,8 @@
 The batch: every shipped example (examples/*.spi, examples/*.script), the engine-block program
 (bench/experiments/data/engine_block.spi) and the variants of bench/tuning.py (the engine-block
 program with three other initial-value seeds, the examples with moved targets), each with the
-config next to it, ``--iterations`` SPI-DP iterations, nothing written. ``--jobs 1`` runs them in
+config next to it, with the SPI-DP iterations of that config (20-30: what ``spidp-transpile``
+would run; ``--iterations N`` for all), nothing written. ``--jobs 1`` runs them in
 this process (``spidp.app.batch.run_serial``), ``--jobs 2`` as Ray tasks on a local Ray that
 spidp starts and stops (``spidp.app.scale.run_on_ray``; its start and stop are part of the wall
 time, and measured alone too). Before either, every scene's SDF is built into the on-disk cache
@@ -39,7 +40,7 @@ def batch_programs() -> list[Path]:
     return tuning.shipped_programs() + [p for p, _ in tuning.variants()]
 
 
-def run(paths: list[Path], jobs: int, iterations: int) -> dict:
+def run(paths: list[Path], jobs: int, iterations: int | None) -> dict:
     from spidp.app import batch
     from spidp.app.job import JobOptions
 
@@ -89,11 +90,11 @@ def ray_start_stop(jobs: int) -> float:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--iterations", type=int, default=None, help="SPI-DP iterations per program (default 10)")
+    ap.add_argument("--iterations", type=int, default=None, help="SPI-DP iterations per program (default: each program's config)")
     ap.add_argument("--repeats", type=int, default=1, help="alternate serial and Ray runs R times (medians)")
     ap.add_argument("--workers", type=int, default=2, help="Ray workers of the parallel run (default 2)")
     args = ap.parse_args(argv)
-    iterations = args.iterations or 10
+    iterations = args.iterations
 
     import torch  # noqa: F401  (imported before timing, as both runs need it)
 

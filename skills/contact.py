@@ -198,7 +198,8 @@ class Place(ShadowSkill):
         travel = (target[:, :3, 3] - tcp0[:, :3, 3]).norm(dim=-1)
         accel = float(ctx.task.get("place_acceleration", PLACE_ACCELERATION))
         t_move = trapezoid_duration(travel, speed, ctx.tensor(accel).expand(k))
-        gap = self.support_gap(target, state, ctx).clamp_min(0.0)
+        clearance = self.support_gap(target, state, ctx)   # < 0: the object is inside the support
+        gap = clearance.clamp_min(0.0)
         duration = t_move + gap / speed + float(task_value(ctx, "place_settle"))
         success = _band(force, float(task_value(ctx, "place_force_min")), float(task_value(ctx, "place_force_max")), 1.0)
         contact = target.clone()
@@ -217,4 +218,6 @@ class Place(ShadowSkill):
         wrench[:, -1, 2] = force
         return SkillOutput(q=q, tcp=ctx.robot.tcp_pose(q), wrench=wrench, duration=duration, success=success,
                            end=RobotState(q_c, state.attachment, state.holding),
-                           terms={"contact_force": force, "place_gap": gap})
+                           # the motion to the target must not end in the support: the clearance objective
+                           # keeps the held object [task] clearance_margin above it there
+                           terms={"contact_force": force, "place_gap": gap, "clearance": clearance})

@@ -380,6 +380,20 @@ def test_place_without_sdf_gradients_and_height_above_support_z():
     assert ROBOT.tcp_pose(out.end.q)[:, 2, 3].tolist() == pytest.approx([0.05, 0.05], abs=1e-5)
 
 
+def test_place_target_inside_the_support_is_a_clearance_shortfall():
+    """A target that puts the object into the support is not a zero gap to the clearance
+    objective: the motion to it would end in the table, which the output check refuses."""
+    from spidp.shadow.objectives import clearance
+    from spidp.shadow.program import ProgramTrajectory
+
+    out = place([0.03, 0.20], c=ctx(support_z=0.05))
+    assert out.terms["place_gap"].tolist() == pytest.approx([0.0, 0.15], abs=1e-6)
+    assert out.terms["clearance"].tolist() == pytest.approx([-0.02, 0.15], abs=1e-6)
+    traj = ProgramTrajectory(segments=[out], statements=[], starts=out.duration.new_zeros(2, 1),
+                             durations=out.duration[:, None])
+    assert clearance(traj, ctx(clearance_margin=0.01)).tolist() == pytest.approx([0.03 ** 2, 0.0], abs=1e-9)
+
+
 def test_place_force_band():
     out = place([0.2, 0.2], force=(1.0, 10.0))
     assert float(out.success[0]) < 0.5 < 0.99 < float(out.success[1])

@@ -16,7 +16,7 @@ DESCRIPTIONS = {
     "success": "-log of the predicted program success (each statement's success once)",
     "path_length": "summed TCP displacement (m)",
     "force_limit": "squared excess of contact forces over [task] force_limit",
-    "clearance": "squared shortfall of planned clearance under [task] clearance_margin",
+    "clearance": "squared shortfall of planned clearance (and of a held object above its support at a Place target) under [task] clearance_margin",
     "demonstration": "squared TCP distance of planned motions from their demonstration",
 }
 

@@ -58,7 +58,8 @@ def force_limit(traj: ProgramTrajectory, ctx: SkillContext) -> Tensor:
 
 
 def clearance(traj: ProgramTrajectory, ctx: SkillContext) -> Tensor:
-    """Squared shortfall (m^2) of the planned motions' clearance under ``[task] clearance_margin``."""
+    """Squared shortfall (m^2) under ``[task] clearance_margin`` of every clearance a skill reports:
+    the planned motions', and the held object's above the support at a Place target."""
     margin = float(ctx.task.get("clearance_margin", 0.01))
     out = traj.durations.new_zeros(traj.durations.shape[0])
     for s in traj.segments:
