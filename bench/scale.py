@@ -18,6 +18,10 @@ Ray worker's is its own peak, from each outcome. This process's CPU seconds per 
 printed for each run: above 1, the serial run already kept both cores busy part of the time. The load average is printed before and after
 each run: on a shared machine, other work takes cores from both.
 
+After each Ray run the same batch runs in ``--workers`` plain Python processes at once, no Ray
+(``plain_processes``): the speed-up this machine gives two busy processes at all, so the Ray
+figure can be read against it.
+
     .venv/bin/python bench/scale.py [--iterations N] [--repeats R] [--workers N]
 """
 from __future__ import annotations
@@ -79,6 +83,31 @@ def run(paths: list[Path], jobs: int, iterations: int | None) -> dict:
             "load_before": load, "load_after": os.getloadavg()[0]}
 
 
+def plain_processes(paths: list[Path], workers: int, iterations: int | None) -> float:
+    """Wall time of ``workers`` independent Python processes (no Ray), process i running every
+    workers-th program serially: what this machine gives two busy processes, the ceiling for
+    any scheduler (their start, imports included, is in the time as Ray's is)."""
+    import subprocess
+
+    extra = [] if iterations is None else ["--iterations", str(iterations)]
+    t0 = time.perf_counter()
+    procs = [subprocess.Popen([sys.executable, __file__, "--part", f"{i}/{workers}", *extra]) for i in range(workers)]
+    if any(p.wait() for p in procs):
+        raise SystemExit("a plain process failed")
+    return time.perf_counter() - t0
+
+
+def run_part(part: str, iterations: int | None) -> None:
+    """``--part I/N``: programs I, I+N, ... in this process (``plain_processes``)."""
+    from spidp.app import batch
+    from spidp.app.job import JobOptions
+
+    i, n = (int(x) for x in part.split("/"))
+    base = JobOptions(iterations=iterations, write_program=False)
+    batch.run_serial(batch_programs()[i::n], lambda p: batch.options_for(p, base, several=True), False,
+                     lambda o: None)
+
+
 def ray_start_stop(jobs: int) -> float:
     """Wall time of starting and stopping the local Ray with no task (what ``--jobs N`` adds)."""
     from spidp.app.scale import run_on_ray
@@ -93,8 +122,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--iterations", type=int, default=None, help="SPI-DP iterations per program (default: each program's config)")
     ap.add_argument("--repeats", type=int, default=1, help="alternate serial and Ray runs R times (medians)")
     ap.add_argument("--workers", type=int, default=2, help="Ray workers of the parallel run (default 2)")
+    ap.add_argument("--part", default=None, help=argparse.SUPPRESS)   # one plain process's share
     args = ap.parse_args(argv)
     iterations = args.iterations
+    if args.part:
+        run_part(args.part, iterations)
+        return {}
 
     import torch  # noqa: F401  (imported before timing, as both runs need it)
 
@@ -106,21 +139,27 @@ def main(argv=None) -> dict:
     prebuild_scenes(paths, lambda p: batch.options_for(p, JobOptions(), several=True))
     overhead = ray_start_stop(args.workers)
     runs: dict[int, list[dict]] = {1: [], args.workers: []}
+    plain: list[float] = []
     for _ in range(args.repeats):
         for jobs in (1, args.workers):
             r = run(paths, jobs, iterations)
             runs[jobs].append(r)
+            if jobs == args.workers:
+                plain.append(plain_processes(paths, args.workers, iterations))
+                print(f"{args.workers} plain processes (no Ray): {plain[-1]:.1f} s")
             print(f"--jobs {jobs}: {len(paths)} programs in {r['wall_s']:.1f} s = "
                   f"{r['programs_per_minute']:.2f} programs/min, peak {r['peak_rss_mb_per_worker']:.0f} MB "
                   f"per worker, this process {r['driver_cpu_per_wall']:.2f} CPU s per s, "
                   f"load {r['load_before']:.1f} -> {r['load_after']:.1f}")
     serial = statistics.median(r["wall_s"] for r in runs[1])
     parallel = statistics.median(r["wall_s"] for r in runs[args.workers])
+    ceiling = serial / statistics.median(plain)
     same = all(r["objectives"] == runs[1][0]["objectives"] for rs in runs.values() for r in rs)
     summary = {"bench": "scale", "programs": [str(p.relative_to(ROOT)) for p in paths],
                "iterations": iterations, "repeats": args.repeats, "cpu_count": os.cpu_count(),
                "workers": args.workers, "ray_start_stop_s": overhead,
                "serial_wall_s": serial, "parallel_wall_s": parallel, "speedup": serial / parallel,
+               "plain_processes_wall_s": statistics.median(plain), "plain_processes_speedup": ceiling,
                "programs_per_minute": {"1": 60.0 * len(paths) / serial,
                                        str(args.workers): 60.0 * len(paths) / parallel},
                "peak_rss_mb_per_worker": {"1": max(r["peak_rss_mb_per_worker"] for r in runs[1]),
@@ -128,7 +167,7 @@ def main(argv=None) -> dict:
                                                                  for r in runs[args.workers])},
                "same_results": same, "runs": runs}
     print(f"speed-up with {args.workers} workers: {summary['speedup']:.2f}x (Ray start and stop alone: "
-          f"{overhead:.1f} s); same results: {same}")
+          f"{overhead:.1f} s); {args.workers} plain processes without Ray: {ceiling:.2f}x; same results: {same}")
     print(json.dumps(summary))
     return summary
 

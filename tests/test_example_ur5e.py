@@ -8,17 +8,10 @@ import json
 import shutil
 from pathlib import Path
 
-import pytest
 
-from spidp.params.schema import SCHEMA
 from spidp.testing import run_cli
 
 EXAMPLES = Path(__file__).parents[1] / "examples"
-
-pytestmark = pytest.mark.skipif("model" not in (SCHEMA.get("robot") or {}),
-                                reason="the config does not know [robot] model yet (issue 10: the arm is chosen "
-                                       "by name in the job layer)")
-
 
 def test_ur5e_export_is_optimized_and_planned_for_the_ur5e(tmp_path: Path) -> None:
     for name in ("ur5e_pick_place.script", "ur5e_pick_place.script.toml"):
