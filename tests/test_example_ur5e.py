@@ -8,7 +8,6 @@ import json
 import shutil
 from pathlib import Path
 
-
 from spidp.testing import run_cli
 
 EXAMPLES = Path(__file__).parents[1] / "examples"
