@@ -98,8 +98,9 @@ def test_ray_tasks_give_the_serial_results(eb, work, serial):
 
 def test_main_example_searches_on_the_part_and_plans_around_the_fixture():
     """examples/peg_in_hole.spi (the README's main example) through bench/experiments/run_example.py's
-    runner: as written, its transfer hits the fixture post; optimized (2 iterations here), the output
-    has a via-point block and finds the hole on both judges."""
+    runner: as written, its transfer hits the fixture post; with its values fixed it transpiles (the
+    "planned only" row); optimized (2 iterations here), the output has a via-point block and finds
+    the hole on both judges."""
     import spidp
 
     ex = runpy.run_path(str(ROOT / "bench" / "experiments" / "run_example.py"), run_name="run_example_lib")
@@ -107,6 +108,10 @@ def test_main_example_searches_on_the_part_and_plans_around_the_fixture():
     job = spidp.load_job(program, spidp.JobOptions(config=config, iterations=2, write_program=False))
     text = job.optimize().text
     assert text.count("# >>> spidp:plan:MoveArm[2]") == 1 and "# via joints(" in text
+    # with its values fixed, the input passes the output check too (its transfer planned)
+    fixed = spidp.load_job(program, spidp.JobOptions(config=config, write_program=False),
+                           text=ex["_FREE"].sub("#", program.read_text())).optimize()
+    assert all(m.ok for m in fixed.motions)
     written = ex["run"]("as written", program.read_text(), job, "kinematic", 1)
     assert written["success"] == 0 and any("fixture" in f for f in written["failures"])
     for judge in ("kinematic", "mujoco"):
