@@ -68,3 +68,18 @@ def float64():
     torch.set_default_dtype(torch.float64)
     yield
     torch.set_default_dtype(previous)
+
+
+_TINY_SCRIPT = """def prog():
+  movej([0, -1.5708, 1.5708, -1.5708, -1.5708, 0], a=1.4, v=1.05)
+  movel(p[{x}, -.3, .3, 0, 3.1416, 0], a=0.5, v=0.1)   # spidp: free movel[1].v bounds=[0.05, 0.8]
+  sleep(0.2)
+end
+"""
+
+
+@pytest.fixture
+def tiny_script() -> Callable[[str], str]:
+    """A tiny URScript program with one free speed, its movel's x filled in (``tiny_script(".30")``):
+    a batch of quick, distinct programs for the batch, Ray and tuning tests."""
+    return lambda x: _TINY_SCRIPT.format(x=x)

@@ -16,20 +16,13 @@ from spidp.testing import run_cli
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'spidp[ray]')")
 pytestmark = pytest.mark.usefixtures("no_third_party_plugins")
 
-PROGRAM = """def prog():
-  movej([0, -1.5708, 1.5708, -1.5708, -1.5708, 0], a=1.4, v=1.05)
-  movel(p[{x}, -.3, .3, 0, 3.1416, 0], a=0.5, v=0.1)   # spidp: free movel[1].v bounds=[0.05, 0.8]
-  sleep(0.2)
-end
-"""
-
 
 @pytest.fixture
-def programs(tmp_path: Path) -> list[Path]:
+def programs(tmp_path: Path, tiny_script) -> list[Path]:
     paths = []
     for i, x in enumerate((".30", ".32", ".34")):
         path = tmp_path / f"p{i}.script"
-        path.write_text(PROGRAM.format(x=x))
+        path.write_text(tiny_script(x))
         paths.append(path)
     (tmp_path / "broken.script").write_text("def prog():\n  movej([0, -1.57, 1.57, -1.57, -1.57, 0]\nend\n")
     return paths

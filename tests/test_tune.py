@@ -11,20 +11,13 @@ from spidp.testing import run_cli
 
 pytestmark = pytest.mark.usefixtures("no_third_party_plugins")
 
-PROGRAM = """def prog():
-  movej([0, -1.5708, 1.5708, -1.5708, -1.5708, 0], a=1.4, v=1.05)
-  movel(p[{x}, -.3, .3, 0, 3.1416, 0], a=0.5, v=0.1)   # spidp: free movel[1].v bounds=[0.05, 0.8]
-  sleep(0.2)
-end
-"""
-
 
 @pytest.fixture
-def programs(tmp_path: Path) -> list[Path]:
+def programs(tmp_path: Path, tiny_script) -> list[Path]:
     paths = []
     for i, x in enumerate((".30", ".34")):
         path = tmp_path / f"p{i}.script"
-        path.write_text(PROGRAM.format(x=x))
+        path.write_text(tiny_script(x))
         paths.append(path)
     return paths
 
@@ -107,7 +100,7 @@ def test_bad_options_are_usage_errors(programs, tmp_path, extra, message):
     assert not (tmp_path / "t.toml").exists()
 
 
-def test_bad_inputs_are_located_errors_and_nothing_is_written(programs, tmp_path):
+def test_bad_inputs_are_located_errors_and_nothing_is_written(programs, tmp_path, tiny_script):
     out = tmp_path / "t.toml"
     broken = tmp_path / "broken.script"
     broken.write_text("def prog():\n  movej([0, -1.57, 1.57, -1.57, -1.57, 0]\nend\n")
@@ -125,13 +118,13 @@ def test_bad_inputs_are_located_errors_and_nothing_is_written(programs, tmp_path
                                 + ([] if "--out" in args else ["--out", str(out)]))
         assert code == 2 and message in err, (args, err)
         assert "Traceback" not in err and not out.exists()
-    assert programs[1].read_text() == PROGRAM.format(x=".34") and config.read_text() == "[optimizer]\nlr = 0.05\n"
+    assert programs[1].read_text() == tiny_script(".34") and config.read_text() == "[optimizer]\nlr = 0.05\n"
 
 
-def test_all_failing_or_interrupted_runs_write_nothing(programs, tmp_path, monkeypatch):
+def test_all_failing_or_interrupted_runs_write_nothing(programs, tmp_path, monkeypatch, tiny_script):
     out = tmp_path / "t.toml"
     far = tmp_path / "far.script"                   # loads, but the target is out of reach
-    far.write_text(PROGRAM.format(x="5.0"))
+    far.write_text(tiny_script("5.0"))
     code, _, err = run_tune([str(far), "--trials", "1", "--iterations", "1", "--out", str(out)])
     assert code == 3 and "no setting gave a result on any program" in err and not out.exists()
 

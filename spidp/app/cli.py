@@ -15,13 +15,12 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 from spidp import __version__
-from spidp.lang.diagnostics import SpidpError
+from spidp.lang.diagnostics import EXIT_INTERRUPTED, SpidpError
 
 PROG = "spidp-transpile"
-EXIT_INTERRUPTED = 130
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,12 +34,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-o", "--output", metavar="OUT",
                         help="where to write the result (default: PROG with an '.optimized' "
                              "infix, e.g. prog.optimized.script); one program only")
-    parser.add_argument("--jobs", type=_int_at_least(1), default=1, metavar="N",
+    parser.add_argument("--jobs", type=int_at_least(1), default=1, metavar="N",
                         help="run the programs as Ray tasks on N workers (default 1: in this process)")
     parser.add_argument("--ray-address", metavar="ADDRESS", default=os.environ.get("RAY_ADDRESS"),
                         help="run on an existing Ray cluster (default: $RAY_ADDRESS; else a local "
                              "Ray that spidp starts and stops)")
-    parser.add_argument("--iterations", type=_int_at_least(0), default=None, metavar="N",
+    parser.add_argument("--iterations", type=int_at_least(0), default=None, metavar="N",
                         help="SPI-DP iterations (default: [optimizer] iterations of the config, else 50; "
                              "0 writes the program unchanged)")
     parser.add_argument("--objective", action="append", default=[], metavar="NAME=WEIGHT",
@@ -50,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--robot", metavar="MODEL",
                         help="the arm: ur3, ur5, ur10, ur3e, ur5e, ur10e, ur16e, ur20, ur30 "
                              "(default: [robot] model of the config or the scene, else ur5)")
-    parser.add_argument("--starts", type=_int_at_least(1), default=None, metavar="K",
+    parser.add_argument("--starts", type=int_at_least(1), default=None, metavar="K",
                         help="multi-start: optimize K initializations as one batch, keep the best")
     parser.add_argument("--seed", type=int, default=None, help="random seed (multi-start, task samples)")
     parser.add_argument("--lr", type=_positive_float, default=None, help="Adam learning rate in normalized units")
@@ -88,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _int_at_least(lo: int):
+def int_at_least(lo: int):
     def parse(text: str) -> int:
         try:
             value = int(text)
@@ -131,15 +130,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("the following arguments are required: PROG")
     if args.no_config and args.config:
         parser.error("--config and --no-config exclude each other")
+    return run_command(PROG, lambda: _run(args))
+
+
+def run_command(prog: str, body: Callable[[], int]) -> int:
+    """A console command's body and how it ends: a ``SpidpError`` is its rendered message and exit
+    code, Ctrl-C exit 130 with nothing written, a reader that left (``... | head``) a quiet stop."""
     try:
-        return _run(args)
+        return body()
     except SpidpError as err:
         print(err.render(), file=sys.stderr)
         return err.exit_code
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; nothing was written", file=sys.stderr)
+        print(f"{prog}: interrupted; nothing was written", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except BrokenPipeError:  # `spidp-transpile ... | head`: the reader left; stop quietly
+    except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
 

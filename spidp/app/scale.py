@@ -30,10 +30,9 @@ from typing import Any, Callable
 
 from spidp.app.batch import Outcome, commit_outcome, run_program
 from spidp.app.job import JobOptions
-from spidp.lang.diagnostics import SpidpError
+from spidp.lang.diagnostics import EXIT_INTERRUPTED, SpidpError
 
 EXIT_WORKER_DIED = 1
-EXIT_INTERRUPTED = 130
 MAX_RETRIES = 2
 Runner = Callable[[Path, JobOptions, bool], Outcome]
 

@@ -38,11 +38,11 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from spidp.app.batch import Outcome, config_for, expand, run_program
+from spidp.app.cli import int_at_least, run_command
 from spidp.app.job import JobOptions
-from spidp.lang.diagnostics import ConfigError, InfeasibleError, SpidpError
+from spidp.lang.diagnostics import EXIT_INTERRUPTED, ConfigError, InfeasibleError
 
 PROG = "spidp-tune"
-EXIT_INTERRUPTED = 130
 PENALTY = 10.0          # score of a failed or not collision-free program (the defaults score 0)
 ETA = 3                 # successive halving keeps 1/ETA of the settings per rung, with ETA x iterations
 MIN_ITERATIONS = 2      # the first rung's iterations are never fewer
@@ -355,22 +355,20 @@ def _progress(o: Outcome) -> str:
 
 # ---------------------------------------------------------------- command line
 def build_parser() -> argparse.ArgumentParser:
-    from spidp.app.cli import _int_at_least
-
     parser = argparse.ArgumentParser(
         prog=PROG, description="Search the optimizer and planner settings over a set of programs and write "
                                "the best as a settings file for spidp-transpile --settings.")
     parser.add_argument("programs", metavar="PROG", nargs="+",
                         help="the programs to tune on: files, folders or globs (each with its config next to it)")
-    parser.add_argument("--trials", type=_int_at_least(1), required=True, metavar="K",
+    parser.add_argument("--trials", type=int_at_least(1), required=True, metavar="K",
                         help="random settings to try (besides the programs' own settings)")
-    parser.add_argument("--iterations", type=_int_at_least(1), default=30, metavar="N",
+    parser.add_argument("--iterations", type=int_at_least(1), default=30, metavar="N",
                         help="SPI-DP iterations of the full budget (default 30)")
     parser.add_argument("--method", choices=("halving", "random"), default="halving",
                         help="halving: successive halving over iterations (default); random: every trial "
                              "with the full budget")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sampled settings (default 0)")
-    parser.add_argument("--jobs", type=_int_at_least(1), default=1, metavar="N",
+    parser.add_argument("--jobs", type=int_at_least(1), default=1, metavar="N",
                         help="run the jobs as Ray tasks on N workers (default 1: in this process)")
     parser.add_argument("--ray-address", metavar="ADDRESS", default=os.environ.get("RAY_ADDRESS"),
                         help="run on an existing Ray cluster (default: $RAY_ADDRESS)")
@@ -386,23 +384,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # even when started with SIGINT ignored
     try:
-        programs, holdout, out = _checked(args)
-        result = tune(programs, args.trials, iterations=args.iterations, seed=args.seed, jobs=args.jobs,
-                      address=args.ray_address, holdout=holdout, method=args.method,
-                      done=lambda line: print(line, file=sys.stderr))
-        from spidp.app.outputs import commit
-        commit({out: result.file_text().encode("utf-8")})
-        print(result.table())
-        print(f"wrote {out} ({result.best.label}: {result.best.describe()})")
-        return 0
-    except SpidpError as err:
-        print(err.render(), file=sys.stderr)
-        return err.exit_code
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; nothing was written", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return run_command(PROG, lambda: _tune_and_write(args))
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def _tune_and_write(args: argparse.Namespace) -> int:
+    programs, holdout, out = _checked(args)
+    result = tune(programs, args.trials, iterations=args.iterations, seed=args.seed, jobs=args.jobs,
+                  address=args.ray_address, holdout=holdout, method=args.method,
+                  done=lambda line: print(line, file=sys.stderr))
+    from spidp.app.outputs import commit
+    commit({out: result.file_text().encode("utf-8")})
+    print(result.table())
+    print(f"wrote {out} ({result.best.label}: {result.best.describe()})")
+    return 0
 
 
 def _checked(args: argparse.Namespace) -> tuple[list[Path], list[Path], Path]:

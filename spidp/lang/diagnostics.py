@@ -11,6 +11,7 @@ from spidp.lang.source import SourceText, Span
 
 EXIT_INPUT = 2      # usage and input errors: syntax, unknown frontend, bad annotation/config
 EXIT_INFEASIBLE = 3  # the problem cannot be solved as posed: start in collision, bounds, planner
+EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT), as shells report it
 
 
 @dataclass
