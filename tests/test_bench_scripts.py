@@ -1,8 +1,9 @@
 """Every benchmark script runs the way its docstring says, as a script from the repository root
 (``python bench/NAME.py``): here with ``--help``, which must print its usage and exit 0. A bench
 script named like a package (``bench/spidp.py``) once shadowed ``spidp`` for all of them. The
-SPI-DP iteration bench and bench/gpu.sh (with the planner bench inside) also run their smoke
-settings (a bench that is never run rots: issue 16)."""
+SPI-DP iteration bench, bench/gpu.sh (with the planner bench inside), the fidelity and the
+refusals benchmarks also run their smoke settings, and the figures they print hold (a bench that
+is never run rots)."""
 from __future__ import annotations
 
 import json
@@ -68,3 +69,27 @@ def test_gpu_script_on_cpu(tmp_path) -> None:
     assert planner["device"] == "cpu" and planner["success_rate"] == 1.0 and set(planner["batch_fwd_bwd_ms"]) == {"1", "2"}
     iteration = report["results"]["cpu"]["spidp_iteration"]
     assert set(iteration) == {"1", "2"} and iteration["2"]["batch"] == 2 and iteration["2"]["outer_iteration_s"] > 0
+
+
+# ---------------------------------------------------------------- smoke modes (seconds each)
+def smoke(script: str) -> dict:
+    """``python SCRIPT --smoke`` from the repository root: its final JSON line."""
+    done = subprocess.run([sys.executable, script, "--smoke"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_fidelity_smoke_predicts_what_both_judges_execute() -> None:
+    out = smoke("bench/fidelity.py")
+    assert out["programs"] == 1 and out["judges"] == ["kinematic", "mujoco"]
+    for judge in ("kinematic", "mujoco"):
+        worst = out["worst"][judge]
+        assert worst["programs_within_target"] == 1 and worst["motions_within_10pct"] == worst["motions"] == 3
+        assert abs(worst["program_error"]) < 1e-6          # to the control cycle
+        assert out["per_program"]["smoke"][judge]["success"] == 1
+
+
+def test_refusals_smoke_refuses_nothing() -> None:
+    out = smoke("bench/refusals.py")
+    assert out["programs"] == 1 and out["clear_as_given"] == 1 and out["runs"] == 1
+    assert out["refusals"] == 0 and out["other_errors"] == []

@@ -58,6 +58,20 @@ class Execution:
     def events(self) -> list[str]:
         return [f"line {s.line} {s.name}: {e}" for s in self.statements for e in s.events]
 
+    def statement_times(self, labels: dict[int, str]) -> list[tuple[str, str, float, bool]]:
+        """(label, statement, seconds, success) of every labelled statement that ran, in order:
+        from the previous one's end to its own, so unlabelled statements and the moves of a
+        generated via-point block count to the labelled statement after them. A record starts
+        when the interpreter reaches it, which lags behind the robot while the motion before it
+        waits for its blend; ends do not."""
+        out, last = [], 0.0
+        for rec in self.statements:
+            label = labels.get(rec.index) if rec.index >= 0 else None
+            if label is not None:
+                out.append((label, rec.name, rec.end - last, bool(rec.success)))
+                last = rec.end
+        return out
+
 
 _DEFAULT_ROBOT = None
 
