@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,7 @@ import torch
 
 from spidp.params.config import parse_config
 from spidp.lang.diagnostics import ConfigError
+from spidp.planner.lie import vec_to_pose
 from spidp.planner.robot import Robot
 from spidp.planner.scene import load_scene
 from spidp.shadow.residual import ResidualModel, load_model, load_residuals, load_samples, save_model
@@ -36,14 +38,30 @@ Insert(depth, pushing_force, speed=0.01)
 VARY = {"contact_force": (5.0, 30.0), "pushing_force": (8.0, 50.0)}
 
 
+# The same search and insertion with the peg's tip 10 cm below the flange, for the recordings: both
+# judges check every contact of the arm (with the flange at the search height the wrist would touch
+# the block, and the shoulder-down branch of START_Q puts the forearm into table_front).
+PEG_PROGRAM = "set_tcp(pose(0.0, 0.0, 0.10, 0.0, 0.0, 0.0))\n" + PROGRAM
+
+
+def tip_above_hole() -> list[float]:
+    """Joints with the peg tip (TCP 10 cm out) 1 cm above the 10 mm hole, pointing down."""
+    robot = Robot.ur5(elbow_limit=math.pi).with_tcp(vec_to_pose(torch.tensor([0, 0, 0.10, 0, 0, 0.0], dtype=torch.float64)))
+    pose = vec_to_pose(torch.tensor([0.35, 0.05, 0.13, 0.0, math.pi, 0.0], dtype=torch.float64))
+    seed = torch.tensor([2.9696, -1.8938, 2.1777, -1.8547, -1.5708, 1.3988], dtype=torch.float64)
+    q, ok = robot.inverse_kinematics(pose[None], seed[None])
+    assert bool(ok[0])
+    return q[0].tolist()
+
+
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("train")
     prog = root / "peg.spi"
-    prog.write_text(PROGRAM)
+    prog.write_text(PEG_PROGRAM)
     scene = load_scene(ROOT / "examples/scenes/engine_block.toml")
     out = root / "data"
-    record_dataset(prog, scene, None, range(10), out, vary=VARY, start_q=START_Q)
+    record_dataset(prog, scene, None, range(10), out, vary=VARY, start_q=tip_above_hole())
     return out
 
 
@@ -65,13 +83,13 @@ def test_recordings_are_csv_with_a_sidecar_of_arguments(data_dir: Path) -> None:
         side = json.loads(f.with_suffix(".json").read_text())
         rec = read_rtde_csv(f)
         names = [s["name"] for s in side["statements"]]
-        assert names[0] == "SpiralSearch"
-        search = side["statements"][0]
+        assert names[:2] == ["set_tcp", "SpiralSearch"]
+        search = side["statements"][1]
         assert search["args"]["spiral_extents"] == [0.004, 0.004] and search["args"]["pitch"] == 0.001
         assert search["args"]["contact_force"] == pytest.approx(side["vary"]["contact_force"], abs=1e-9)
         assert 5.0 <= search["args"]["contact_force"] <= 30.0
         assert (rec.statement == search["record"]).any()
-        assert bool(rec.success[rec.statement == 0][-1]) == search["success"]
+        assert bool(rec.success[rec.statement == search["record"]][-1]) == search["success"]
         forces.add(round(search["args"]["contact_force"], 6))
     assert len(forces) == 10                 # a new draw per seed
 
@@ -208,27 +226,10 @@ def test_cli_generate(tmp_path: Path) -> None:
     assert code == 2 and "not a literal parameter" in err
 
 
-# The same search and insertion with the peg's tip 10 cm below the flange (the MuJoCo judge checks
-# every contact of the arm: with the flange at the search height the wrist would touch the block).
-MUJOCO_PROGRAM = "set_tcp(pose(0.0, 0.0, 0.10, 0.0, 0.0, 0.0))\n" + PROGRAM
-
-
-def tip_above_hole() -> list[float]:
-    """Joints with the peg tip (TCP 10 cm out) 1 cm above the 10 mm hole, pointing down."""
-    import math
-    from spidp.planner.lie import vec_to_pose
-    robot = Robot.ur5(elbow_limit=math.pi).with_tcp(vec_to_pose(torch.tensor([0, 0, 0.10, 0, 0, 0.0], dtype=torch.float64)))
-    pose = vec_to_pose(torch.tensor([0.35, 0.05, 0.13, 0.0, math.pi, 0.0], dtype=torch.float64))
-    seed = torch.tensor([2.9696, -1.8938, 2.1777, -1.8547, -1.5708, 1.3988], dtype=torch.float64)
-    q, ok = robot.inverse_kinematics(pose[None], seed[None])
-    assert bool(ok[0])
-    return q[0].tolist()
-
-
 def test_cli_generates_mujoco_recordings_the_trainer_reads(tmp_path: Path) -> None:
     pytest.importorskip("mujoco")
     prog = tmp_path / "peg.spi"
-    prog.write_text(MUJOCO_PROGRAM)
+    prog.write_text(PEG_PROGRAM)
     q = ",".join(repr(x) for x in tip_above_hole())
     code, out, err = run_train(["--generate", str(prog), "--scene", str(ROOT / "examples/scenes/engine_block.toml"),
                                 "--data", str(tmp_path / "mj"), "--seeds", "3", "--vary", "contact_force=10:20",

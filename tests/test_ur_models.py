@@ -15,6 +15,7 @@ import torch
 
 from spidp.lang.diagnostics import ConfigError
 from spidp.planner.robot import UR_DH, UR_MODELS, Robot, _ur_analytic_ik
+from spidp.shadow.blends import DT
 
 D = torch.float64
 ROOT = Path(__file__).parents[1]
@@ -188,7 +189,8 @@ def test_movej_never_assumes_a_joint_faster_than_the_model_allows():
         robot = Robot.ur(name)
         out = MoveJ()(Statement(0, "movej", 1), {"q": q1, "v": v, "a": a}, RobotState(q0), SkillContext(robot=robot))
         expected = trapezoid_duration(torch.tensor([2.0], dtype=D), torch.tensor([lead_speed], dtype=D), a)
-        assert out.duration.item() == pytest.approx(expected.item(), rel=1e-12)
+        cycles = math.ceil(expected.item() / DT - 1e-9)                   # the controller runs whole control cycles
+        assert out.duration.item() == pytest.approx(cycles * DT, rel=1e-12)
         speed = (out.q[0, 1:] - out.q[0, :-1]).abs() / (out.duration.item() / (out.q.shape[1] - 1))
         assert bool((speed <= robot.max_velocity * (1 + 1e-9)).all())   # sampled speeds within the limits
     # a joint with less distance but a lower limit caps the move: UR20 elbow (150 deg/s, 2 rad)

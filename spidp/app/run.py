@@ -129,12 +129,11 @@ def run_job(job: Job) -> JobResult:
     with progress.phase("check every motion of the output"):
         # --iterations 0 changes nothing: the program's collisions are reported, not refused
         motions = check_output(replace(job, accept=frozenset(job.labels.values())) if job.check_only else job, text)
-    with progress.phase("timing on the controller model"):
+    with progress.phase("report"):
         predicted = predicted_statements(job, traj, checks)
         timing = {"predicted_cycle_time_s": sum(p["duration_s"] for p in predicted), "statements": predicted,
                   "controller": controller_timing(job, text, predicted)}
-    out = JobResult(job, text, result.values, blocks, result, checks, motions=motions, timing=timing)
-    with progress.phase("report"):
+        out = JobResult(job, text, result.values, blocks, result, checks, motions=motions, timing=timing)
         out.report = rep.report(job, result, checks, motions, timing)
         out.summary = rep.summary(job, result, checks, motions, timing)
     if job.outputs.plot is not None:

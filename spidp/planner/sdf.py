@@ -22,6 +22,7 @@ import torch
 from scipy import ndimage
 
 from spidp.lang.diagnostics import ConfigError
+from . import checker
 from .checker import primitive_distance_xyz, triangle_distance, winding_number
 from .scene import Obstacle, Scene
 
@@ -38,7 +39,12 @@ STORAGE = np.float32         # grid values are stored (on disk, in memory, as te
 
 
 def _code_version() -> str:
-    return hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
+    """The code a field is built with: this module and the distance functions it samples (a
+    cache shared by two checkouts whose checker.py differs must not hand one the other's field)."""
+    h = hashlib.sha256()
+    for source in (Path(__file__), Path(checker.__file__)):
+        h.update(source.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def default_cache_dir() -> Path:
