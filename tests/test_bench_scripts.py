@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow     # every bench script in a subprocess (help and smoke modes)
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted(p.relative_to(ROOT) for p in (ROOT / "bench").rglob("*.py") if p.name != "__init__.py"
                  and "data" not in p.parts)

@@ -67,6 +67,7 @@ def test_counted_times_carry_the_continuous_gradient() -> None:
     assert b.tolist() == pytest.approx([15 * DT, 125 * DT, DT])     # the cycle before the first inside
 
 
+@pytest.mark.slow
 def test_the_gradient_of_a_chain_time_is_that_of_its_continuous_time(robot) -> None:
     # three moves, the first two blended (the second one starts inside the rest of the first)
     targets = Q0 + np.array([[0.3, 0.1, -0.1, 0.05, 0.0, 0.0], [0.55, 0.3, -0.05, 0.0, 0.1, 0.0],
@@ -119,6 +120,7 @@ def test_the_chosen_chain_keeps_the_executed_path_within_the_tolerance(robot) ->
     assert len(path) * DT == pytest.approx(chain.duration, abs=1e-9)
 
 
+@pytest.mark.slow
 def test_a_straight_plan_is_one_move_and_fewer_via_points_are_faster(robot) -> None:
     positions = tcp_positions(robot)
     vmax = robot.max_velocity.double()

@@ -115,6 +115,7 @@ def test_warm_start_from_a_solution_converges_at_once(robot, wall):
     assert torch.allclose(again.q, first.q, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_normal_equations_match_dense_gauss_newton(robot, wall):
     """(D, L, g) equal J^T J and J^T r of the stacked whitened residuals, J by autograd."""
     _, sdf = wall
@@ -172,6 +173,7 @@ def test_gradients_match_finite_differences_free_space(robot, mode):
     assert torch.allclose(gs, fs, atol=1e-6) and torch.allclose(gg, fg, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["implicit", "unrolled"])
 def test_gradients_match_finite_differences_pose_goal_and_wall(robot, wall, mode):
     """Pose goal (6-vector perturbation) around the wall, converged tightly.

@@ -15,6 +15,8 @@ from spidp.app.job import JobOptions, load_job
 from spidp.executor.judges import JUDGES, job_mapping, judge
 from spidp.executor.motions import check_motions
 
+pytestmark = pytest.mark.slow     # every shipped example optimized and run on both judges
+
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 CASES = [("peg_in_hole.spi", "peg_in_hole.toml"), ("peg_in_hole.script", "peg_in_hole.script.toml"),
          ("pick_and_place.spi", "pick_and_place.toml"), ("ur5e_pick_place.script", "ur5e_pick_place.script.toml"),
@@ -35,7 +37,6 @@ def _stop(ex, labels: dict[int, str]) -> str | None:
     return labels.get(rec.index, rec.name)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("program, config", CASES, ids=[f"{p}+{Path(c).stem}" for p, c in CASES])
 def test_example_runs_on_both_judges(program: str, config: str) -> None:
     job = _job(program, config)

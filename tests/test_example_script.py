@@ -7,6 +7,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import pytest
+
 from spidp.app.job import JobOptions, load_job
 from spidp.executor import execute
 from spidp.executor.callmap import CallMap
@@ -14,6 +16,8 @@ from spidp.executor.motions import check_motions
 from spidp.params.config import load_config
 from spidp.frontends.urscript import parse
 from spidp.testing import run_cli
+
+pytestmark = pytest.mark.slow     # the shipped URScript example optimized end to end
 
 EXAMPLES = Path(__file__).parents[1] / "examples"
 

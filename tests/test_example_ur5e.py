@@ -8,7 +8,11 @@ import json
 import shutil
 from pathlib import Path
 
+import pytest
+
 from spidp.testing import run_cli
+
+pytestmark = pytest.mark.slow     # the UR5e export optimized end to end
 
 EXAMPLES = Path(__file__).parents[1] / "examples"
 

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow     # reduced runs of the cupboard experiments, in process and on Ray
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "experiments" / "cupboard.py"
 ITERATIONS = 6      # as the full run

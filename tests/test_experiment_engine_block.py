@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow     # reduced runs of the engine-block experiment, in process and on Ray
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "experiments" / "engine_block.py"
 ITERATIONS = 2

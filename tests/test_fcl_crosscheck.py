@@ -31,6 +31,8 @@ from spidp.planner.spheres import inside_mesh
 from spidp.planner.tool import Tool, ToolShape, pose_matrix
 from spidp.skills.gripper import OBJECTS
 
+pytestmark = pytest.mark.slow     # random configurations of every arm, tool and object against FCL
+
 MESH = Path(__file__).resolve().parents[1] / "examples" / "scenes" / "meshes" / "engine_block.stl"
 FCL_GJK = 1e-3   # FCL's GJK distances (capsule/cylinder pairs) overshoot by up to ~4e-4 x distance
 

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from spidp.app.job import JobOptions, load_job
 from spidp.lang.diagnostics import SpidpError
 
-pytestmark = pytest.mark.usefixtures("no_third_party_plugins")
+pytestmark = [pytest.mark.usefixtures("no_third_party_plugins"), pytest.mark.slow]   # hundreds of generated and mutated configs
 
 FIXTURES = sorted((Path(__file__).parent / "fixtures" / "skillcode").glob("*.spi"))
 SETTINGS = settings(max_examples=150, deadline=None,

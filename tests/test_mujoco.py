@@ -217,6 +217,7 @@ def cup_program(goal) -> str:
             f"Transfer(pose({goal[0]}, {goal[1]}, {goal[2]}, 0.0, 3.1416, 0.0), v=0.1)\n")
 
 
+@pytest.mark.slow
 def test_carried_cup_collides_with_the_shelf_it_is_driven_into():
     """From in front of the cupboard, a straight carry that ends with the cup's bottom 3 cm below
     the lower shelf's top: the cup comes down on the shelf just behind its front edge (x 0.47,

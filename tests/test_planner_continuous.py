@@ -227,6 +227,7 @@ def test_batch_with_masks_equals_one_by_one(robot, held, thin_wall):
         assert r1.iterations == rb.iterations and torch.allclose(r1.q, rb.q, atol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode,tol", [("unrolled", 0.02), ("implicit", 0.2)])
 def test_gradients_through_active_interpolated_factors(robot, held, mode, tol):
     """d(loss)/d(goal) and d(loss)/d(wall position, movable) against central differences, with

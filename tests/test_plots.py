@@ -21,6 +21,8 @@ from spidp.planner.scene import Obstacle, Scene, make_pose, rotvec_to_matrix
 from spidp.app.plots import DPI, PLANNED_HIGHLIGHT, before_after, plot_files, skill_colours
 from spidp.app.viz import Z_UP_TO_Y_UP, obstacle_mesh, viz_html
 
+pytestmark = pytest.mark.slow     # optimizations drawn as plots and 3D pages
+
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "peg_in_hole.spi"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

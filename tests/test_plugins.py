@@ -176,6 +176,7 @@ def test_disabled_autoload_hides_the_plugin_and_refuses_its_parameter(
     assert PLUGIN in _listing()
 
 
+@pytest.mark.slow
 def test_after_uninstall_the_plugin_is_gone(installed, glue: Path) -> None:
     installed.uninstall()
     try:

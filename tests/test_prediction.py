@@ -9,6 +9,8 @@ import pytest
 
 import spidp
 
+pytestmark = pytest.mark.slow     # optimizations whose output is run on the controller model
+
 ROOT = Path(__file__).resolve().parents[1]
 PROGRAM = ("def p():\n  movej([1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0], a=1.4, v=1.05)\n"
            "  movej([2.6, -1.4, 1.6, -1.8, -1.5708, 1.0], a=1.4, v=1.05)\n"

@@ -228,6 +228,7 @@ URDF_TWO_LINK = """<?xml version="1.0"?>
 """
 
 
+@pytest.mark.slow
 def test_from_urdf_fits_spheres_and_reports_errors(tmp_path):
     path = tmp_path / "two.urdf"
     path.write_text(URDF_TWO_LINK)

@@ -14,7 +14,7 @@ from spidp.app.job import JobOptions
 from spidp.testing import run_cli
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'spidp[ray]')")
-pytestmark = pytest.mark.usefixtures("no_third_party_plugins")
+pytestmark = [pytest.mark.usefixtures("no_third_party_plugins"), pytest.mark.slow]   # Ray workers started and killed
 
 
 @pytest.fixture

@@ -306,6 +306,7 @@ def program_text(draw) -> tuple[str, list[str], list[str], int]:
     return nl.join(lines) + final, nums, strs, count
 
 
+@pytest.mark.slow
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(program_text())
 def test_generated_programs_parse_and_keep_every_literal(case) -> None:

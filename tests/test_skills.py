@@ -449,6 +449,7 @@ def support_sdf(tmp_path_factory):
     return scene, SDF.build(scene, cache_dir=d)
 
 
+@pytest.mark.slow
 def test_place_with_sdf_measures_the_gap_to_the_support_box(support_sdf):
     scene, sdf = support_sdf
     c = SkillContext(robot=ROBOT, scene=scene, sdf=sdf, samples=8)

@@ -21,6 +21,8 @@ from spidp.shadow.skill import RobotState, SkillContext, Statement
 from spidp.skills.contact import Insert, SpiralSearch
 from spidp.app.train import main, record_dataset, train
 
+pytestmark = pytest.mark.slow     # recordings from the executor and training runs
+
 ROOT = Path(__file__).resolve().parents[1]
 # The TCP 1 cm above the 10 mm hole of the engine block, tool pointing down.
 START_Q = [0.45574702334427797, -3.7936346658069313, 1.9831415210897474, 0.23969682114567942,

@@ -9,7 +9,7 @@ import pytest
 from spidp.app import tune
 from spidp.testing import run_cli
 
-pytestmark = pytest.mark.usefixtures("no_third_party_plugins")
+pytestmark = [pytest.mark.usefixtures("no_third_party_plugins"), pytest.mark.slow]   # tuning runs, on Ray too
 
 
 @pytest.fixture

@@ -18,6 +18,8 @@ import pytest
 
 from spidp.planner.tool import Tool
 
+pytestmark = pytest.mark.slow     # every command of the tutorial on the shipped examples
+
 ROOT = Path(__file__).resolve().parents[1]
 TUTORIAL = ROOT / "docs" / "tutorial.md"
 FENCE = re.compile(r"^```(\w+)\n(.*?)^```", re.M | re.S)

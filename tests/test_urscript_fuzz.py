@@ -5,12 +5,15 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pytest
 from hypothesis import HealthCheck, Phase, find, given, settings, strategies as st
 
 from spidp.lang import ir
 from spidp.lang.diagnostics import ParseError
 from spidp.frontends.urscript import parse
 from spidp.lang.source import SourceText
+
+pytestmark = pytest.mark.slow     # hundreds of generated and mutated programs
 
 FIXTURES = sorted((Path(__file__).parent / "fixtures" / "urscript").glob("*.script"))
 SETTINGS = settings(max_examples=300, deadline=None,

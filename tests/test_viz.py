@@ -356,6 +356,7 @@ def _free(view: dict, xy: np.ndarray) -> np.ndarray:
     return ok
 
 
+@pytest.mark.slow
 def test_in_a_browser_the_arm_is_drawn_where_its_links_are_and_moves_with_the_slider(view, browser):
     job, _, path = view
     _, data, _ = _parts(path)
