@@ -29,20 +29,39 @@ class Kinematics:
         return q[0]
 
     def ik_batch(self, poses: np.ndarray, seed: np.ndarray, jump: bool = True) -> tuple[np.ndarray, bool]:
-        """IK of consecutive control steps (n, 4, 4), each batch seeded with the last solution of
-        the batch before; ``ok`` is False when a pose has no solution or (``jump``) a joint
-        changes by more than ``ik_jump`` in one step (a singularity or a branch switch)."""
-        out, ok_all, s = [], True, np.asarray(seed, dtype=float)
-        c = self.ik_chunk
+        """IK of consecutive control steps (n, 4, 4), each batch of ``ik_chunk`` steps seeded with
+        the last solution of the batch before; ``ok`` is False when a pose has no solution or
+        (``jump``) a joint changes by more than ``ik_jump`` in one step (a singularity or a branch
+        switch).
+
+        Solved in two passes over all the steps at once (a call costs about the same for 48
+        poses as for 300): every step seeded with ``seed``, then every batch with the first
+        pass's last solution of the batch before. Where the second pass ends a batch on that same
+        solution, the next batch had its true seed; from the first batch where it does not, the
+        rest is solved again from its true seed. The result is the batch-by-batch one exactly."""
+        poses = np.asarray(poses, dtype=float)
+        s = np.asarray(seed, dtype=float)
+        c, n = self.ik_chunk, len(poses)
+        if n <= c:
+            q, ok = self._solve(poses, np.broadcast_to(s, (n, len(s))))
+        else:
+            first, _ = self._solve(poses, np.broadcast_to(s, (n, len(s))))
+            ends = np.arange(c - 1, n - 1, c)                      # last step of every batch but the final one
+            seeds = np.concatenate((np.broadcast_to(s, (c, len(s))), np.repeat(first[ends], c, axis=0)))[:n]
+            q, ok = self._solve(poses, seeds)
+            differ = np.flatnonzero((q[ends] != first[ends]).any(axis=1))
+            if len(differ):
+                cut = ends[differ[0]] + 1                          # the first batch whose seed was not its true one
+                rest, rest_ok = self.ik_batch(poses[cut:], q[cut - 1], jump=False)
+                q, ok = np.concatenate((q[:cut], rest)), ok[:cut].all() & rest_ok
+        ok = bool(np.all(ok))
+        if jump:
+            ok &= bool(np.abs(np.diff(np.concatenate((s[None], q)), axis=0)).max() <= self.ik_jump)
+        return q, ok
+
+    def _solve(self, poses: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``Robot.inverse_kinematics`` of each pose from its own seed: solutions (n, dof), converged (n,)."""
         with torch.no_grad():
-            for i in range(0, len(poses), c):
-                p = torch.as_tensor(poses[i:i + c], dtype=torch.float64)
-                q, ok = self.robot.inverse_kinematics(p, torch.as_tensor(s).expand(len(p), -1))
-                q = q.numpy()
-                ok_all &= bool(ok.all())
-                prev = np.concatenate((s[None], q[:-1]))
-                if jump:
-                    ok_all &= bool(np.abs(q - prev).max() <= self.ik_jump)
-                out.append(q)
-                s = q[-1]
-        return np.concatenate(out), ok_all
+            q, ok = self.robot.inverse_kinematics(torch.as_tensor(poses, dtype=torch.float64),
+                                                  torch.tensor(seeds, dtype=torch.float64))
+        return q.numpy(), ok.numpy()
