@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from spidp.planner.certify import certify_path, motion_bound
+from spidp.planner.certify import certify_path, motion_bound, proves_clear
 from spidp.planner.checker import check_trajectory
 from spidp.planner.robot import Attachment, Robot, ur_urdf_path
 from spidp.planner.scene import Obstacle, Scene, make_pose, rotvec_to_matrix
@@ -119,6 +119,16 @@ def test_grazing_clearance_is_resolved(target):
     # a margin above the clearance makes it a contact ("comes within")
     near = certify_path(robot, scene, path, margin=target + 0.005)
     assert not near.collision_free and (target < 0 or "comes within" in near.describe())
+
+
+@pytest.mark.parametrize("target", [3e-4, -3e-4, 0.02])
+def test_proves_clear_answers_as_the_certificate_does(target):
+    """``proves_clear`` (the clear-alternative search: stops at the first contact) says what
+    ``certify_path`` says, for a grazing pass and against a margin above the clearance."""
+    robot, scene, path, _, _ = _rotating_base(target)
+    for margin in (0.0, 0.01):
+        assert proves_clear(robot, scene, path, margin=margin) == \
+            certify_path(robot, scene, path, margin=margin).collision_free == (target > margin)
 
 
 def test_thin_wall_between_two_configurations():

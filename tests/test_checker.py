@@ -205,3 +205,31 @@ def test_sample_tree_bound_equals_brute_force():
         cut = tree.lower_bound(lambda x: local_distance(o, x), rot, trans, np.full(30, tau))
         assert np.allclose(cut[brute < tau], brute[brute < tau], rtol=0, atol=1e-12)
         assert np.all(cut[brute >= tau] >= tau)
+
+
+class FramedYawLiftArm(YawLiftArm):
+    """YawLiftArm with frames (the checker places exact bodies on them; this arm has none)."""
+
+    def fk(self, q):
+        return torch.eye(4, dtype=torch.float64).expand(*q.shape[:-1], self.dof + 1, 4, 4)
+
+
+def test_batched_evaluation_equals_one_configuration_at_a_time():
+    """A part that is its spheres against a mesh obstacle (point-triangle distances) and against
+    primitives: evaluating many configurations at once gives, row by row, what each one alone
+    gives, and that equals the spheres' brute-force distance."""
+    from spidp.planner.checker import Clearance
+    block = Obstacle("block", "mesh", make_pose((0.5, 0.1, 0.35)), mesh=trimesh.creation.box((0.2, 0.2, 0.1)))
+    scene = Scene("mixed", [block, WALL, FLOOR])
+    robot = FramedYawLiftArm()
+    q = np.random.default_rng(5).uniform([-0.6, -0.2], [0.8, 0.3], size=(40, 2))
+    clearance = Clearance(robot, scene)
+    best, part, which = clearance(q)
+    for i, qi in enumerate(q):
+        one = clearance(qi[None])
+        assert (best[i], part[i], which[i]) == (one[0][0], one[1][0], one[2][0])
+        centers, radii = robot.spheres(torch.as_tensor(qi))
+        arm = centers.numpy()[1:]
+        brute = min(float((obstacle_distance(o, arm, o.pose_np) - radii.numpy()[1:]).min()) for o in scene.obstacles)
+        assert best[i] == pytest.approx(brute, abs=1e-12)
+    assert (which == 0).sum() >= 5 and (which == 1).sum() >= 5

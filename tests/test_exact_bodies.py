@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from spidp.planner.bodies import TOOL_TIP_DISTANCE, robot_bodies
-from spidp.planner.certify import Allowance, certify_path, motion_bound, touching
+from spidp.planner.certify import Allowance, certify_path, motion_bound, part_bound, touching
 from spidp.planner.robot import Attachment, Robot
 from spidp.planner.scene import Obstacle, Scene, make_pose, rotvec_to_matrix
 from spidp.planner.tool import Tool
@@ -94,6 +94,31 @@ def test_the_motion_bound_holds_the_exact_bodies():
             lever = world - frames[:, j, None, :3, 3]
             off = np.linalg.norm(lever - (lever * axes[:, j, None]).sum(-1, keepdims=True) * axes[:, j, None], axis=-1)
             assert off.max() <= r[j] + 1e-9, (part.name, j)
+
+
+def test_each_parts_motion_bound_holds_its_exact_body():
+    """part_bound[p, j] bounds the distance from axis j of every surface sample of part p (the
+    arm's links by their meshes, the tool, its tip, the held object), is 0 for the joints beyond
+    it, and never exceeds the whole robot's r_j."""
+    robot, cup = _robot(), OBJECTS["cup"]()
+    r, rp = motion_bound(robot, cup).numpy(), part_bound(robot, cup)
+    bodies = robot_bodies(robot, cup)
+    assert rp.shape == (len(bodies.parts), 6) and bool((rp <= r[None] + 1e-12).all())
+    g = torch.Generator().manual_seed(3)
+    q = ((torch.rand(30, 6, generator=g, dtype=torch.float64) - 0.5) * 2 * math.pi).numpy()
+    frames = bodies.frames(q)
+    axes = np.einsum("nkij,kj->nki", frames[:, :-1, :3, :3], robot._fused.axes.numpy())
+    for p, part in enumerate(bodies.parts):
+        assert part.body is not None
+        last = min(part.frame, 5)
+        assert bool((rp[p, last + 1:] == 0).all()) and rp[p, last] > 0, part.name
+        points = part.body.surface_cover[0][::5]
+        world = np.einsum("nij,kj->nki", bodies.place(part, frames)[:, :3, :3], points) \
+            + bodies.place(part, frames)[:, None, :3, 3]
+        for j in range(last + 1):
+            lever = world - frames[:, j, None, :3, 3]
+            off = np.linalg.norm(lever - (lever * axes[:, j, None]).sum(-1, keepdims=True) * axes[:, j, None], axis=-1)
+            assert off.max() <= rp[p, j] + 1e-9, (part.name, j)
 
 
 def test_an_allowance_lets_the_held_object_rest_on_its_support():

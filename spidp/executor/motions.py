@@ -46,7 +46,7 @@ from ..planner.threads import cpu_threads
 from ..planner.lie import pose_to_vec
 from ..planner.scene import Scene
 from .callmap import CallMap
-from ..planner.certify import certify_path
+from ..planner.certify import certify_path, proves_clear
 from .core import UR5_HOME, ExecutorConfig, default_robot, task_of
 from .intended_contact import Exemption, Neighbour, exemptions
 from .interpreter import CommandedMotion, Interpreter
@@ -308,7 +308,7 @@ def _verdict(info: _Program, found: Exploration, path: Interpreter, group: list[
     c = cert.contact
     alternative = None
     if not cert.collision_free and first.ik is not None and kind == "joint":
-        alternative = _clear_alternative(first, scene, q[0], attachment, margin, tolerance)
+        alternative = _clear_alternative(first, scene, q[0], attachment, margin)
     return MotionCheck(**base, checked=True, collision_free=bool(cert.collision_free),
                        min_clearance=float(cert.min_clearance),
                        where=None if c is None else (c.link, c.obstacle, c.time_s),
@@ -319,23 +319,22 @@ def _verdict(info: _Program, found: Exploration, path: Interpreter, group: list[
 ALTERNATIVES = 8       # IK solutions whose joint move is certified for a clear alternative, nearest first
 
 
-def _clear_alternative(m: CommandedMotion, scene: Scene, start: np.ndarray, attachment, margin: float,
-                       tolerance: float) -> np.ndarray | None:
+def _clear_alternative(m: CommandedMotion, scene: Scene, start: np.ndarray, attachment,
+                       margin: float) -> np.ndarray | None:
     """The nearest other solution of a colliding joint move's pose target whose straight joint
-    move from the same start is certified clear (for the error's note), or None. Solutions whose
-    arm is not clear where they end are passed over."""
+    move from the same start is proven clear (for the error's note; ``proves_clear`` stops at the
+    first contact of one that is not), or None. Solutions whose arm is not clear where they end
+    are passed over."""
     tried, clear_at = 0, {}
     for k, q in enumerate(m.ik["solutions"]):
         if k == m.ik["chosen"]:
             continue
         where = tuple(np.round(np.mod(q + np.pi, 2 * np.pi) - np.pi, 6))    # turns of a joint end alike
         if where not in clear_at:
-            clear_at[where] = certify_path(m.robot, scene, np.stack([q, q]), attachment=attachment, margin=margin,
-                                           tolerance=tolerance).collision_free
+            clear_at[where] = proves_clear(m.robot, scene, np.stack([q, q]), attachment=attachment, margin=margin)
         if not clear_at[where]:
             continue
-        if certify_path(m.robot, scene, np.stack([start, q]), attachment=attachment, margin=margin,
-                        tolerance=tolerance).collision_free:
+        if proves_clear(m.robot, scene, np.stack([start, q]), attachment=attachment, margin=margin):
             return np.asarray(q, dtype=float)
         tried += 1
         if tried >= ALTERNATIVES:

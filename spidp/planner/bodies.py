@@ -8,7 +8,8 @@ A ``Body`` is primitive ``Shape``s and/or a triangle mesh in its own frame. It h
 - closed-form lowest points, for planes (a half-space: the deepest point of the solid, exact).
 ``RobotBodies`` places the parts of a robot, its tool and the held object on the frames of
 ``Robot.fk``, each with covering spheres that hold it (the broad phase: a sphere's distance is a
-lower bound of its part's). ``pair_clearance`` measures one part against one obstacle. Covering
+lower bound of its part's). ``apart_clearance`` measures one part against one obstacle (FCL), and
+``overlap_clearance`` the depth where they meet (the surface cover, many poses at once). Covering
 spheres remain the planner's model; here they only select the pairs that could be the minimum.
 See docs/scenes.md, "Exact bodies".
 """
@@ -34,7 +35,7 @@ from .scene import Obstacle
 from .spheres import box_surface_cover, cylinder_surface_cover, fit_cover, mesh_surface_cover, segment_cover
 
 __all__ = ["Shape", "Body", "TOOL", "TOOL_TIP", "TOOL_TIP_DISTANCE", "RobotBodies", "Part", "robot_bodies",
-           "arm_bodies", "pair_clearance", "ObstacleModel"]
+           "arm_bodies", "apart_clearance", "overlap_clearance", "split_clearance", "ObstacleModel"]
 
 TOOL = "tool"           # the part name of the flange-mounted tool (the rest of it, when its tip is told apart)
 TOOL_TIP = "tool_tip"   # the part of the tool within TOOL_TIP_DISTANCE of the TCP point
@@ -491,14 +492,14 @@ class ObstacleModel:
 _REQUEST = fcl.DistanceRequest()
 
 
-def pair_clearance(part: Part, world: np.ndarray, o: ObstacleModel, upper: float = math.inf) -> float:
-    """The exact clearance of a body part at pose ``world`` (4x4) to an obstacle: FCL's distance
-    while apart (less ``GJK_RELATIVE`` of it for curved primitives), a body wholly inside the
-    other caught by reference points; in overlap the surface-cover bound (<= 0: minus the depth,
-    within the part's cover radius, of its deepest point in the obstacle, or of the mesh
-    obstacle's deepest point in it); against a plane the part's lowest point (closed form,
-    signed). Pieces whose ball lies farther than ``upper`` are skipped (the result is then
-    only known to be >= upper)."""
+def apart_clearance(part: Part, world: np.ndarray, o: ObstacleModel, upper: float = math.inf) -> float | None:
+    """The exact clearance of a body part at pose ``world`` (4x4) to an obstacle where they are
+    apart: FCL's distance (less ``GJK_RELATIVE`` of it for curved primitives), a body wholly
+    inside the other caught by reference points; against a plane the part's lowest point (closed
+    form, signed). None where FCL finds them in contact: their certified value is then
+    ``overlap_clearance``'s (computed for many poses at once: the surface-cover bound is a pass
+    over a sample tree, which batches well). Pieces whose ball lies farther than ``upper`` are
+    skipped (the result is then only known to be >= upper: inf)."""
     body = part.body
     if o.plane:
         normal = o.pose[:3, 2]
@@ -517,18 +518,27 @@ def pair_clearance(part: Part, world: np.ndarray, o: ObstacleModel, upper: float
             d *= 1.0 - GJK_RELATIVE
         best = min(best, d)
     if best <= _TOUCH:      # FCL's BVH distances are 0 (or denormal) in overlap: the depth from the cover
-        return min(0.0, float(body_clearance(body.exact, world[None], o.obstacle, o.pose)[0]))
+        return None
     if best < math.inf:
         best = min(best, _contained(body, world, o))
     return float(best)
 
 
-def split_clearance(bodies: RobotBodies, world: np.ndarray, o: ObstacleModel, whole: float) -> tuple[float, float]:
-    """(tip, rest) of the tool at flange pose ``world``: certified cover bounds of each (within
-    the tool's accuracy), never below the whole tool's clearance ``whole`` (each part's clearance
-    is at least the whole's)."""
-    return tuple(math.inf if part is None else max(whole, float(body_clearance(part, world[None], o.obstacle, o.pose)[0]))
-                 for part in bodies.tip_split)
+def overlap_clearance(body: Body, worlds: np.ndarray, o: ObstacleModel) -> np.ndarray:
+    """The certified clearance (<= 0) of a body at poses ``worlds`` (m, 4, 4) where FCL finds it in
+    contact with an obstacle: minus the depth, within the body's cover radius, of its deepest
+    point in the obstacle (or of the mesh obstacle's deepest point in it)."""
+    return np.minimum(0.0, body_clearance(body.exact, worlds, o.obstacle, o.pose))
+
+
+def split_clearance(bodies: RobotBodies, worlds: np.ndarray, o: ObstacleModel,
+                    whole: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(tip, rest) of the tool at flange poses ``worlds`` (m, 4, 4): certified cover bounds of
+    each (within the tool's accuracy), never below the whole tool's clearance ``whole`` (m,)
+    (each part's clearance is at least the whole's)."""
+    whole = np.asarray(whole, dtype=np.float64)
+    return tuple(np.full(len(whole), math.inf) if part is None else
+                 np.maximum(whole, body_clearance(part, worlds, o.obstacle, o.pose)) for part in bodies.tip_split)
 
 
 def _ball_bound(o: ObstacleModel, center: np.ndarray, radius: float) -> float:

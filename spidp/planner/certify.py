@@ -29,8 +29,8 @@ from .checker import Clearance
 from .robot import TOOL_LINK
 from .scene import Scene
 
-__all__ = ["Allowance", "Certificate", "Exemption", "PathPoint", "TOOL_TIP_DISTANCE", "certify_path", "touching",
-           "motion_bound", "joint_reach"]
+__all__ = ["Allowance", "Certificate", "Exemption", "PathPoint", "TOOL_TIP_DISTANCE", "certify_path", "proves_clear",
+           "touching", "motion_bound", "part_bound", "joint_reach", "part_reach"]
 
 _MAX_SPLIT = 16          # pieces a segment is cut into per round, at most
 _FIRST_STEP = 0.02       # m of motion bound between the configurations checked first
@@ -47,12 +47,22 @@ _bounds: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 def motion_bound(robot, attachment=None) -> Tensor:
     """``joint_reach`` of the robot with this attachment, computed once per (robot, attachment)."""
+    return _cached(robot, attachment)[0].clone()
+
+
+def part_bound(robot, attachment=None) -> np.ndarray:
+    """``part_reach`` of the robot with this attachment, computed once per (robot, attachment)."""
+    return _cached(robot, attachment)[1].copy()
+
+
+def _cached(robot, attachment) -> tuple[Tensor, np.ndarray]:
     per_robot = _bounds.setdefault(robot, {})
     hit = per_robot.get(id(attachment))
     if hit is None or hit[0]() is not attachment:
-        hit = ((lambda: None) if attachment is None else weakref.ref(attachment), joint_reach(robot, attachment))
+        hit = ((lambda: None) if attachment is None else weakref.ref(attachment),
+               (joint_reach(robot, attachment), part_reach(robot, attachment)))
         per_robot[id(attachment)] = hit
-    return hit[1].clone()
+    return hit[1]
 
 
 def joint_reach(robot, attachment=None) -> Tensor:
@@ -65,61 +75,100 @@ def joint_reach(robot, attachment=None) -> Tensor:
     along it are found on its two rims (a convex function's maximum over a convex set lies at
     an extreme point), with |P m| + rho bounding the distance of a rim (centre m, radius rho;
     P projects off axis j)."""
+    geometry = _geometry(robot, attachment)
+    return torch.from_numpy(_reach(robot, [[g for part in geometry for g in part]])[0])
+
+
+def part_reach(robot, attachment=None) -> np.ndarray:
+    """r (parts, dof), per part of ``bodies.robot_bodies`` (``Clearance.parts``): ``joint_reach``
+    of that part's geometry alone (0 for the joints beyond it, which do not move it). Along a
+    joint move dq no point of part p travels farther than sum_j |dq_j| r[p, j]: a link near the
+    base that turns about joint 1's axis moves far less than the tool does."""
+    return _reach(robot, _geometry(robot, attachment))
+
+
+def _geometry(robot, attachment) -> list[list[tuple[int, np.ndarray, np.ndarray]]]:
+    """Per part of ``robot_bodies``: (joint frame, points in it (k, 3), radii (k,)) that hold it."""
     fused = robot._fused
-    pre = fused.pre.detach().cpu().double().numpy()
-    axes = fused.axes.detach().cpu().double().numpy()
-    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
     post = fused.post.detach().cpu().double().numpy()
     frame = robot._sphere_frame.cpu().numpy()
     local = robot._sphere_local.detach().cpu().double().numpy()
     radius = robot._sphere_radii.detach().cpu().double().numpy()
     bodies = robot_bodies(robot, attachment)
-    body = bodies.tool_body
-    if body is not None:   # the tool is measured by its exact shapes, its covering spheres only filter
-        keep = np.array(robot.sphere_link_names) != TOOL_LINK
-        frame, local, radius = frame[keep], local[keep], radius[keep]
-    dof = robot.dof
-    own: list[list[tuple[np.ndarray, np.ndarray]]] = [[(local[frame == k], radius[frame == k])] for k in range(dof)]
-    if attachment is not None:     # the held object's covering spheres (they hold its body), TCP frame
-        to_last = post @ robot.tcp_offset.detach().cpu().double().numpy()
-        c = bodies.broad.centers.detach().cpu().double().numpy()
-        own[-1].append((c @ to_last[:3, :3].T + to_last[:3, 3], bodies.broad.radii.detach().cpu().double().numpy()))
-    if body is not None:           # the tool's samples and cover radii, flange frame -> last joint frame
-        points, cover, _ = body.surface_cover
-        own[-1].append((points @ post[:3, :3].T + post[:3, 3], cover))
-    r = np.zeros(dof)
-    child: tuple[float, float, float] | None = None     # (rho, lo, hi) of the geometry beyond joint k+1
+    last = robot.dof - 1
+    n_robot = len(frame)
+    out = []
+    for part in bodies.parts:
+        if part.name in (TOOL, TOOL_TIP) and bodies.tool_body is not None:
+            # the tool is measured by its exact shapes, its covering spheres only filter: its
+            # samples and cover radii, flange frame -> last joint frame
+            points, cover, _ = bodies.tool_body.surface_cover
+            out.append([(last, points @ post[:3, :3].T + post[:3, 3], cover)])
+        elif attachment is not None and part.name == attachment.name and part.frame == robot.dof:
+            # the held object's covering spheres (they hold its body), TCP frame -> last joint frame
+            to_last = post @ robot.tcp_offset.detach().cpu().double().numpy()
+            c = bodies.broad.centers.detach().cpu().double().numpy()
+            out.append([(last, c @ to_last[:3, :3].T + to_last[:3, 3], bodies.broad.radii.detach().cpu().double().numpy())])
+        else:
+            cols = part.spheres[part.spheres < n_robot]
+            out.append([(int(k), local[cols][frame[cols] == k], radius[cols][frame[cols] == k])
+                        for k in np.unique(frame[cols])])
+    return out
+
+
+def _reach(robot, geometries: list[list[tuple[int, np.ndarray, np.ndarray]]]) -> np.ndarray:
+    """``joint_reach`` (parts, dof) of each given geometry ((joint frame, points, radii) each),
+    all of them level by level at once (the rims of one level share their axis and normal)."""
+    fused = robot._fused
+    pre = fused.pre.detach().cpu().double().numpy()
+    axes = fused.axes.detach().cpu().double().numpy()
+    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    dof, n_parts = robot.dof, len(geometries)
+    own: list[list[list[tuple[np.ndarray, np.ndarray]]]] = [[[] for _ in range(dof)] for _ in geometries]
+    for p, geometry in enumerate(geometries):
+        for k, c, rr in geometry:
+            own[p][k].append((c, rr))
+    r = np.zeros((n_parts, dof))
+    child = None     # (rho, lo, hi) per part of the geometry beyond joint k+1
     for k in range(dof - 1, -1, -1):
         a = axes[k]
-        rho, lo, hi = 0.0, math.inf, -math.inf
-        for c, rr in own[k]:
-            if len(rr):
-                along = c @ a
-                rho = max(rho, float((np.linalg.norm(c - along[:, None] * a, axis=1) + rr).max()))
-                lo, hi = min(lo, float((along - rr).min())), max(hi, float((along + rr).max()))
-        if child is not None and child[1] <= child[2]:
+        rho, lo, hi = np.zeros(n_parts), np.full(n_parts, math.inf), np.full(n_parts, -math.inf)
+        for p in range(n_parts):
+            for c, rr in own[p][k]:
+                if len(rr):
+                    along = c @ a
+                    rho[p] = max(rho[p], float((np.linalg.norm(c - along[:, None] * a, axis=1) + rr).max()))
+                    lo[p], hi[p] = min(lo[p], float((along - rr).min())), max(hi[p], float((along + rr).max()))
+        if child is not None:
             c_rho, c_lo, c_hi = child
-            n = pre[k + 1, :3, :3] @ axes[k + 1]
-            spread = c_rho * math.sqrt(max(0.0, 1.0 - float(n @ a) ** 2))
-            for m in (pre[k + 1, :3, 3] + c_lo * n, pre[k + 1, :3, 3] + c_hi * n):
-                rho = max(rho, _rim_reach(m, n, c_rho, a))
-                lo, hi = min(lo, float(m @ a) - spread), max(hi, float(m @ a) + spread)
-        r[k] = rho
+            has = np.flatnonzero(c_lo <= c_hi)
+            if len(has):
+                n = pre[k + 1, :3, :3] @ axes[k + 1]
+                spread = c_rho[has] * math.sqrt(max(0.0, 1.0 - float(n @ a) ** 2))
+                for ends in (c_lo[has], c_hi[has]):
+                    m = pre[k + 1, :3, 3] + ends[:, None] * n
+                    rho[has] = np.maximum(rho[has], _rim_reach(m, n, c_rho[has], a))
+                    lo[has], hi[has] = np.minimum(lo[has], m @ a - spread), np.maximum(hi[has], m @ a + spread)
+        r[:, k] = rho
         child = (rho, lo, hi)
-    return torch.from_numpy(r)
+    return r
 
 
-def _rim_reach(m: np.ndarray, n: np.ndarray, rho: float, a: np.ndarray, samples: int = 4096) -> float:
-    """An upper bound of the distance from the axis (origin, direction a) of the circle with
-    centre m, unit normal n and radius rho: its maximum over ``samples`` equally spaced points
-    plus rho * pi / samples (the distance changes by at most rho per radian along the circle)."""
+def _rim_reach(m: np.ndarray, n: np.ndarray, rho: np.ndarray, a: np.ndarray, samples: int = 4096) -> np.ndarray:
+    """Upper bounds of the distances from the axis (origin, direction a) of the circles with
+    centres m (k, 3), unit normal n and radii rho (k,): each one's maximum over ``samples``
+    equally spaced points plus rho * pi / samples (the distance changes by at most rho per
+    radian along the circle)."""
     u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)
     w = np.cross(n, u)
     theta = np.arange(samples) * (2.0 * math.pi / samples)
-    x = m + rho * (np.cos(theta)[:, None] * u + np.sin(theta)[:, None] * w)
-    x -= (x @ a)[:, None] * a
-    return float(np.sqrt((x * x).sum(1)).max()) + rho * math.pi / samples
+    cos, sin = np.cos(theta)[None], np.sin(theta)[None]
+    # x = m + rho (cos u + sin w): |x|^2 - (x . a)^2, expanded (u, w orthonormal)
+    rho_ = rho[:, None]
+    square = (m * m).sum(1)[:, None] + rho_ * rho_ + 2.0 * rho_ * (cos * (m @ u)[:, None] + sin * (m @ w)[:, None])
+    along = (m @ a)[:, None] + rho_ * (cos * float(u @ a) + sin * float(w @ a))
+    return np.sqrt(np.maximum(square - along * along, 0.0)).max(axis=1) + rho * math.pi / samples
 
 
 # ------------------------------------------------------------------------------ intended contact
@@ -262,6 +311,33 @@ def certify_path(robot, scene: Scene, q, attachment=None, times=None, margin: fl
     penetration everywhere) is not certified: give allowances instead."""
     if tolerance <= 0:
         raise ValueError("tolerance must be positive")
+    setup = _setup(robot, scene, q, attachment, times, margin, obstacle_poses, ignore_base, allowances)
+    if isinstance(setup, Certificate):
+        return setup
+    samples, levels, keys, t_np = setup
+    ends_a, ends_b, raw, exempt = _prove(samples, levels, tolerance)
+    return _certificate(samples, levels, tuple(allowances), keys, ends_a, ends_b, raw, exempt, t_np)
+
+
+def proves_clear(robot, scene: Scene, q, attachment=None, margin: float = 0.0, obstacle_poses: dict | None = None,
+                 ignore_base: bool = True) -> bool:
+    """Whether the path through the rows of ``q`` is proven clear (> margin) between every two
+    checked configurations, as ``certify_path`` proves it, but without bounding its clearance to
+    a tolerance, and stopping at the first checked configuration within the margin: the cheap
+    question "is this alternative clear?", where ``certify_path`` would go on to measure how deep
+    and how long a colliding path collides."""
+    setup = _setup(robot, scene, q, attachment, None, margin, obstacle_poses, ignore_base, ())
+    if isinstance(setup, Certificate):
+        return setup.collision_free
+    samples, levels, _, _ = setup
+    samples.depths = False         # a contact ends it: its depth is not needed
+    proven = _prove(samples, levels, None)
+    return proven is not None and bool((proven[2] - levels.at(0.5 * (proven[0] + proven[1]))).min() > 0)
+
+
+def _setup(robot, scene: Scene, q, attachment, times, margin: float, obstacle_poses, ignore_base: bool,
+           allowances) -> "Certificate | tuple[_Samples, _Levels, list, np.ndarray | None]":
+    """The checked configurations' bookkeeping of a path, or the certificate of a scene with no obstacles."""
     q_np = torch.as_tensor(q).detach().cpu().to(torch.float64).numpy()
     if q_np.ndim != 2 or len(q_np) == 0:
         raise ValueError(f"q must be (T, dof) configurations, got shape {tuple(q_np.shape)}")
@@ -274,26 +350,36 @@ def certify_path(robot, scene: Scene, q, attachment=None, times=None, margin: fl
     if not scene.obstacles:
         return Certificate(True, math.inf, None, None, 0, margin,
                            exemptions=tuple(Exemption(a, (), False, 0.0, None) for a in allowances))
-    last = len(q_np) - 1
-    levels = _Levels(keys, allowances, margin, last)
-    path = _Path(q_np, motion_bound(robot, attachment).numpy())
-    samples = _Samples(clearance, path, groups, len(keys), levels)
+    levels = _Levels(keys, allowances, margin, len(q_np) - 1)
+    path = _Path(q_np, motion_bound(robot, attachment).numpy(), part_bound(robot, attachment))
+    return _Samples(clearance, path, groups, len(keys), levels), levels, keys, t_np
 
+
+def _prove(samples: "_Samples", levels: "_Levels", tolerance: float | None):
+    """Check configurations until every segment between two is proven: clear and (with a
+    ``tolerance``) within it of the least checked clearance, or after the first contact.
+    Returns the proven pieces (their ends, lower bounds per group and exemptions), the checked
+    configurations among them as zero-length pieces; without a tolerance, None at the first
+    contact."""
+    path = samples.path
+    last = len(path.q) - 1
     u = path.at_bound(np.linspace(0.0, path.total, max(2, math.ceil(path.total / _FIRST_STEP) + 1)))
     samples.add(np.concatenate((u, [0.0, float(last)], levels.boundaries)))
     seg_a, seg_b = samples.u[:-1], samples.u[1:]          # the open segments
     done_a, done_b, done_raw, done_exempt = [], [], [], []
     while len(seg_a):
         while True:
-            slack = samples.slack()
-            best = float(slack.min())
-            target = best - tolerance
             first = samples.first_contact()
+            if tolerance is None and math.isfinite(first):
+                return None
+            target = float(samples.slack().min()) - tolerance if tolerance is not None else 0.0
             lv = levels.at(0.5 * (seg_a + seg_b))
             ia, ib = samples.index_of(seg_a), samples.index_of(seg_b)
-            ca, cb = samples.v[ia] - lv, samples.v[ib] - lv
+            # per part: no point of part p moves farther than its own motion bound along a segment
+            ca, cb = samples.vp[ia] - lv[:, :, None], samples.vp[ib] - lv[:, :, None]      # (segments, G, parts)
             d = path.bound(seg_b) - path.bound(seg_a)
-            lbg = np.minimum(np.minimum(ca, cb), 0.5 * (ca + cb - d[:, None]))
+            dp = (path.part_bound(seg_b) - path.part_bound(seg_a))[:, None, :]
+            lbg = np.minimum(np.minimum(ca, cb), 0.5 * (ca + cb - dp)).min(axis=2)
             lb = lbg.min(axis=1)
             # proven: within the tolerance of the least checked slack, and clear (slack > 0) unless
             # it lies after the first contact; or too short to split further
@@ -307,13 +393,13 @@ def certify_path(robot, scene: Scene, q, attachment=None, times=None, margin: fl
         done_b.append(seg_b[done])
         done_raw.append(lbg[done] + lv[done])
         done_exempt.append(levels.active(0.5 * (seg_a[done] + seg_b[done])))
-        seg_a, seg_b, ca, cb, d = seg_a[~done], seg_b[~done], ca[~done], cb[~done], d[~done]
+        seg_a, seg_b, ca, cb, dp = seg_a[~done], seg_b[~done], ca[~done], cb[~done], dp[~done]
         if not len(seg_a):
             break
-        # pieces short enough that the nearer end's slack would carry them over the level
+        # pieces short enough that the nearer end's slack would carry each part over the level
         level = np.where(seg_a < first, max(0.0, target), target)
-        gap = np.maximum(np.minimum(ca.min(axis=1), cb.min(axis=1)) - level, tolerance)
-        pieces = np.clip(np.ceil(d / (2.0 * gap)), 2, _MAX_SPLIT).astype(np.int64)
+        gap = np.maximum(np.minimum(ca.min(axis=1), cb.min(axis=1)) - level[:, None], tolerance or _FLOOR)
+        pieces = np.clip(np.ceil((dp[:, 0] / (2.0 * gap)).max(axis=1)), 2, _MAX_SPLIT).astype(np.int64)
         owner = np.repeat(np.arange(len(seg_a)), pieces - 1)
         frac = np.concatenate([np.arange(1, k) / k for k in pieces])
         bound_a, bound_b = path.bound(seg_a), path.bound(seg_b)
@@ -324,13 +410,14 @@ def certify_path(robot, scene: Scene, q, attachment=None, times=None, margin: fl
         k = np.clip(np.searchsorted(seg_a, mid, side="right") - 1, 0, None)
         inside = (mid > seg_a[k]) & (mid < seg_b[k])
         seg_a, seg_b = cuts[:-1][inside], cuts[1:][inside]
+    if tolerance is None and math.isfinite(samples.first_contact()):
+        return None
     # the checked configurations count as (zero-length) proven pieces too
     done_a.append(samples.u)
     done_b.append(samples.u)
     done_raw.append(samples.v)
     done_exempt.append(levels.active(samples.u))
-    return _certificate(samples, levels, allowances, keys, np.concatenate(done_a), np.concatenate(done_b),
-                        np.concatenate(done_raw), np.concatenate(done_exempt), t_np)
+    return np.concatenate(done_a), np.concatenate(done_b), np.concatenate(done_raw), np.concatenate(done_exempt)
 
 
 def _certificate(samples: "_Samples", levels: "_Levels", allowances, keys, ends_a, ends_b, raw, exempt,
@@ -440,12 +527,14 @@ class _Levels:
 
 class _Path:
     """The path parameter u in [0, T-1] (row i + fraction along the move to row i + 1) and the
-    cumulative motion bound B(u) = sum over the moves so far of sum_j |dq_j| r_j."""
+    cumulative motion bound B(u) = sum over the moves so far of sum_j |dq_j| r_j, of the whole
+    robot (r: ``joint_reach``) and of each part (``part_reach``)."""
 
-    def __init__(self, q: np.ndarray, r: np.ndarray) -> None:
+    def __init__(self, q: np.ndarray, r: np.ndarray, r_parts: np.ndarray) -> None:
         self.q = q
-        step = np.abs(np.diff(q, axis=0)) @ r if len(q) > 1 else np.zeros(0)
-        self.cum = np.concatenate(([0.0], np.cumsum(step)))
+        dq = np.abs(np.diff(q, axis=0)) if len(q) > 1 else np.zeros((0, q.shape[1]))
+        self.cum = np.concatenate(([0.0], np.cumsum(dq @ r)))
+        self.cum_parts = np.concatenate((np.zeros((1, len(r_parts))), np.cumsum(dq @ r_parts.T, axis=0)))
         self.total = float(self.cum[-1])
 
     def config(self, u: np.ndarray) -> np.ndarray:
@@ -456,6 +545,13 @@ class _Path:
 
     def bound(self, u: np.ndarray) -> np.ndarray:
         return np.interp(u, np.arange(len(self.cum), dtype=np.float64), self.cum)
+
+    def part_bound(self, u: np.ndarray) -> np.ndarray:
+        """(len(u), parts): each part's cumulative motion bound at u (linear along each move)."""
+        i = np.clip(np.floor(u).astype(np.int64), 0, max(len(self.q) - 2, 0))
+        j = np.minimum(i + 1, len(self.q) - 1)
+        s = (u - i)[:, None]
+        return self.cum_parts[i] + s * (self.cum_parts[j] - self.cum_parts[i])
 
     def at_bound(self, b: np.ndarray) -> np.ndarray:
         """Parameters u with B(u) = b (the first such u where the path rests)."""
@@ -468,15 +564,17 @@ class _Path:
 
 class _Samples:
     """Checked configurations by path parameter: per pair group their clearance (a lower bound;
-    exact where ``exact``), its part and its obstacle."""
+    exact where ``exact``), its part and its obstacle, and each part's clearance (``vp``)."""
 
     def __init__(self, clearance: Clearance, path: _Path, groups: np.ndarray, n_groups: int, levels: _Levels) -> None:
         self.clearance, self.path, self.groups, self.levels = clearance, path, groups, levels
         self.u = np.zeros(0)
         self.v = np.zeros((0, n_groups))
+        self.vp = np.zeros((0, n_groups, len(clearance.parts)))
         self.part = np.zeros((0, n_groups), dtype=np.int64)
         self.obstacle = np.zeros((0, n_groups), dtype=np.int64)
         self.known = np.zeros((0, n_groups), dtype=bool)
+        self.depths = True          # contacts measured to their depth (else they count 0: ``Clearance.evaluate``)
 
     @property
     def n(self) -> int:
@@ -489,8 +587,9 @@ class _Samples:
     def _evaluate(self, u: np.ndarray, tau: np.ndarray | None):
         q = self.path.config(u)
         out = [self.clearance.evaluate(q[s:s + _BATCH], self.groups, self.v.shape[1],
-                                       None if tau is None else tau[s:s + _BATCH]) for s in range(0, len(q), _BATCH)]
-        return (np.concatenate([getattr(e, f) for e in out]) for f in ("values", "part", "obstacle", "exact"))
+                                       None if tau is None else tau[s:s + _BATCH], self.depths)
+               for s in range(0, len(q), _BATCH)]
+        return (np.concatenate([getattr(e, f) for e in out]) for f in ("values", "part", "obstacle", "exact", "per_part"))
 
     def add(self, u: np.ndarray) -> None:
         """Check new parameters: exactly where a pair group comes within ``_EXACT_WITHIN`` of its
@@ -498,10 +597,11 @@ class _Samples:
         u = np.setdiff1d(np.unique(u), self.u)
         if not len(u):
             return
-        v, part, obstacle, known = self._evaluate(u, self.levels.at(u) + _EXACT_WITHIN)
+        v, part, obstacle, known, vp = self._evaluate(u, self.levels.at(u) + _EXACT_WITHIN)
         order = np.argsort(np.concatenate((self.u, u)), kind="stable")
         self.u = np.concatenate((self.u, u))[order]
         self.v = np.concatenate((self.v, v))[order]
+        self.vp = np.concatenate((self.vp, vp))[order]
         self.part = np.concatenate((self.part, part))[order]
         self.obstacle = np.concatenate((self.obstacle, obstacle))[order]
         self.known = np.concatenate((self.known, known))[order]
@@ -510,7 +610,8 @@ class _Samples:
         """Exact values at the samples ``idx``."""
         idx = idx[~self.exact[idx]]
         if len(idx):
-            self.v[idx], self.part[idx], self.obstacle[idx], self.known[idx] = self._evaluate(self.u[idx], None)
+            self.v[idx], self.part[idx], self.obstacle[idx], self.known[idx], self.vp[idx] = \
+                self._evaluate(self.u[idx], None)
 
     def slack(self) -> np.ndarray:
         """Per sample, the least margin over the groups' levels there (<= 0: a contact)."""
