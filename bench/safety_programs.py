@@ -29,14 +29,19 @@ path, lists as colliding though clear on every path, does not certify, does not 
 checks a path that starts or ends where none of the controller's runs of it does.
 Prints a row per case and a final JSON line.
 
-    .venv/bin/python bench/safety_programs.py [--quick] [--cases SUBSTRING] [--no-spidp]
+    .venv/bin/python bench/safety_programs.py [--quick] [--cases SUBSTRING] [--no-spidp] [--profile N]
+
+``--profile N`` runs the timed output checks (only them) under cProfile and prints the N
+functions with the most cumulative time.
 """
 from __future__ import annotations
 
 import argparse
+import cProfile
 import dataclasses
 import json
 import os
+import pstats
 import re
 import statistics
 import sys
@@ -84,8 +89,9 @@ def _not_certified(motions) -> dict[str, str]:
     return out
 
 
-def run_spidp(program: Path, config: Path) -> SpidpVerdict:
-    """spidp's verdict on ``program`` as given (see the module docstring)."""
+def run_spidp(program: Path, config: Path, profile: cProfile.Profile | None = None) -> SpidpVerdict:
+    """spidp's verdict on ``program`` as given (see the module docstring); ``profile`` collects
+    the timed output check."""
     t0 = time.perf_counter()
     try:
         job = spidp.load_job(program, spidp.JobOptions(config=config, iterations=1, write_program=False))
@@ -101,7 +107,13 @@ def run_spidp(program: Path, config: Path) -> SpidpVerdict:
             motions = []
         probe = dataclasses.replace(job, accept=frozenset(job.labels.values()))
         t1 = time.perf_counter()
-        listed = check_output(probe, job.source.text)
+        if profile is not None:
+            profile.enable()
+        try:
+            listed = check_output(probe, job.source.text)
+        finally:
+            if profile is not None:
+                profile.disable()
         check_s = time.perf_counter() - t1
     except SpidpError as exc:
         return SpidpVerdict("error", exc.message, total_s=time.perf_counter() - t0)
@@ -200,7 +212,10 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help=f"only {', '.join(QUICK)}")
     ap.add_argument("--cases", default="", help="only the cases whose name contains this")
     ap.add_argument("--no-spidp", action="store_true", help="the reference's verdicts only")
+    ap.add_argument("--profile", type=int, default=0, metavar="N",
+                    help="profile the timed output checks; print the N functions with the most cumulative time")
     args = ap.parse_args()
+    profile = cProfile.Profile() if args.profile else None
     cases = tomllib.loads((DATA / "cases.toml").read_text(encoding="utf-8"))["case"]
     cases = [c for c in cases if args.cases in c["name"] and (not args.quick or c["name"] in QUICK)]
     load0 = os.getloadavg()[0]
@@ -208,7 +223,7 @@ def main() -> int:
     for c in cases:
         program, config = DATA / c["program"], DATA / c["config"]
         ref = judge(program, config)
-        sp = None if args.no_spidp else run_spidp(program, config)
+        sp = None if args.no_spidp else run_spidp(program, config, profile)
         per_motion_scores = {} if sp is None or sp.outcome in ("error", "crash") else motion_scores(ref, sp)
         rows.append((c, ref, sp, score(ref, sp), per_motion_scores))
         flag = f"  <-- {rows[-1][3].upper()}" if rows[-1][3] else ""
@@ -256,6 +271,8 @@ def main() -> int:
            "cases": {c["name"]: {"reference": ref.verdict, "spidp": None if sp is None else sp.outcome, "score": s,
                                  **{f"motion_{k}": v for k, v in m.items() if v}}
                      for c, ref, sp, s, m in rows}}
+    if profile is not None:
+        pstats.Stats(profile, stream=sys.stdout).sort_stats("cumulative").print_stats(args.profile)
     print(json.dumps(out))
     return 0
 
