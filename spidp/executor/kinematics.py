@@ -34,22 +34,23 @@ class Kinematics:
         (``jump``) a joint changes by more than ``ik_jump`` in one step (a singularity or a branch
         switch).
 
-        Solved in two passes over all the steps at once (a call costs about the same for 48
-        poses as for 300): every step seeded with ``seed``, then every batch with the first
-        pass's last solution of the batch before. Where the second pass ends a batch on that same
-        solution, the next batch had its true seed; from the first batch where it does not, the
-        rest is solved again from its true seed. The result is the batch-by-batch one exactly."""
+        Solved in two calls instead of one per batch (a call costs about the same for 48 poses as
+        for 300): the last step of every batch seeded with ``seed``, then every step, each batch
+        seeded with the first call's solution at the end of the batch before. Where the second
+        call ends a batch on that same solution, the next batch had its true seed; from the first
+        batch where it does not, the rest is solved again from its true seed. The result is the
+        batch-by-batch one exactly (each pose's solution depends only on its own pose and seed)."""
         poses = np.asarray(poses, dtype=float)
         s = np.asarray(seed, dtype=float)
         c, n = self.ik_chunk, len(poses)
         if n <= c:
             q, ok = self._solve(poses, np.broadcast_to(s, (n, len(s))))
         else:
-            first, _ = self._solve(poses, np.broadcast_to(s, (n, len(s))))
             ends = np.arange(c - 1, n - 1, c)                      # last step of every batch but the final one
-            seeds = np.concatenate((np.broadcast_to(s, (c, len(s))), np.repeat(first[ends], c, axis=0)))[:n]
+            first, _ = self._solve(poses[ends], np.broadcast_to(s, (len(ends), len(s))))
+            seeds = np.concatenate((np.broadcast_to(s, (c, len(s))), np.repeat(first, c, axis=0)))[:n]
             q, ok = self._solve(poses, seeds)
-            differ = np.flatnonzero((q[ends] != first[ends]).any(axis=1))
+            differ = np.flatnonzero((q[ends] != first).any(axis=1))
             if len(differ):
                 cut = ends[differ[0]] + 1                          # the first batch whose seed was not its true one
                 rest, rest_ok = self.ik_batch(poses[cut:], q[cut - 1], jump=False)

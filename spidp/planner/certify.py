@@ -16,6 +16,7 @@ checked everywhere. ``touching`` lists what touches what at one configuration. S
 """
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from dataclasses import dataclass
@@ -59,8 +60,9 @@ def _cached(robot, attachment) -> tuple[Tensor, np.ndarray]:
     per_robot = _bounds.setdefault(robot, {})
     hit = per_robot.get(id(attachment))
     if hit is None or hit[0]() is not attachment:
-        hit = ((lambda: None) if attachment is None else weakref.ref(attachment),
-               (joint_reach(robot, attachment), part_reach(robot, attachment)))
+        geometry = _geometry(robot, attachment)
+        r = _reach(robot, geometry + [[g for part in geometry for g in part]])   # the parts and all of them
+        hit = ((lambda: None) if attachment is None else weakref.ref(attachment), (torch.from_numpy(r[-1]), r[:-1]))
         per_robot[id(attachment)] = hit
     return hit[1]
 
@@ -97,13 +99,15 @@ def _geometry(robot, attachment) -> list[list[tuple[int, np.ndarray, np.ndarray]
     bodies = robot_bodies(robot, attachment)
     last = robot.dof - 1
     n_robot = len(frame)
-    out = []
+    out, tool = [], None
     for part in bodies.parts:
         if part.name in (TOOL, TOOL_TIP) and bodies.tool_body is not None:
             # the tool is measured by its exact shapes, its covering spheres only filter: its
-            # samples and cover radii, flange frame -> last joint frame
-            points, cover, _ = bodies.tool_body.surface_cover
-            out.append([(last, points @ post[:3, :3].T + post[:3, 3], cover)])
+            # samples and cover radii, flange frame -> last joint frame (one array for both parts)
+            if tool is None:
+                points, cover, _ = bodies.tool_body.surface_cover
+                tool = (last, points @ post[:3, :3].T + post[:3, 3], cover)
+            out.append([tool])
         elif attachment is not None and part.name == attachment.name and part.frame == robot.dof:
             # the held object's covering spheres (they hold its body), TCP frame -> last joint frame
             to_last = post @ robot.tcp_offset.detach().cpu().double().numpy()
@@ -124,21 +128,24 @@ def _reach(robot, geometries: list[list[tuple[int, np.ndarray, np.ndarray]]]) ->
     axes = fused.axes.detach().cpu().double().numpy()
     axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
     dof, n_parts = robot.dof, len(geometries)
-    own: list[list[list[tuple[np.ndarray, np.ndarray]]]] = [[[] for _ in range(dof)] for _ in geometries]
+    # per joint frame, each distinct (points, radii) array once, with the geometries it is part of
+    own: list[dict[int, tuple[list[int], np.ndarray, np.ndarray]]] = [{} for _ in range(dof)]
     for p, geometry in enumerate(geometries):
         for k, c, rr in geometry:
-            own[p][k].append((c, rr))
+            if len(rr):
+                own[k].setdefault(id(c), ([], c, rr))[0].append(p)
     r = np.zeros((n_parts, dof))
     child = None     # (rho, lo, hi) per part of the geometry beyond joint k+1
     for k in range(dof - 1, -1, -1):
         a = axes[k]
         rho, lo, hi = np.zeros(n_parts), np.full(n_parts, math.inf), np.full(n_parts, -math.inf)
-        for p in range(n_parts):
-            for c, rr in own[p][k]:
-                if len(rr):
-                    along = c @ a
-                    rho[p] = max(rho[p], float((np.linalg.norm(c - along[:, None] * a, axis=1) + rr).max()))
-                    lo[p], hi[p] = min(lo[p], float((along - rr).min())), max(hi[p], float((along + rr).max()))
+        for owners, c, rr in own[k].values():
+            along = c @ a
+            off = c - along[:, None] * a
+            ps = np.array(owners)
+            rho[ps] = np.maximum(rho[ps], float((np.sqrt((off * off).sum(1)) + rr).max()))
+            lo[ps] = np.minimum(lo[ps], float((along - rr).min()))
+            hi[ps] = np.maximum(hi[ps], float((along + rr).max()))
         if child is not None:
             c_rho, c_lo, c_hi = child
             has = np.flatnonzero(c_lo <= c_hi)
@@ -159,16 +166,27 @@ def _rim_reach(m: np.ndarray, n: np.ndarray, rho: np.ndarray, a: np.ndarray, sam
     centres m (k, 3), unit normal n and radii rho (k,): each one's maximum over ``samples``
     equally spaced points plus rho * pi / samples (the distance changes by at most rho per
     radian along the circle)."""
-    u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-    u /= np.linalg.norm(u)
-    w = np.cross(n, u)
-    theta = np.arange(samples) * (2.0 * math.pi / samples)
-    cos, sin = np.cos(theta)[None], np.sin(theta)[None]
+    u = _cross(n, np.array([1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0]))
+    u /= math.sqrt(float(u @ u))
+    w = _cross(n, u)
+    cos, sin = _circle(samples)
     # x = m + rho (cos u + sin w): |x|^2 - (x . a)^2, expanded (u, w orthonormal)
     rho_ = rho[:, None]
     square = (m * m).sum(1)[:, None] + rho_ * rho_ + 2.0 * rho_ * (cos * (m @ u)[:, None] + sin * (m @ w)[:, None])
     along = (m @ a)[:, None] + rho_ * (cos * float(u @ a) + sin * float(w @ a))
     return np.sqrt(np.maximum(square - along * along, 0.0)).max(axis=1) + rho * math.pi / samples
+
+
+@functools.lru_cache(maxsize=4)
+def _circle(samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin (1, samples) of ``samples`` equally spaced angles."""
+    theta = np.arange(samples) * (2.0 * math.pi / samples)
+    return np.cos(theta)[None], np.sin(theta)[None]
+
+
+def _cross(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The cross product of two 3-vectors (np.cross's cost is its generality)."""
+    return np.array([x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0]])
 
 
 # ------------------------------------------------------------------------------ intended contact
