@@ -11,9 +11,12 @@ spiral extents at ``speed``. The hole is one of M Monte-Carlo samples of the dec
 uncertainty (drawn once per optimization with the seeded generator, so the objective is
 deterministic). A sample is found with probability
     covered(rho / extent) * capture(pitch) * force_ok(contact_force, speed)
-with smooth sigmoids; the search time to reach radius rho is pi rho^2 / (pitch * speed) and the
-whole pattern takes pi R^2 / (pitch * speed). Success is the mean found probability, duration the
-expected search time (unfound samples take the whole pattern).
+with smooth sigmoids. The search first descends from the TCP to the part's surface (the hole's
+height, along the tool z) at ``approach_speed`` (10 mm/s); the spiral then reaches a hole at
+distance rho once it has covered rho minus the capture clearance, after
+pi (rho - c)^2 / (pitch * speed), and the whole pattern takes pi R^2 / (pitch * speed). Success
+is the mean found probability, duration the expected search time (unfound samples take the whole
+pattern).
 
 Insert: success = sigmoid((F - F_lo)/w) * sigmoid((F_hi - F)/w) * sigmoid((v_max - speed)/w_v);
 duration = depth / speed + settle.
@@ -42,6 +45,21 @@ _TABLE = default_table()
 
 TASK_DEFAULTS = SKILL_TASK_DEFAULTS  # the shadow skills' task defaults (spidp.params.task)
 PLACE_ACCELERATION = 1.2             # m/s^2, ramp of the placing motion unless [task] place_acceleration says otherwise
+OBJECT_SIZE = {"cup": (0.04, 0.10), "wine_glass": (0.035, 0.16), "peg": (0.004, 0.04)}  # m: radius, height from the TCP
+APPROACH_SPEED = 0.01                # m/s, a search descends to the part's surface at this speed unless [task] approach_speed says
+SMOOTH = 0.02                        # width of the smooth clamp of the spiral radius still to cover (in units of the extents)
+
+
+def object_size(task, holding: str | None) -> tuple[float, float]:
+    """The held object's real cylinder (radius, height: m from the TCP along the tool z) that
+    stands on the support when placed: ``[task] object_radius`` / ``object_height``, else the
+    task object's size (``OBJECT_SIZE``); a peg's tip is the TCP, nothing held: the TCP."""
+    if holding is None or holding not in OBJECT_SIZE:
+        return 0.0, 0.0
+    radius, height = OBJECT_SIZE[holding]
+    radius = float(task.get("object_radius", radius))
+    height = 0.0 if holding == "peg" else float(task.get("object_height", height))
+    return radius, height
 
 
 def task_value(ctx: SkillContext, key: str):
@@ -122,11 +140,19 @@ class SpiralSearch(ShadowSkill):
         f_min = float(task_value(ctx, "search_force_min")) + float(task_value(ctx, "search_force_per_speed")) * speed
         force_ok = torch.sigmoid((force - f_min) / 1.0) * torch.sigmoid((float(task_value(ctx, "search_force_max")) - force) / 1.0)
         found = covered * (capture * force_ok)[:, None]                  # (K, M)
+        # time: the descent under force control from the TCP to the part's surface (at the hole's
+        # height, along the tool z), then the spiral out to where it passes within the capture
+        # clearance of the hole (the whole pattern when it misses it)
         area_rate = pitch * speed                                        # m^2/s swept
-        r_equiv2 = (rho_e ** 2) * ex[:, None] * ey[:, None]
-        t_found = math.pi * r_equiv2 / area_rate[:, None]
-        t_full = math.pi * ex * ey / area_rate
-        duration = (found * t_found + (1.0 - found) * t_full[:, None]).mean(-1)
+        if self.nearest_hole(ctx, centre, stmt.index) is not None:     # without a declared part: no descent
+            gap = (d * rot[:, None, :, 2]).sum(-1).clamp_min(0.0)        # (K, M) to the surface along the tool z
+            t_descent = gap / float(ctx.task.get("approach_speed", APPROACH_SPEED))
+        else:
+            t_descent = torch.zeros_like(rho_e)
+        reach = SMOOTH * torch.nn.functional.softplus((rho_e - cap / torch.sqrt(ex * ey)[:, None]) / SMOOTH)
+        t_found = math.pi * reach ** 2 * (ex * ey)[:, None] / area_rate[:, None] + t_descent
+        t_full = (math.pi * ex * ey / area_rate)[:, None] + t_descent
+        duration = (found * t_found + (1.0 - found) * t_full).mean(-1)
         success = found.mean(-1)
         # predicted TCP path: the spiral up to the expected search time
         n = ctx.samples
@@ -189,6 +215,22 @@ class Place(ShadowSkill):
             gaps = c[..., 2] - r - float(ctx.task.get("support_z", 0.0))
         return -0.002 * torch.logsumexp(-gaps / 0.002, dim=-1)
 
+    def descent(self, pose: Tensor, state: RobotState, ctx: SkillContext) -> Tensor:
+        """How far (K,) the held object's real bottom (its rim and centre, ``OBJECT_SIZE``; the TCP
+        when nothing is held, the tip for a peg) descends from ``pose`` to its support: the time of
+        the descent. The covering spheres of ``support_gap`` reach lower (conservative, for the
+        clearance term), so they would cut the descent short."""
+        radius, height = object_size(ctx.task, state.holding)
+        a = torch.linspace(0.0, 2.0 * math.pi, 17, dtype=pose.dtype, device=pose.device)[:-1]
+        rim = torch.stack((radius * torch.cos(a), radius * torch.sin(a), torch.full_like(a, height)), -1)
+        local = torch.cat((rim, rim.new_tensor([[0.0, 0.0, height]])))
+        points = (pose[:, None, :3, :3] @ local[None, :, :, None]).squeeze(-1) + pose[:, None, :3, 3]
+        if ctx.sdf is not None:
+            gaps = ctx.sdf.query(points)[0]
+        else:
+            gaps = points[..., 2] - float(ctx.task.get("support_z", 0.0))
+        return gaps.amin(-1)
+
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         k = state.q.shape[0]
         target = ctx.tensor(args["target"]).expand(k, 4, 4)
@@ -199,7 +241,7 @@ class Place(ShadowSkill):
         accel = float(ctx.task.get("place_acceleration", PLACE_ACCELERATION))
         t_move = trapezoid_duration(travel, speed, ctx.tensor(accel).expand(k))
         clearance = self.support_gap(target, state, ctx)   # < 0: the object is inside the support
-        gap = clearance.clamp_min(0.0)
+        gap = self.descent(target, state, ctx).clamp_min(0.0)
         duration = t_move + gap / speed + float(task_value(ctx, "place_settle"))
         success = _band(force, float(task_value(ctx, "place_force_min")), float(task_value(ctx, "place_force_max")), 1.0)
         contact = target.clone()

@@ -2,11 +2,15 @@
 
 One call plans the K multi-start variants of a statement as one batch. The previous outer
 iteration's plan (cached per statement and start index) warm-starts the next one, as in the
-paper. The duration of a planned motion follows the trapezoidal profile on the leading joint's
-path length (joint-space motions: movej, MoveArm; ``v`` in rad/s, capped so that no joint
-exceeds the robot's ``max_velocity``) or on the TCP path length
-(tool-space motions planned on request: movel, Approach, Transfer, Depart; ``v`` in m/s), so a
-shorter planned path is a faster motion.
+paper. The duration of a planned motion is that of what is written for it, as the controller
+runs it: its via-points and blend radii (``spidp.shadow.viachain``: the fastest chain within
+the TCP tolerance of the plan) run as consecutive blended joint moves
+(``spidp.shadow.blends``), at the statement's ``v``/``a`` for a joint-space statement (movej,
+MoveArm; rad/s) and at movej's defaults for a tool-space one planned on request (movel,
+Approach, Transfer, Depart: their ``v`` is m/s, and the via-points are joint moves), whose goal
+is then the last via-point. The duration is differentiable in the plan (and through it in the
+target) and in ``v`` and ``a``; the choice of via-points is not (it is a choice). The
+clearance term is sampled on that executed chain.
 
 The demonstration and the number of waypoints come from the statement's options (annotations,
 the ``[plan]`` table), else from the skill's own arguments (``demonstration=``, ``waypoints=``):
@@ -22,13 +26,18 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from spidp.planner.demo import load_demo_csv
+from spidp.params.defaults import movej_defaults
 from spidp.planner.dgpmp2 import plan
 from spidp.planner.problem import PlannerConfig, PlanProblem
+from spidp.planner.demo import load_demo_csv
+from spidp.shadow.blends import DT, Chain, joint_chain, tcp_positions
+from spidp.shadow.clearance import path_clearance
 from spidp.shadow.profile import synchronized_speed, trapezoid_duration
 from spidp.shadow.skill import RobotState, SkillContext, SkillOutput, Statement
+from spidp.shadow.viachain import STRIDE, TOLERANCE, PlanPath, ViaChain, choose, deviation
 
 DEFAULT_WAYPOINTS = 32
+RECHOOSE = 1.25     # while optimizing, a via-chain is chosen afresh once the plan moves it this far past the tolerance
 
 
 def _demo(stmt: Statement, ctx: SkillContext, arg: Any = None) -> Tensor | None:
@@ -61,11 +70,13 @@ def _waypoints(stmt: Statement, arg: Any, ctx: SkillContext) -> int:
 
 def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor | None,
                 v: Tensor, a: Tensor, ctx: SkillContext, demo: Any = None, waypoints: Any = None,
-                tool_space: bool = False) -> SkillOutput:
+                tool_space: bool = False, r: Tensor | None = None) -> SkillOutput:
     """Plan from ``state.q`` to the target (a pose, else ``q_goal``) for each of the K variants.
 
     ``demo`` and ``waypoints`` are the skill's own arguments (the statement's options win);
-    ``tool_space`` times the path by its TCP length with ``v``/``a`` in m/s, m/s^2."""
+    ``tool_space``: the statement moves the tool (its ``v``/``a`` in m/s, m/s^2), so its
+    via-points run at movej's defaults and its goal is the last via-point; ``r`` is the
+    statement's own blend radius (into the motion after it)."""
     robot = ctx.robot
     k = state.q.shape[0]
     n = _waypoints(stmt, waypoints, ctx)
@@ -78,36 +89,54 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
         else:
             straight, v_est = synchronized_speed((q_goal - state.q).abs(), v, robot.max_velocity)
         est = trapezoid_duration(straight, v_est, a).clamp_min(0.2)
-    problems = []
-    for i in range(k):
-        init = ctx.cache.get(("plan", stmt.index, i))
-        if init is None:
-            s = torch.linspace(0.0, 1.0, n, dtype=ctx.dtype, device=ctx.device)[:, None]
-            q0, q1 = state.q[i].detach(), q_goal[i].detach()
-            qd = ((q1 - q0) / float(est[i])).expand(n, -1)
-            init = torch.cat((q0 + s * (q1 - q0), qd), -1)
+    def straight(i: int) -> Tensor:
+        s = torch.linspace(0.0, 1.0, n, dtype=ctx.dtype, device=ctx.device)[:, None]
+        q0, q1 = state.q[i].detach(), q_goal[i].detach()
+        qd = ((q1 - q0) / float(est[i])).expand(n, -1)
+        return torch.cat((q0 + s * (q1 - q0), qd), -1)
+
+    def problem(i: int, init: Tensor) -> PlanProblem:
         # The goal is the skill's IK solution (differentiable in the target pose through
         # spidp.ikgrad, and checked collision-free there), so the planner cannot pick another
         # IK branch than the one the rest of the program chains from.
-        problems.append(PlanProblem(start=state.q[i], goal_q=q_goal[i], duration=float(est[i]),
-                                    n_waypoints=n, sdf=ctx.sdf, attachment=state.attachment, demo=demo,
-                                    init=init))
-    results = plan(robot, problems, config)
+        return PlanProblem(start=state.q[i], goal_q=q_goal[i], duration=float(est[i]), n_waypoints=n, sdf=ctx.sdf,
+                           attachment=state.attachment, demo=demo, init=init)
+
+    warm = [ctx.cache.get(("plan", stmt.index, i)) for i in range(k)]
+    results = plan(robot, [problem(i, straight(i) if w is None else w) for i, w in enumerate(warm)], config)
+    # The motion as it is written (a via-point block, then the statement) and run by the controller.
+    if tool_space:   # its via-points are joint moves: at movej's defaults (its own v, a are m/s)
+        default_a, default_v = movej_defaults()
+        v, a = ctx.tensor(default_v).expand(k), ctx.tensor(default_a).expand(k)
+    tolerance = float(stmt.options.get("tolerance", ctx.tolerance if ctx.tolerance is not None else TOLERANCE))
+    final_r = 0.0 if r is None or tool_space else float(r.flatten()[0])
+    positions = tcp_positions(robot)
+    vmax = robot.max_velocity.to(state.q)
+    chosen: list[ViaChain | None] = [None] * k
+    if not torch.is_grad_enabled() and any(w is not None for w in warm):
+        # The result that is written: the plan warm-started from the last iteration, or planned
+        # afresh as the first iteration was, whichever is written faster (a plan collision-free
+        # by the planner's model first), so the written program is never worse than the
+        # objective the optimizer kept for the same values.
+        fresh = plan(robot, [problem(i, straight(i)) for i in range(k)], config)
+        for i in range(k):
+            pair = [(results[i], choose(positions, results[i].q, v[i], a[i], vmax, tolerance, final_r)),
+                    (fresh[i], choose(positions, fresh[i].q, v[i], a[i], vmax, tolerance, final_r))]
+            results[i], chosen[i] = min(pair, key=lambda rc: (not rc[0].collision_free, rc[1].duration))
     for i, res in enumerate(results):
         ctx.cache[("plan", stmt.index, i)] = torch.cat((res.q, res.qd), -1).detach()
     q = torch.stack([r.q for r in results])                               # (K, n, dof)
-    if tool_space:
-        p = robot.tcp_pose(q)[..., :3, 3]
-        path_len = (p[:, 1:] - p[:, :-1]).norm(dim=-1).sum(1)
-    else:   # per joint path lengths: the longest leads, at a speed no joint's limit is exceeded by
-        path_len, v = synchronized_speed((q[:, 1:] - q[:, :-1]).abs().sum(1), v, robot.max_velocity)
-    duration = trapezoid_duration(path_len, v, a)
+    chains, durations, paths = [], [], []
+    for i in range(k):
+        chain, run = _written(stmt, i, q[i], v[i], a[i], tolerance, final_r, positions, vmax, ctx, chosen[i])
+        # a tool-space statement runs from its goal (the last via-point) to its goal: one control cycle
+        durations.append(run.duration + (DT if tool_space else 0.0))
+        paths.append(torch.cat((q[i, :1], run.path[::STRIDE], run.path[-1:])))
+        chains.append(chain)
+    duration = torch.stack(durations)
     terms = {}
     if ctx.sdf is not None:
-        centers, radii = robot.spheres(q, state.attachment)
-        dist, _ = ctx.sdf.query(centers)
-        clearance = dist - radii
-        terms["clearance"] = -0.005 * torch.logsumexp(-clearance.flatten(1) / 0.005, dim=-1)
+        terms["clearance"] = torch.cat([path_clearance(p[None], state.attachment, ctx) for p in paths])
     tcp = robot.tcp_pose(q)
     if demo is not None:  # mean squared TCP distance (m^2) from the demonstration, resampled to the path
         from spidp.planner.demo import as_poses, resample_poses
@@ -115,4 +144,30 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
         terms["demonstration"] = (tcp[..., :3, 3] - ref[None]).pow(2).sum(-1).mean(-1)
     return SkillOutput(q=q, tcp=tcp, wrench=q.new_zeros(k, n, 6), duration=duration,
                        success=q.new_ones(k), end=RobotState(q[:, -1], state.attachment, state.holding),
-                       terms=terms, plan=results)
+                       terms=terms, plan=results, via=chains)
+
+
+def _written(stmt: Statement, i: int, q: Tensor, v: Tensor, a: Tensor, tolerance: float, final_r: float,
+             positions, vmax: Tensor, ctx: SkillContext, chain: ViaChain | None = None) -> tuple[ViaChain, Chain]:
+    """How start ``i`` of the planned motion is written (``spidp.shadow.viachain``) and that chain
+    run as the controller runs it (differentiable). While the optimizer iterates (gradients on),
+    last iteration's via-points and radii are kept as long as they stay within ``RECHOOSE`` times
+    the tolerance of the new plan: the time they give differs from a fresh choice's by little,
+    and choosing costs more than the rest of the motion. A forward pass without gradients (the
+    result that is written) always chooses afresh (or takes ``chain``, chosen on ``q`` already)."""
+    key = ("via", stmt.index, i)
+    last = ctx.cache.get(key)
+    if chain is None and torch.is_grad_enabled() and last is not None and last.tolerance == tolerance \
+            and last.kept[-1] == len(q) - 1 and float(last.radii[-1]) == final_r:
+        run = joint_chain(positions, q[0], last.points(q)[1:], last.radii, v, a, vmax)
+        with torch.no_grad():
+            dev = deviation(positions, q[0].detach(), _detached(run), PlanPath(positions, q))[0]
+        if dev <= RECHOOSE * tolerance:
+            return last, run
+    chain = chain or choose(positions, q.detach(), v.detach(), a.detach(), vmax, tolerance, final_r)
+    ctx.cache[key] = chain
+    return chain, joint_chain(positions, q[0], chain.points(q)[1:], chain.radii, v, a, vmax)
+
+
+def _detached(run: Chain) -> Chain:
+    return Chain(run.durations.detach(), run.path.detach(), run.owner, run.blended, run.stops)
