@@ -62,7 +62,8 @@ class Evaluation:
     per_part: np.ndarray    # (n, G, parts): each part's least clearance over the group's obstacles (a lower bound)
 
 
-_BROAD_CHUNK = 200_000   # sphere x obstacle distances per numpy pass of the broad phase (stays in cache)
+_BROAD_CHUNK = 32_768    # sphere x obstacle distances per numpy pass of the broad phase: 256 kB arrays (200k
+                         # was no faster and its temporaries raised a 300-sample check's peak RSS by 10 MB)
 
 
 class Clearance:
