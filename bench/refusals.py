@@ -1,10 +1,9 @@
 """Refusals benchmark: is an optimized program ever refused by the output check (exit 3) when the
 program as given was clear?
 
-Programs: the shipped examples (each with its own config), the bench programs
-(bench/data/spidp/cupboard_15.spi in the cupboard scene, and the examples with the configs of
-bench/spidp_iteration.py under bench/data/spidp/), and the experiments' programs (those of
-bench/fidelity.py). Per program:
+Programs: the shipped examples (each with its own config), the bench program
+bench/data/spidp/cupboard_15.spi (bench/spidp_iteration.py's, in the cupboard scene) and the
+experiments' programs (those of bench/fidelity.py). Per program:
 
 - **as given**: the job with every parameter fixed (its planned motions planned and written as
   via-point blocks, every motion of the output certified by ``spidp.app.run.check_output``):
@@ -46,12 +45,9 @@ def _fidelity():
 
 
 def bench_cases(fid) -> list:
-    """The programs of bench/spidp_iteration.py, each with the config or scene it runs with."""
-    return [fid.Case("cupboard_15.spi", "bench", DATA / "cupboard_15.spi", None),
-            fid.Case("peg_in_hole.script (bench config)", "bench", ROOT / "examples" / "peg_in_hole.script",
-                     DATA / "peg_in_hole.toml"),
-            fid.Case("pick_and_place.spi (bench config)", "bench", ROOT / "examples" / "pick_and_place.spi",
-                     DATA / "pick_and_place.toml")]
+    """The program of bench/spidp_iteration.py that is not a shipped example (its examples run
+    with their own configs, in the examples group)."""
+    return [fid.Case("cupboard_15.spi", "bench", DATA / "cupboard_15.spi", None)]
 
 
 SCENES = {"cupboard_15.spi": ROOT / "examples" / "scenes" / "table_cupboard.toml"}
