@@ -26,19 +26,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import torch
 from torch import Tensor
 
 from spidp.shadow.profile import synchronized_speed, trapezoid_duration, trapezoid_position, trapezoid_time_at
 
+if TYPE_CHECKING:
+    from spidp.planner.robot import Robot
+
 DT = 0.008          # s: the control cycle (UR CB3: 125 Hz; the judges run at it too)
 
 Positions = Callable[[Tensor], Tensor]      # joints (..., dof) -> TCP positions (..., 3)
 
 
-def tcp_positions(robot) -> Positions:
+def tcp_positions(robot: Robot) -> Positions:
     """Joints (..., dof) -> TCP positions (..., 3) of ``robot`` (its TCP offset included)."""
     return lambda q: robot.tcp_pose(q)[..., :3, 3]
 

@@ -13,11 +13,15 @@ counted by itself.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from spidp.shadow.skill import SkillContext
+
+if TYPE_CHECKING:
+    from spidp.planner.robot import Attachment
 
 JOINT_STEP = 0.01     # rad of the leading joint between clearance samples (1 cm per metre of lever)
 MAX_SAMPLES = 256
@@ -35,7 +39,7 @@ def sample_count(q0: Tensor, q1: Tensor, step: float = JOINT_STEP) -> int:
     return int(min(MAX_SAMPLES, max(2, math.ceil(travel / step) + 1)))
 
 
-def path_clearance(q: Tensor, attachment, ctx: SkillContext) -> Tensor | None:
+def path_clearance(q: Tensor, attachment: Attachment | None, ctx: SkillContext) -> Tensor | None:
     """The clearance term (K,) of a motion whose commanded joints are ``q`` (K, N, dof), start
     first: the least of ``d - min(margin, d_start) + margin`` over samples and spheres, ``d``
     a sphere's SDF distance minus its radius (so the objective's ``relu(margin - c)`` is the

@@ -27,7 +27,8 @@ from torch import Tensor
 
 from spidp.lang.diagnostics import InfeasibleError
 from spidp.planner.lie import rotation_error
-from spidp.planner.robot import UR_DH, Robot, _ur_analytic_ik
+from spidp.planner.robot import UR_DH, Attachment, Robot, _ur_analytic_ik
+from spidp.shadow.skill import SkillContext
 
 IK_MARGIN = 0.1   # rad of joint distance: a solution this close to the nearest one's distance may be the controller's choice too
 
@@ -128,7 +129,7 @@ def _restarts(robot, pose: Tensor, seed: Tensor, tol: float, valid: Callable[[Te
     return pick, torch.gather(ok, 0, best[None]).squeeze(0)
 
 
-def solve_ik(robot, pose: Tensor, seed: Tensor, what: str = "target pose", tol: float = 1e-12,
+def solve_ik(robot: Robot, pose: Tensor, seed: Tensor, what: str = "target pose", tol: float = 1e-12,
              cache: MutableMapping[Any, Tensor] | None = None, key: Any = None,
              valid: Callable[[Tensor], Tensor] | None = None, strict: bool = True) -> Tensor:
     """Joint configuration (K, dof) reaching ``pose`` (K, 4, 4): the controller's choice from
@@ -203,10 +204,10 @@ def _unreachable(robot, pose: Tensor, q: Tensor, what: str) -> InfeasibleError:
                            notes=["the position is inside the workspace; try another tool orientation"])
 
 
-def collision_free(ctx, attachment=None, margin: float = 0.0) -> Callable[[Tensor], Tensor] | None:
+def collision_free(ctx: SkillContext, attachment: Attachment | None = None, margin: float = 0.0) -> Callable[[Tensor], Tensor] | None:
     """A ``valid`` test for :func:`solve_ik`: every robot sphere clear of the scene's SDF by
     ``margin``; None when the context has no scene."""
-    if getattr(ctx, "sdf", None) is None:
+    if ctx.sdf is None:
         return None
 
     def valid(q: Tensor) -> Tensor:

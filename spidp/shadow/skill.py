@@ -23,9 +23,15 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 from spidp.params.signatures import Signature
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:   # the types only: importing them would import torch, which finding parameters must not
     import torch
     from torch import Tensor
+
+    from spidp.planner.problem import PlannerConfig, PlanResult
+    from spidp.planner.robot import Attachment, Robot
+    from spidp.planner.scene import Scene
+    from spidp.planner.sdf import SDF
+    from spidp.shadow.viachain import ViaChain
 
 
 @dataclass
@@ -33,7 +39,7 @@ class RobotState:
     """The robot at a statement boundary, batched over K parameter sets."""
 
     q: Tensor                      # (K, dof) joint configuration
-    attachment: Any = None         # spidp.planner.robot.Attachment held at the flange, or None
+    attachment: Attachment | None = None   # the object held at the flange (``spidp.robot.Attachment``)
     holding: str | None = None     # name of the held object, for reports
 
 
@@ -48,8 +54,8 @@ class SkillOutput:
     success: Tensor    # (K,) probability that the statement succeeds
     end: RobotState
     terms: dict[str, Tensor] = field(default_factory=dict)  # per-skill extras, e.g. clearance (K,)
-    plan: Any = None   # planner results for a planned motion (list of PlanResult), or None
-    via: Any = None    # how a planned motion is written, per start (list of spidp.shadow.viachain.ViaChain)
+    plan: list[PlanResult] | None = None   # planner results of a planned motion, per start
+    via: list[ViaChain] | None = None      # how a planned motion is written, per start
 
     def with_(self, **changes) -> "SkillOutput":
         return replace(self, **changes)
@@ -59,10 +65,10 @@ class SkillOutput:
 class SkillContext:
     """Everything a skill may need besides its arguments; built once per optimization."""
 
-    robot: Any                                   # spidp.planner.robot.Robot
-    scene: Any = None                            # spidp.planner.scene.Scene or None
-    sdf: Any = None                              # spidp.planner.sdf.SDF or None
-    planner_config: Any = None                   # spidp.planner.problem.PlannerConfig or None
+    robot: Robot                                 # the arm, its TCP and tool (``spidp.robot.Robot``)
+    scene: Scene | None = None                   # the obstacles, None without a scene
+    sdf: SDF | None = None                       # the scene's signed distance field (``sdf.query(points)``)
+    planner_config: PlannerConfig | None = None  # DGPMP2-ND settings of a planned motion ([planner])
     waypoints: int | None = None                 # planner waypoints of a planned motion ([planner] waypoints)
     tolerance: float | None = None               # m, TCP deviation a planned motion's via-points may have ([check] tolerance)
     task: Mapping[str, Any] = field(default_factory=dict)  # task/scene meta (hole uncertainty, ...)
