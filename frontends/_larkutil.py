@@ -26,8 +26,8 @@ from lark import Lark, Token
 from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
 from lark.lexer import PatternStr
 
-from spidp.lang.diagnostics import Note, ParseError
-from spidp.lang.source import SourceText, Span
+from spidp.diagnostics import Note, ParseError
+from spidp.ir import SourceText, Span
 
 _MAX_SHOWN = 30  # characters of an offending token quoted in a message
 _MAX_EXPECTED = 10  # alternatives listed in an "expected one of" note

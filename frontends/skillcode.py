@@ -14,9 +14,9 @@ from typing import Iterator
 from lark import Lark, Token, Tree
 from lark.exceptions import UnexpectedCharacters, UnexpectedInput, UnexpectedToken
 
-from spidp.lang import ir
-from spidp.lang.diagnostics import Note, ParseError
-from spidp.lang.source import SourceText, Span
+from spidp import ir
+from spidp.diagnostics import Note, ParseError
+from spidp.ir import SourceText, Span
 
 from ._larkutil import parser_cache, terminal_names, unclosed_bracket
 

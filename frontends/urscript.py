@@ -30,9 +30,9 @@ from typing import Any, Sequence
 from lark import Lark, Token
 from lark.exceptions import UnexpectedCharacters, UnexpectedInput
 
-from spidp.lang import ir
-from spidp.lang.diagnostics import ParseError
-from spidp.lang.source import SourceText, Span
+from spidp import ir
+from spidp.diagnostics import ParseError
+from spidp.ir import SourceText, Span
 
 from ._larkutil import load_grammar, parser_cache, terminal_names, to_parse_error
 

@@ -6,9 +6,9 @@ skill first runs.
 """
 from __future__ import annotations
 
-from spidp.params.signatures import default_table
-from spidp.plugins.hookspecs import RegisterSkill, hookimpl
-from spidp.shadow.skill import LazySkill
+from spidp import hookimpl
+from spidp.signatures import default_table
+from spidp.skill import LazySkill, RegisterSkill
 
 #: implementation -> the statements it handles
 BUILTIN_SKILLS: dict[str, tuple[str, ...]] = {

@@ -35,11 +35,10 @@ import math
 import torch
 from torch import Tensor
 
-from spidp.shadow.ikgrad import solve_ik
-from spidp.shadow.profile import trapezoid_duration
-from spidp.params.signatures import default_table
-from spidp.params.task import SKILL_TASK_DEFAULTS
-from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
+from spidp.motion import trapezoid_duration
+from spidp.robot import solve_ik
+from spidp.signatures import default_table
+from spidp.skill import SKILL_TASK_DEFAULTS, RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
 
 _TABLE = default_table()
 

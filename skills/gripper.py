@@ -2,10 +2,10 @@
 Release detaches it. Both take a fixed time (``[task] gripper_time``, default 0.5 s)."""
 from __future__ import annotations
 
-from spidp.planner.robot import Attachment
-from spidp.params.signatures import default_table
-from spidp.params.task import object_name
-from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold
+from spidp.diagnostics import ConfigError
+from spidp.robot import Attachment
+from spidp.signatures import default_table
+from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold, object_name
 
 _TABLE = default_table()
 def _peg() -> Attachment:
@@ -23,7 +23,6 @@ def task_object(ctx: SkillContext) -> tuple[str, Attachment]:
     """The object a grasp picks up: ``[task] object`` names a standard one (cup, wine_glass, peg)."""
     name = object_name(ctx.task)
     if name not in OBJECTS:
-        from spidp.lang.diagnostics import ConfigError
         raise ConfigError(f"unknown task object {name!r}", notes=[f"known objects: {', '.join(sorted(OBJECTS))}"])
     key = ("object", name)
     if key not in ctx.cache:  # fitting the object's spheres is costly; do it once per run

@@ -31,13 +31,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from spidp.params.signatures import default_table
-from spidp.planner.lie import rotation_error, so3_exp, so3_log
-from spidp.shadow.blends import cycles, joint_chain, line_blend_time, tcp_positions
-from spidp.shadow.clearance import path_clearance, sample_count
-from spidp.shadow.ikgrad import collision_free, solve_ik
-from spidp.shadow.profile import synchronized_speed, trapezoid_duration, trapezoid_fraction
-from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
+from spidp.motion import (cycles, joint_chain, line_blend_time, path_clearance, plan_motion, rotation_error,
+                          sample_count, so3_exp, so3_log, synchronized_speed, tcp_positions, trapezoid_duration,
+                          trapezoid_fraction)
+from spidp.robot import Robot, collision_free, solve_ik
+from spidp.signatures import default_table
+from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold
 
 _TABLE = default_table()
 
@@ -53,7 +52,7 @@ def back_off(pose: Tensor, d: Tensor) -> Tensor:
     return out
 
 
-def track_line(robot, poses: Tensor, seed: Tensor, steps: int = 3) -> Tensor:
+def track_line(robot: Robot, poses: Tensor, seed: Tensor, steps: int = 3) -> Tensor:
     """Joints (K, M, dof) reaching the TCP ``poses`` (K, M, 4, 4) of a line, as the controller
     tracks it by IK: Gauss-Newton steps from ``seed`` (the joint-linear interpolation of the line's
     end configurations, on the branch the robot is on). Differentiable in the poses and the seed."""
@@ -205,11 +204,9 @@ class _Motion(ShadowSkill):
         return self.plans_by_default if flag is None else bool(flag)
 
     def _stay(self, state: RobotState, ctx: SkillContext) -> SkillOutput:
-        from spidp.shadow.skill import hold
         return hold(state, ctx, 0.0)
 
     def _planned_motion(self, stmt, state, q1, pose, v, a, ctx, args=None) -> SkillOutput:
-        from spidp.shadow.planned import plan_motion
         args = args or {}
         r = args.get("r", args.get("blend")) if stmt.blends else None
         return plan_motion(stmt, state, q1, pose, v, a, ctx, demo=args.get("demonstration"),

@@ -3,8 +3,8 @@ IO, sockets, user functions without a mapping). It never changes and never block
 optimization; it only contributes its known duration: ``sleep(t)`` takes t, anything else 0."""
 from __future__ import annotations
 
-from spidp.params.signatures import default_table
-from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold
+from spidp.signatures import default_table
+from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold
 
 _TABLE = default_table()
 

@@ -265,6 +265,7 @@ def walk(node: Node) -> Iterator[Node]:
 
 
 def dotted_name(expr: Node) -> str:
+    """The callee name of a name or member chain (``socket_open``, ``rtde.get``); "" for others."""
     if isinstance(expr, Name):
         return expr.id
     if isinstance(expr, Member):
