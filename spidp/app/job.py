@@ -39,7 +39,7 @@ from spidp.params.config import Config, ParamSetting, load_config
 from spidp.params.find import Parameter, call_labels, find_parameters, scan_parameters
 from spidp.params.patterns import is_pattern, matches
 from spidp.params.schema import nearest
-from spidp.params.signatures import SKILL_SIGNATURES, SignatureTable
+from spidp.params.signatures import SignatureTable, program_table
 from spidp.params.task import known_task_keys, unknown_task_keys
 from spidp.params.urscript_builtins import BUILTINS, E_SERIES_ONLY
 from spidp.plugins import manager as plugins
@@ -350,29 +350,18 @@ def _check_literals(program: ir.Program) -> None:
 def skill_tables(program: ir.Program, config: Config | None) -> tuple[SignatureTable, dict[str, Any], frozenset[str]]:
     """The signature table, the skills by statement name and the names of mapped functions: the
     plugins' skills plus the ``[skills.map]`` wrappers of the config (spidp.shadow.mapping). The
-    table leaves out the names that are the program's own (``program_names``): a call of one is
+    table leaves out the names that are the program's own (``spidp.params.signatures.program_table``): a call of one is
     the program's function, or an unknown one, never that skill."""
     from spidp.shadow.mapping import mapped_skills
 
     table = plugins.signature_table()
     skills = {name: reg.skill for name, reg in plugins.skills().items()}
     signatures, wrappers = mapped_skills(program, config, skills)
-    hidden = program_names(program) - set(wrappers)   # a program's names are its own, unless mapped
-    table = SignatureTable([table.lookup(n) for n in table.names() if n not in hidden])
+    table = program_table(program, table, wrappers)   # a program's names are its own, unless mapped
     for sig in signatures:
         table.register(sig, replace=True)
     skills.update(wrappers)
     return table, skills, frozenset(wrappers)
-
-
-def program_names(program: ir.Program) -> set[str]:
-    """Names no skill of that name may take: the functions the program defines (they shadow a
-    skill, as in any language) and, in URScript, the skill pseudocode's own skills (Place,
-    Grasp, MoveArm, ...): only ``[skills.map]`` makes a URScript function a skill."""
-    names = {n.name for n in program.walk() if isinstance(n, ir.FuncDef)}
-    if program.language == "urscript":
-        names |= {s.name for s in SKILL_SIGNATURES}
-    return names
 
 
 def _unknown_calls(program: ir.Program, table: SignatureTable, skills: Mapping[str, Any],

@@ -15,7 +15,7 @@ from spidp.lang import ir
 from spidp.params.annotations import annotation_settings
 from spidp.params.config import Config, ParamSetting, apply_settings
 from spidp.params.defaults import IK_FUNCTION
-from spidp.params.signatures import Signature, SignatureTable, Slot, bind, default_table
+from spidp.params.signatures import Signature, SignatureTable, Slot, bind, program_table
 from spidp.lang.source import Span
 
 Value = Union[float, int, list, str, bool, None]
@@ -78,7 +78,7 @@ def call_labels(program: ir.Program, generated=None) -> dict[int, str]:
 
 def scan_parameters(program: ir.Program, table: SignatureTable | None = None) -> list[Parameter]:
     """The parameters of ``program``, all fixed; annotations and config are not read."""
-    return _Scanner(program, table or default_table()).run()
+    return _Scanner(program, table if table is not None else program_table(program)).run()
 
 
 @dataclass

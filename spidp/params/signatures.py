@@ -7,6 +7,7 @@ lives here, in one registry that plugins can extend with their own skills.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Collection
 
 from spidp.lang import ir
 from spidp.lang.diagnostics import SpidpError
@@ -258,6 +259,26 @@ SKILL_SIGNATURES: tuple[Signature, ...] = (
 def default_table() -> SignatureTable:
     """A fresh table with every built-in signature; each caller may extend its own copy."""
     return SignatureTable(URSCRIPT_SIGNATURES + SKILL_SIGNATURES)
+
+
+def program_names(program: ir.Program) -> set[str]:
+    """Names no skill of that name may take in ``program``: the functions it defines (they
+    shadow a skill, as in any language) and, in URScript, the skill pseudocode's own skills
+    (Place, Grasp, MoveArm, ...): only ``[skills.map]`` makes a URScript function a skill."""
+    names = {n.name for n in program.walk() if isinstance(n, ir.FuncDef)}
+    if program.language == "urscript":
+        names |= {s.name for s in SKILL_SIGNATURES}
+    return names
+
+
+def program_table(program: ir.Program, table: SignatureTable | None = None,
+                  mapped: Collection[str] = ()) -> SignatureTable:
+    """``table`` (default: the built-in one) as ``program`` sees it: without the names that are
+    the program's own (``program_names``), unless ``[skills.map]`` maps them (``mapped``). A call
+    of a hidden name is the program's function, or an unknown one, never that skill."""
+    table = table if table is not None else default_table()
+    hidden = program_names(program) - set(mapped)
+    return SignatureTable([table.lookup(n) for n in table.names() if n not in hidden])
 
 
 def bind(signature: Signature, call: ir.Call, source: SourceText | None = None) -> dict[str, ir.Argument]:
