@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 import time
@@ -31,7 +30,7 @@ import torch
 from spidp.executor import ExecutorConfig, execute, run_program
 from spidp.executor.backend import SearchCommand
 from spidp.executor.mujoco import MujocoWorld, execute_mujoco
-from spidp.planner.robot import Robot
+from spidp.planner.robot import ELBOW_LIMIT, Robot
 from spidp.planner.scene import load_scene
 from spidp.plugins.manager import frontend_for
 
@@ -44,7 +43,7 @@ SCENE = ROOT / "examples" / "scenes" / "engine_block.toml"
 
 def place_into_cupboard() -> list[dict]:
     from spidp.planner.lie import vec_to_pose
-    robot = Robot.ur5(elbow_limit=math.pi).with_tcp(vec_to_pose(torch.tensor(cupboard.TCP, dtype=torch.float64)))
+    robot = Robot.ur5(elbow_limit=ELBOW_LIMIT).with_tcp(vec_to_pose(torch.tensor(cupboard.TCP, dtype=torch.float64)))
     scene = load_scene(cupboard.SCENE)
     out = []
     for obj in ("cup", "wine_glass"):
@@ -79,7 +78,7 @@ def main() -> None:
     prog = frontend_for(str(PROGRAM)).parse(PROGRAM.read_text(), str(PROGRAM))
     tcp = torch.eye(4, dtype=torch.float64)
     tcp[2, 3] = 0.10
-    robot = Robot.ur5(elbow_limit=math.pi).with_tcp(tcp)
+    robot = Robot.ur5(elbow_limit=ELBOW_LIMIT).with_tcp(tcp)
     scene = load_scene(SCENE)
     cfg = ExecutorConfig(stop_on_failure=False)
     execute_mujoco(prog, scene, None, seed=0, robot=robot, config=cfg)      # warm up (imports, mesh check)

@@ -61,6 +61,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from spidp.frontends.urscript import parse
 from spidp.lang import ir
+from spidp.params.defaults import HOME_Q   # spidp's documented default start (a fact, not its code)
 
 if TYPE_CHECKING:
     from spidp.planner.scene import Obstacle
@@ -670,7 +671,6 @@ NOT_MODELLED_MOTIONS = ("servoj", "servoc", "speedj", "speedl", "force_mode", "f
                         "movejt", "direct_torque", "position_deviation_warning", "tool_contact")
 MOTION_SLOTS = {"movej": ("q", "a", "v", "t", "r"), "movel": ("pose", "a", "v", "t", "r"),
                 "movep": ("pose", "a", "v", "r"), "movec": ("pose_via", "pose_to", "a", "v", "r", "mode")}
-HOME_Q = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)   # spidp's documented default start
 
 
 @dataclass(frozen=True)

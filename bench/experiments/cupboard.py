@@ -191,9 +191,9 @@ def start_joints(pose) -> list[float]:
     """The start configuration: IK of the lift pose from the home configuration."""
     import torch
     from spidp.planner.lie import vec_to_pose
-    from spidp.planner.robot import Robot
+    from spidp.planner.robot import ELBOW_LIMIT, Robot
 
-    robot = Robot.ur5(elbow_limit=math.pi).with_tcp(vec_to_pose(torch.tensor(TCP, dtype=torch.float64)))
+    robot = Robot.ur5(elbow_limit=ELBOW_LIMIT).with_tcp(vec_to_pose(torch.tensor(TCP, dtype=torch.float64)))
     q, ok = robot.inverse_kinematics(vec_to_pose(torch.tensor(pose, dtype=torch.float64))[None],
                                      torch.tensor(HOME, dtype=torch.float64)[None])
     assert bool(ok[0]), "pre_grasp not reachable"

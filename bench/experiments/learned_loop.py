@@ -86,9 +86,9 @@ def start_joints() -> list[float]:
     """The peg tip 1 cm above the hole's nominal centre, pointing down (IK on experiment 3's branch)."""
     import torch
     from spidp.planner.lie import vec_to_pose
-    from spidp.planner.robot import Robot
+    from spidp.planner.robot import ELBOW_LIMIT, Robot
 
-    robot = Robot.ur5(elbow_limit=math.pi).with_tcp(vec_to_pose(torch.tensor(TCP, dtype=torch.float64)))
+    robot = Robot.ur5(elbow_limit=ELBOW_LIMIT).with_tcp(vec_to_pose(torch.tensor(TCP, dtype=torch.float64)))
     target = vec_to_pose(torch.tensor([HOLE[0], HOLE[1], HOLE[2] + 0.01, 0.0, math.pi, 0.0], dtype=torch.float64))
     q, ok = robot.inverse_kinematics(target[None], torch.tensor(ABOVE, dtype=torch.float64)[None])
     assert bool(ok[0]), "start pose not reachable"

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from spidp.lang.diagnostics import ConfigError, SpidpError
+from spidp.params.defaults import HOME_Q
 from spidp.shadow.residual import (SIDECAR_FORMAT, ResidualModel, errors, load_samples, make_batch, numeric_slots, save_model)
 from spidp.app.cli import Parser
 
@@ -83,7 +84,7 @@ def record_dataset(program: str | Path, scene=None, task: dict | None = None, se
     ``(lo, hi)``: each run draws every element uniformly from it with
     ``numpy.random.default_rng(seed)``. The sidecar lists every executed statement with its
     evaluated arguments (numbers only) and success, the TCP offset the program set and the executor."""
-    from spidp.executor.core import UR5_HOME, ExecutorConfig, run_program, task_of
+    from spidp.executor.core import ExecutorConfig, run_program, task_of
     from spidp.executor.rtde import write_rtde_csv
     from spidp.lang.numfmt import format_like
     from spidp.lang.splice import Edit, splice
@@ -102,7 +103,7 @@ def record_dataset(program: str | Path, scene=None, task: dict | None = None, se
                               notes=[f"parameters: {', '.join(sorted(params))}"])
     task = task_of(scene, task)
     robot = robot or _program_robot(base)
-    start_q = tuple(float(x) for x in (start_q if start_q is not None else UR5_HOME))
+    start_q = tuple(float(x) for x in (start_q if start_q is not None else HOME_Q))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     config = ExecutorConfig()

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from spidp.params.defaults import MOVEJ_A, MOVEJ_V
 from spidp.shadow import viachain
 from spidp.shadow.blends import DT, joint_chain, tcp_positions
 
@@ -89,7 +90,7 @@ def _simulate(robot, points: torch.Tensor, radii: torch.Tensor, v: float, a: flo
 
 
 def via_points(robot, scene, q, attachment=None, margin: float = MARGIN, include_goal: bool = False,
-               tolerance: float = TOLERANCE, v: float = 1.05, a: float = 1.4, tcp=None, dt: float = DT,
+               tolerance: float = TOLERANCE, v: float = MOVEJ_V, a: float = MOVEJ_A, tcp=None, dt: float = DT,
                chain: viachain.ViaChain | None = None, final_r: float = 0.0) -> ViaPoints:
     """The via-points of the plan ``q`` (n, dof): ``chain`` (the shadow program's choice) or,
     without one, ``viachain.choose`` with ``tolerance``; certified and repaired (see the module

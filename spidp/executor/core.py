@@ -10,21 +10,19 @@ contact that intended contact does not allow, the time-stepped contact model, se
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from spidp.lang import ir
+from spidp.params.defaults import HOME_Q
 from ..planner.certify import PathPoint
 from ..planner.threads import cpu_threads
 from .backend import Collision, WorldBackend
 from .callmap import CallMap
 from .interpreter import Interpreter, StatementRecord
 from .kinematic import KinematicWorld
-
-UR5_HOME = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 
 
 @dataclass
@@ -79,8 +77,8 @@ _DEFAULT_ROBOT = None
 def default_robot():
     global _DEFAULT_ROBOT
     if _DEFAULT_ROBOT is None:
-        from ..planner.robot import Robot
-        _DEFAULT_ROBOT = Robot.ur5(elbow_limit=math.pi)
+        from ..planner.robot import ELBOW_LIMIT, Robot
+        _DEFAULT_ROBOT = Robot.ur5(elbow_limit=ELBOW_LIMIT)
     return _DEFAULT_ROBOT
 
 
@@ -125,7 +123,7 @@ def run_program(program: ir.Program, backend: WorldBackend, robot, start_q, task
 
 
 def execute(program: ir.Program, scene=None, task: dict | None = None, seed: int = 0, robot=None,
-            start_q=UR5_HOME, dt: float = 0.008, config: ExecutorConfig | None = None,
+            start_q=HOME_Q, dt: float = 0.008, config: ExecutorConfig | None = None,
             mapping=None) -> Execution:
     """Run one cycle of ``program`` on the simulated robot (the kinematic world) with the task's
     noise drawn from ``seed``; return what happened, sampled every ``dt`` seconds (UR: 125 Hz).

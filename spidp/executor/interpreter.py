@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from spidp.lang import ir
+from spidp.params.defaults import MOVEJ_A, MOVEJ_V
 from spidp.params.find import call_labels
 from spidp.params.signatures import REQUIRED, bind, default_table
 from spidp.params.task import held_at_start, object_name
@@ -57,7 +58,7 @@ UNMODELLED = {"freedrive_mode": "the arm is moved by hand (freedrive)",
               "path_offset_enable": "a path offset is added at run time"}
 MOVING = MOTIONS | SPEED_MOVES | {"servoj", "SpiralSearch", "Insert", "Place"} | set(UNMODELLED)
 SKILLS = ["SpiralSearch", "Insert", "Place", "Grasp", "Release", "MoveArm", "Approach", "Transfer", "Depart"]
-VIA_DEFAULT_V, VIA_DEFAULT_A = 1.05, 1.4     # movej's defaults: skill-pseudocode vias before a tool-space statement
+VIA_DEFAULT_V, VIA_DEFAULT_A = MOVEJ_V, MOVEJ_A   # movej's defaults: skill-pseudocode vias before a tool-space statement
 CONSTANTS = {"pi": math.pi}
 
 

@@ -47,7 +47,8 @@ from ..planner.lie import pose_to_vec
 from ..planner.scene import Scene
 from .callmap import CallMap
 from ..planner.certify import certify_path
-from .core import UR5_HOME, ExecutorConfig, default_robot, task_of
+from spidp.params.defaults import HOME_Q
+from .core import ExecutorConfig, default_robot, task_of
 from .intended_contact import Exemption, Neighbour, exemptions
 from .interpreter import CommandedMotion, Interpreter
 from .kinematic import KinematicWorld
@@ -136,7 +137,7 @@ def held_object(name: str | None):
 
 
 def check_motions(program: ir.Program, robot=None, scene: Scene | None = None, task: dict | None = None,
-                  start_q: Sequence[float] = UR5_HOME, mapping: Any = None, margin: float = 0.0,
+                  start_q: Sequence[float] = HOME_Q, mapping: Any = None, margin: float = 0.0,
                   dt: float = 0.008, tolerance: float = 0.001, settings: CheckSettings | None = None
                   ) -> list[MotionCheck]:
     """Every motion of ``program`` from every start the controller can reach it in (every path:

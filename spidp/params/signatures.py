@@ -12,6 +12,7 @@ from typing import Collection
 from spidp.lang import ir
 from spidp.lang.diagnostics import SpidpError
 from spidp.lang.source import SourceText
+from spidp.params.defaults import MOVEJ_A, MOVEJ_V
 
 SLOT_KINDS = frozenset({"pose", "joints", "pose_or_joints", "scalar", "vector6", "vector3",
                         "vector", "int", "bool", "string", "selection"})
@@ -135,7 +136,7 @@ def _sig(name: str, *slots: Slot, doc: str = "", motion: bool = False) -> Signat
 URSCRIPT_SIGNATURES: tuple[Signature, ...] = (
     # motion
     _sig("movej", Slot("q", "pose_or_joints", None, REQUIRED, True, "joint target (a pose is solved by IK)"),
-         _accel(1.4, "rad/s^2", ACCEL_BOUNDS), _speed(1.05, "rad/s", JOINT_SPEED_BOUNDS), _time(0, (0.0, 10.0)),
+         _accel(MOVEJ_A, "rad/s^2", ACCEL_BOUNDS), _speed(MOVEJ_V, "rad/s", JOINT_SPEED_BOUNDS), _time(0, (0.0, 10.0)),
          _blend(0, BLEND_BOUNDS), doc="move in joint space", motion=True),
     _sig("movel", Slot("pose", "pose_or_joints", None, REQUIRED, True, "tool target"),
          _accel(1.2, bounds=ACCEL_BOUNDS), _speed(0.25, bounds=TOOL_SPEED_BOUNDS), _time(0, (0.0, 10.0)),
@@ -217,7 +218,7 @@ URSCRIPT_SIGNATURES: tuple[Signature, ...] = (
 def _motion_skill(name: str, doc: str, target: object = REQUIRED, joint_space: bool = False) -> Signature:
     """The MoveArm family. MoveArm moves in joint space: its ``v``/``a`` are the leading joint's
     speed and acceleration (rad/s, rad/s^2, movej's defaults); the others move the tool (m/s)."""
-    v, a = ((1.05, "rad/s"), (1.4, "rad/s^2")) if joint_space else ((0.25, "m/s"), (1.2, "m/s^2"))
+    v, a = ((MOVEJ_V, "rad/s"), (MOVEJ_A, "rad/s^2")) if joint_space else ((0.25, "m/s"), (1.2, "m/s^2"))
     v_bounds = JOINT_SPEED_BOUNDS if joint_space else TOOL_SPEED_BOUNDS
     return _sig(name, Slot("target", "pose_or_joints", None, target, True, "target"),
                 Slot("v", "scalar", v[1], v[0], True, "speed", aliases=("speed",), bounds=v_bounds),

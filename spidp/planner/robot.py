@@ -312,6 +312,11 @@ UR_DH: dict[str, tuple[float, float, float, float, float, float]] = {
     "ur30": (0.2363, -0.637, -0.5037, 0.201, 0.1593, 0.1543),
 }
 UR_MODELS = tuple(UR_DH)
+#: rad: the elbow's planning limit (+-pi, UR's joint_limits.yaml for ROS planners; the manual's
+#: +-2 pi is the joint's own). The job's arm, the executors' default arm and the learned
+#: residuals' base arm take it (``Robot.ur(model, elbow_limit=ELBOW_LIMIT)``), so IK stays on the
+#: usual elbow branches; the controller's IK choice uses the URDF's limits (``spidp.shadow.ikgrad``).
+ELBOW_LIMIT = math.pi
 
 
 def _ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
@@ -447,7 +452,7 @@ class Robot:
     def ur(cls, name: str, tcp_offset: Tensor | None = None, elbow_limit: float | None = None) -> "Robot":
         """A shipped UR arm by model name (``UR_MODELS``, any case) in the controller's BASE frame,
         with its own kinematics, joint limits, joint speed limits and collision spheres;
-        ``elbow_limit`` e.g. ``math.pi``. An unknown name is a ConfigError listing the known ones."""
+        ``elbow_limit`` e.g. ``ELBOW_LIMIT``. An unknown name is a ConfigError listing the known ones."""
         model = name.strip().lower() if isinstance(name, str) else name
         if model not in UR_DH:
             raise ConfigError(f"unknown robot model '{name}'", notes=[f"known models: {', '.join(UR_MODELS)}"])

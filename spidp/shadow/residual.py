@@ -19,7 +19,6 @@ a JSON sidecar of the same stem listing the statements of interest and their arg
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -82,7 +81,7 @@ def load_samples(data_dir: str | Path, skill, skill_name: str, robot=None, sampl
     """Every statement named ``skill_name`` in the recordings of ``data_dir``, with the prior's
     prediction from the recorded start state and arguments (``samples`` time steps)."""
     from spidp.planner.lie import vec_to_pose
-    from spidp.planner.robot import Robot
+    from spidp.planner.robot import ELBOW_LIMIT, Robot
     from spidp.executor.rtde import read_rtde_csv
 
     data_dir = Path(data_dir)
@@ -91,7 +90,7 @@ def load_samples(data_dir: str | Path, skill, skill_name: str, robot=None, sampl
     files = sorted(data_dir.glob("*.csv"))
     if not files:
         raise ConfigError(f"{data_dir}: no recordings (*.csv with a .json sidecar)")
-    base_robot = robot or Robot.ur5(elbow_limit=math.pi)
+    base_robot = robot or Robot.ur5(elbow_limit=ELBOW_LIMIT)
     slots = numeric_slots(skill, skill_name)
     out: list[Sample] = []
     for f in files:

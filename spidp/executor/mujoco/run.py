@@ -2,13 +2,14 @@
 from __future__ import annotations
 
 from spidp.lang import ir
-from ..core import UR5_HOME, Execution, ExecutorConfig, default_robot, run_program, task_of
+from spidp.params.defaults import HOME_Q
+from ..core import Execution, ExecutorConfig, default_robot, run_program, task_of
 from .config import MujocoConfig
 from .world import MujocoWorld
 
 
 def execute_mujoco(program: ir.Program, scene=None, task: dict | None = None, seed: int = 0, robot=None,
-                   start_q=UR5_HOME, dt: float = 0.008, config: ExecutorConfig | None = None,
+                   start_q=HOME_Q, dt: float = 0.008, config: ExecutorConfig | None = None,
                    mujoco: MujocoConfig | None = None, mapping=None) -> Execution:
     """Run one cycle of ``program`` in MuJoCo, the task's noise drawn from ``seed`` (as
     ``spidp.executor.execute`` draws it); sampled every ``dt`` (UR: 125 Hz). ``config`` holds the
