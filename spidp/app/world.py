@@ -6,8 +6,6 @@ unloadable tool mesh, an unknown arm or a start in collision is reported before 
 from __future__ import annotations
 
 import copy
-import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -144,9 +142,9 @@ def _robot(job: "Job"):
     """The arm (``Robot.ur(model)``, elbow limited to +-pi as UR recommends, so IK stays on the
     usual elbow branches) with the program's TCP and the tool on its flange."""
     from spidp.planner.lie import vec_to_pose
-    from spidp.planner.robot import Robot
+    from spidp.planner.robot import ELBOW_LIMIT, Robot
 
-    robot = Robot.ur(job.robot_model, elbow_limit=math.pi)
+    robot = Robot.ur(job.robot_model, elbow_limit=ELBOW_LIMIT)
     tcp = None
     if job.tcp is not None:
         tcp = vec_to_pose(torch.tensor(job.tcp, dtype=torch.float64))
@@ -160,14 +158,14 @@ def _robot(job: "Job"):
 def _tool(job: "Job", tcp: torch.Tensor | None):
     """The tool fixed to the flange: ``[robot.tool]`` of the config (or the scene); without one,
     a TCP offset stands for a tool of unknown shape, modelled as a capsule (and said so)."""
-    from spidp.planner.tool import Tool
+    from spidp.planner.tool import Tool, tool_key_path
 
     if job.tool_table is not None:
         in_config = job.config is not None and "tool" in job.config.section("robot")
         scene = None if in_config else TomlFile.read(job.scene_path, "scene file")
 
         def error(message: str, key: str | None = None) -> ConfigError:
-            path = ("robot", "tool") + _tool_key_path(key)
+            path = ("robot", "tool") + tool_key_path(key)
             if scene is not None:
                 return scene.error(f"[robot.tool] {message}", path)
             return job.config.error(f"[robot.tool] {message}", *path)
@@ -176,14 +174,6 @@ def _tool(job: "Job", tcp: torch.Tensor | None):
         tool = Tool.assumed_capsule(tcp)
         return tool, [tool.describe()]
     return None, []
-
-
-def _tool_key_path(key: str | None) -> tuple:
-    """``Tool.from_table``'s key (``"mesh"``, ``"shape[1]"``, ``"shape[1].radius"``) as a key path."""
-    match = re.fullmatch(r"shape\[(\d+)\](?:\.(\w+))?", key or "")
-    if match is None:
-        return (key,) if key else ()
-    return ("shape", int(match.group(1))) + ((match.group(2),) if match.group(2) else ())
 
 
 def _planner_config(job: "Job"):

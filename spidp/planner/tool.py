@@ -13,7 +13,6 @@ from __future__ import annotations
 import functools
 import math
 import re
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any, Callable
@@ -22,12 +21,12 @@ import numpy as np
 import torch
 import trimesh
 
-from spidp.lang.diagnostics import ConfigError
-from spidp.lang.source import SourceText, Span
+from spidp.lang.diagnostics import ConfigError, SpidpError
+from spidp.lang.tomlpos import TomlFile
 from .bodies import DEFAULT_RESOLUTION, Body, Shape
 from .scene import frame_with_z, rotvec_to_matrix
 
-__all__ = ["Tool", "ToolShape", "DEFAULT_TOOL_RADIUS", "DEFAULT_SPHERES", "DEFAULT_RESOLUTION", "tool_key_span"]
+__all__ = ["Tool", "ToolShape", "DEFAULT_TOOL_RADIUS", "DEFAULT_SPHERES", "DEFAULT_RESOLUTION", "tool_key_path"]
 
 #: radius (m) of the capsule assumed from the flange to the TCP when a program offsets the TCP
 #: but gives no tool geometry. The UR5 flange is 63 mm across (ISO 9409-1-50-4-M6) and its wrist
@@ -111,7 +110,8 @@ class Tool(Body):
 
         ``error(message, key)`` makes the exception for a mistake; ``key`` is None (the table
         itself), a key of the table (``"mesh"``), ``"shape[i]"`` (the i-th ``[[...shape]]``
-        table, 0-based) or ``"shape[i].KEY"`` (a key in it)."""
+        table, 0-based) or ``"shape[i].KEY"`` (a key in it); ``tool_key_path`` makes it the key
+        path that ``spidp.lang.tomlpos`` locates."""
         if not isinstance(table, dict):
             raise error(f"the tool must be a table, got {table!r}", None)
         for key in table:
@@ -154,20 +154,12 @@ class Tool(Body):
         """A tool from a TOML file holding the tool table's keys at top level (shapes as
         ``[[shape]]``); mistakes are ConfigErrors at their line."""
         path = Path(path)
-        try:
-            source = SourceText.read(path)
-        except OSError as exc:
-            raise ConfigError(f"cannot read tool file: {exc.strerror or exc}", path=str(path)) from None
-        try:
-            table = tomllib.loads(source.text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"tool file is not valid TOML: {exc}", path=str(path)) from None
+        doc = TomlFile.read(path, "tool file")
 
-        def error(message: str, key: str | None) -> ConfigError:
-            span = tool_key_span(source.text, key)
-            return ConfigError(message, source=source if span else None, span=span, path=str(path))
+        def error(message: str, key: str | None) -> SpidpError:
+            return doc.error(message, tool_key_path(key))
 
-        return cls.from_table(table, path.parent, error)
+        return cls.from_table(doc.data, path.parent, error)
 
     @staticmethod
     def presets() -> list[str]:
@@ -297,25 +289,10 @@ def _load_tool_mesh(table: dict, base_dir: Path, error: ErrorFactory) -> tuple[t
     return mesh, path
 
 
-def tool_key_span(text: str, key: str | None, table: tuple[str, ...] = ()) -> Span | None:
-    """Where ``key`` (as passed to ``from_table``'s error) is in TOML ``text`` whose tool table is
-    ``table`` (``()`` for a tool file, ``("robot", "tool")`` in a config); None if not found."""
-    from spidp.params.schema import locate
-
+def tool_key_path(key: str | None) -> tuple:
+    """``from_table``'s error key (``"mesh"``, ``"shape[1]"``, ``"shape[1].radius"``, None) as a
+    key path in the tool table (``("shape", 1, "radius")``), for ``spidp.lang.tomlpos``."""
     match = re.fullmatch(r"shape\[(\d+)\](?:\.(\w+))?", key or "")
     if match is None:
-        return locate(text, table + ((key,) if key else ()))
-    dotted = r"[ \t]*\.[ \t]*".join(re.escape(p) for p in table + ("shape",))
-    headers = list(re.finditer(rf"^[ \t]*\[\[[ \t]*{dotted}[ \t]*\]\]", text, re.M))
-    index = int(match.group(1))
-    if index >= len(headers):
-        return locate(text, table + ("shape",))
-    head = headers[index]
-    if match.group(2):
-        stop = re.compile(r"^[ \t]*\[", re.M).search(text, head.end())
-        line = re.compile(rf"^[ \t]*({re.escape(match.group(2))})[ \t]*=", re.M).search(
-            text, head.end(), stop.start() if stop else len(text))
-        if line is not None:
-            return Span(line.start(1), line.end(1))
-    start = head.start() + len(head.group(0)) - len(head.group(0).lstrip())
-    return Span(start, head.end())
+        return (key,) if key else ()
+    return ("shape", int(match.group(1))) + ((match.group(2),) if match.group(2) else ())
