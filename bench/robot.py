@@ -13,7 +13,19 @@ import time
 
 import torch
 
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.robot import Attachment, IKRetry, Robot
+
+
+def solve(robot: Robot, target: torch.Tensor, seed: torch.Tensor, extra: int) -> torch.Tensor:
+    """IK from ``seed``, the failures retried from ``extra`` random seeds (spidp's one retry policy,
+    as the planner retries a pose goal); whether each target converged."""
+    q, ok = robot.inverse_kinematics(target, seed)
+    bad = (~ok.reshape(-1)).nonzero().flatten()
+    if extra and len(bad):
+        _, ok2 = robot.retry_ik(target.reshape(-1, 4, 4)[bad], seed.reshape(-1, 6)[bad],
+                                IKRetry(turns=0, random_seeds=extra))
+        ok = ok.reshape(-1).index_copy(0, bad, ok2).reshape(ok.shape)
+    return ok
 
 
 def per_call_ms(fn, reps: int = 50) -> float:
@@ -58,7 +70,7 @@ def main() -> None:
     t0 = time.perf_counter()
     _, ok1 = robot.inverse_kinematics(target, seeds)
     t1 = time.perf_counter()
-    _, ok5 = robot.inverse_kinematics(target, seeds, n_random_seeds=4, generator=g)
+    ok5 = solve(robot, target, seeds, 4)
     t2 = time.perf_counter()
     out["ik_rate_random_seed"] = ok1.double().mean().item()
     out["ik_rate_random_seed_plus4"] = ok5.double().mean().item()
@@ -70,7 +82,7 @@ def main() -> None:
         seed = ((torch.rand(6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
         for key, extra in (("one_seed", 0), ("16_random_seeds", 16)):
             t0 = time.perf_counter()
-            robot.inverse_kinematics(tgt, seed, n_random_seeds=extra, generator=g)
+            solve(robot, tgt, seed, extra)
             singles[key].append(1000 * (time.perf_counter() - t0))
     for key, v in singles.items():
         out[f"ik_ms_single_target_{key}_median"] = statistics.median(v)

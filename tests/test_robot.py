@@ -8,7 +8,7 @@ import torch
 import trimesh
 
 from spidp.lang.diagnostics import ConfigError
-from spidp.planner.robot import UR_DH, Attachment, Robot, ur_urdf_path
+from spidp.planner.robot import UR_DH, Attachment, IKRetry, Robot, ur_urdf_path
 from spidp.planner.spheres import fit_spheres
 
 D = torch.float64
@@ -143,7 +143,11 @@ def test_ik_converges_and_is_accurate(robot):
     q_true = (torch.rand(40, 6, generator=g, dtype=D) * 2 - 1) * math.pi
     target = robot.tcp_pose(q_true)
     seeds = q_true + (torch.rand(40, 6, generator=g, dtype=D) * 2 - 1) * 1.0   # poor seeds, ~1 rad off
-    q, ok = robot.inverse_kinematics(target, seeds, n_random_seeds=4, generator=g)
+    q, ok = robot.inverse_kinematics(target, seeds)
+    bad = (~ok).nonzero().flatten()
+    if len(bad):                       # the failures retried from 4 random seeds (spidp's one retry policy)
+        q2, ok2 = robot.retry_ik(target[bad], seeds[bad], IKRetry(turns=0, random_seeds=4))
+        q, ok = q.index_copy(0, bad, q2), ok.index_copy(0, bad, ok2)
     rate = ok.double().mean().item()
     print(f"IK convergence from poor seeds (+-1 rad, 4 extra random seeds): {100 * rate:.0f} %")
     assert rate >= 0.9

@@ -3,7 +3,7 @@ goals, the sphere layout with its lever bounds, and the start/goal collision che
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import Tensor
@@ -13,6 +13,7 @@ from .checker import fixed_spheres
 from .demo import as_poses, resample_poses
 from .factors import Priors, gp_matrices, priors
 from .problem import PlannerConfig
+from .robot import IK_RETRY
 from .sdf import SDF
 
 __all__ = ["Batch", "prepare", "validate", "subset", "robot_like", "lever_bounds", "moving_spheres", "sdf_query"]
@@ -200,13 +201,12 @@ def _demo_poses(p, t: int, dtype, dev) -> Tensor:
 
 def _solve_ik(robot, probs, idx, goal_pose: Tensor, start: Tensor, cfg: PlannerConfig) -> Tensor:
     """Joint goal seeds for pose goals (detached: only the pose factor carries the gradient)."""
-    gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
-        q, ok = robot.inverse_kinematics(goal_pose.detach(), start.detach(), max_iters=100)
-        if not bool(ok.all()) and cfg.ik_random_seeds > 0:  # retry only the failures, from random seeds
+        q, ok = robot.inverse_kinematics(goal_pose.detach(), start.detach(), max_iters=IK_RETRY.max_iters)
+        if not bool(ok.all()) and cfg.ik_random_seeds > 0:  # retry only the failures (spidp's one policy)
             bad = (~ok).nonzero().flatten()
-            q2, ok2 = robot.inverse_kinematics(goal_pose.detach()[bad], start.detach()[bad],
-                                               n_random_seeds=cfg.ik_random_seeds, generator=gen)
+            q2, ok2 = robot.retry_ik(goal_pose.detach()[bad], start.detach()[bad],
+                                     replace(IK_RETRY, random_seeds=cfg.ik_random_seeds))
             q, ok = q.index_copy(0, bad, q2), ok.index_copy(0, bad, ok2)
     for k, p in enumerate(probs):
         if p.goal_pose is not None and not bool(ok[k]):

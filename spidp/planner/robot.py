@@ -14,6 +14,7 @@ import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Callable
 from importlib import resources
 from pathlib import Path
 
@@ -317,6 +318,39 @@ UR_MODELS = tuple(UR_DH)
 #: residuals' base arm take it (``Robot.ur(model, elbow_limit=ELBOW_LIMIT)``), so IK stays on the
 #: usual elbow branches; the controller's IK choice uses the URDF's limits (``spidp.shadow.ikgrad``).
 ELBOW_LIMIT = math.pi
+
+
+@dataclass(frozen=True)
+class IKRetry:
+    """How inverse kinematics is retried where the seeded solve fails: the one policy of spidp (a
+    shadow program's targets, a planned motion's goal, the planner's pose goals). Seeds: the given
+    one turned about joint 1 in ``turns`` equal steps over a full turn (the other shoulder
+    branches), then ``random_seeds`` uniform ones within the joint limits (drawn from a generator
+    seeded with ``generator_seed``, so a retry is reproducible); each is solved with
+    ``max_iters`` LM iterations, and per target the converged (and valid) solution nearest the
+    given seed wins (``Robot.retry_ik``)."""
+
+    turns: int = 12
+    random_seeds: int = 12
+    max_iters: int = 100
+    generator_seed: int = 0
+
+    def seeds(self, robot: "Robot", seed: Tensor) -> Tensor:
+        """The retry seeds (turns + random_seeds, *seed.shape) for ``seed`` (..., dof)."""
+        seeds = seed.expand(self.turns + self.random_seeds, *seed.shape).clone()
+        if self.turns:
+            steps = torch.linspace(-math.pi, math.pi, self.turns + 1, dtype=seed.dtype)[:-1].to(seed.device)
+            seeds[:self.turns, ..., 0] = seeds[:self.turns, ..., 0] + steps.view(-1, *([1] * (seed.dim() - 1)))
+        if self.random_seeds:
+            gen = torch.Generator().manual_seed(self.generator_seed)
+            lo, hi = robot.lower.to(seed), robot.upper.to(seed)
+            u = torch.rand(self.random_seeds, *seed.shape, generator=gen, dtype=torch.float64).to(seed)
+            seeds[self.turns:] = lo + u * (hi - lo)
+        return seeds
+
+
+#: the retry policy unless a caller's option says otherwise (``PlannerConfig.ik_random_seeds``)
+IK_RETRY = IKRetry()
 
 
 def _ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
@@ -645,9 +679,8 @@ class Robot:
         return centers, radii, (jac * mask[..., None]).transpose(-1, -2)
 
     # ----------------------------------------------------------------------------- inverse kinematics
-    def inverse_kinematics(self, pose: Tensor, q_seed: Tensor, n_random_seeds: int = 0, max_iters: int = 200,
-                           tol: float = 1e-10, damping: float = 1e-2,
-                           generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    def inverse_kinematics(self, pose: Tensor, q_seed: Tensor, max_iters: int = 200, tol: float = 1e-10,
+                           damping: float = 1e-2) -> tuple[Tensor, Tensor]:
         """Batched damped least squares (Levenberg-Marquardt) to a TCP pose, within joint limits.
 
         ``pose`` (..., 4, 4), ``q_seed`` (..., dof). The converged solution nearest the given seed
@@ -657,8 +690,7 @@ class Robot:
         For the shipped UR arms (``analytic_dh`` set) the candidates are the 8 closed-form solutions,
         each joint moved by 2 pi k nearest the seed within the limits, polished by LM; they cover
         every solution, so LM from ``q_seed`` runs only where none converged or the wrist is
-        singular, and the ``n_random_seeds`` uniform seeds only for targets still unsolved. Other
-        robots run LM from the given seed and ``n_random_seeds`` uniform seeds at once.
+        singular. Other robots run LM from the given seed. Where that fails, ``retry_ik`` retries.
         """
         batch = torch.broadcast_shapes(pose.shape[:-2], q_seed.shape[:-1])
         pose = pose.expand(*batch, 4, 4).reshape(-1, 4, 4)
@@ -666,19 +698,24 @@ class Robot:
         if self.analytic_dh is not None and self.dof == 6:
             q, err = self._analytic_candidates(pose, q0, max_iters, tol, damping)
         else:
-            seeds = [q0] + (list(self._random_seeds(n_random_seeds, len(q0), q0, generator))
-                            if n_random_seeds > 0 else [])
-            q, err = self._lm_solve(pose.expand(len(seeds), *pose.shape), torch.stack(seeds), max_iters, tol, damping)
-            n_random_seeds = 0
+            q, err = self._lm_solve(pose[None], q0[None], max_iters, tol, damping)
         q_best, ok = self._nearest(q, err, q0, tol)
-        if n_random_seeds > 0 and not bool(ok.all()):   # closed form failed: uniform restarts
-            bad = (~ok).nonzero().flatten()
-            extra = self._random_seeds(n_random_seeds, len(bad), q0[bad], generator)
-            q2, err2 = self._lm_solve(pose[bad].expand(n_random_seeds, len(bad), 4, 4), extra, max_iters, tol, damping)
-            q2_best, ok2 = self._nearest(torch.cat((q_best[bad][None], q2)),
-                                         torch.cat((torch.where(ok[bad], 0.0, math.inf)[None], err2)), q0[bad], tol)
-            q_best, ok = q_best.index_copy(0, bad, q2_best), ok.index_copy(0, bad, ok2)
         return q_best.reshape(*batch, self.dof), ok.reshape(batch)
+
+    def retry_ik(self, pose: Tensor, seed: Tensor, policy: IKRetry = IK_RETRY,
+                 valid: Callable[[Tensor], Tensor] | None = None, tol: float = 1e-10) -> tuple[Tensor, Tensor]:
+        """``inverse_kinematics`` from every seed of ``policy`` (``IKRetry``); per target the
+        converged solution (and ``valid(q)``, when given) nearest ``seed`` (..., dof), and whether
+        there is one."""
+        seeds = policy.seeds(self, seed)
+        q, ok = self.inverse_kinematics(pose.expand(len(seeds), *pose.shape), seeds, tol=tol,
+                                        max_iters=policy.max_iters)
+        if valid is not None:
+            ok = ok & valid(q)
+        dist = (q - seed).abs().sum(-1) + torch.where(ok, 0.0, math.inf)
+        best = dist.argmin(0)
+        pick = torch.gather(q, 0, best[None, ..., None].expand(1, *q.shape[1:])).squeeze(0)
+        return pick, torch.gather(ok, 0, best[None]).squeeze(0)
 
     def _analytic_candidates(self, pose: Tensor, q0: Tensor, max_iters: int, tol: float,
                              damping: float) -> tuple[Tensor, Tensor]:
@@ -704,11 +741,6 @@ class Robot:
         if bool(need.any()):
             q[0, need], err[0, need] = self._lm_solve(pose[need], q0[need], max_iters, tol, damping)
         return q, err
-
-    def _random_seeds(self, n: int, batch: int, like: Tensor, generator: torch.Generator | None) -> Tensor:
-        u = torch.rand(n, batch, self.dof, generator=generator, dtype=like.dtype, device="cpu").to(like.device)
-        lo, hi = self.lower.to(like), self.upper.to(like)
-        return lo + u * (hi - lo)
 
     @staticmethod
     def _nearest(q: Tensor, err: Tensor, q0: Tensor, tol: float) -> tuple[Tensor, Tensor]:

@@ -13,8 +13,8 @@ them all, nearest first: the output check certifies every solution within ``IK_M
 nearest as one the robot may take as well (UR staff on the forum: the rule "is a bit more
 complicated" than the plain sum). Only where a ``valid`` test is given (the goal of a planned
 motion, which its via-points lead to) is another solution searched for; then solutions are
-cached per call site (``cache``/``key``) and random restarts are tried where the seeded solve
-fails.
+cached per call site (``cache``/``key``) and the solve is retried where the seeded one fails,
+with spidp's one retry policy (``spidp.planner.robot.IK_RETRY``).
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ from torch import Tensor
 
 from spidp.lang.diagnostics import InfeasibleError
 from spidp.planner.lie import rotation_error
-from spidp.planner.robot import UR_DH, Attachment, Robot, _ur_analytic_ik
+from spidp.planner.robot import IK_RETRY, UR_DH, Attachment, Robot, _ur_analytic_ik
 from spidp.shadow.skill import SkillContext
 
 IK_MARGIN = 0.1   # rad of joint distance: a solution this close to the nearest one's distance may be the controller's choice too
@@ -101,33 +101,6 @@ def controller_ik(robot, pose: Tensor, qnear: Tensor, tol: float = 1e-10) -> tup
     return q[:, 0], torch.isfinite(dist[:, 0])
 
 
-def _solve(robot, pose: Tensor, seed: Tensor, random_seeds: int, tol: float) -> tuple[Tensor, Tensor]:
-    return robot.inverse_kinematics(pose, seed, n_random_seeds=random_seeds, tol=tol, max_iters=100,
-                                    generator=torch.Generator().manual_seed(0))
-
-
-RESTARTS = 24
-
-
-def _restarts(robot, pose: Tensor, seed: Tensor, tol: float, valid: Callable[[Tensor], Tensor] | None):
-    """Solve from ``RESTARTS`` seeds (the given one turned about joint 1 in steps, plus uniform
-    random ones) and keep, per problem, the converged (and ``valid``) solution nearest ``seed``."""
-    gen = torch.Generator().manual_seed(0)
-    n = RESTARTS
-    seeds = seed.expand(n, *seed.shape).clone()
-    turns = torch.linspace(-math.pi, math.pi, n // 2 + 1, dtype=seed.dtype)[:-1].to(seed.device)
-    seeds[: n // 2, ..., 0] = seeds[: n // 2, ..., 0] + turns.view(-1, *([1] * (seed.dim() - 1)))
-    lo, hi = robot.lower.to(seed), robot.upper.to(seed)
-    u = torch.rand(n - n // 2, *seed.shape, generator=gen, dtype=torch.float64).to(seed)
-    seeds[n // 2:] = lo + u * (hi - lo)
-    q, ok = robot.inverse_kinematics(pose.expand(n, *pose.shape), seeds, tol=tol, max_iters=100)
-    if valid is not None:
-        ok = ok & valid(q)
-    dist = (q - seed).abs().sum(-1) + torch.where(ok, 0.0, math.inf)
-    best = dist.argmin(0)
-    pick = torch.gather(q, 0, best[None, ..., None].expand(1, *q.shape[1:])).squeeze(0)
-    return pick, torch.gather(ok, 0, best[None]).squeeze(0)
-
 
 def solve_ik(robot: Robot, pose: Tensor, seed: Tensor, what: str = "target pose", tol: float = 1e-12,
              cache: MutableMapping[Any, Tensor] | None = None, key: Any = None,
@@ -148,15 +121,15 @@ def solve_ik(robot: Robot, pose: Tensor, seed: Tensor, what: str = "target pose"
         if valid is not None:          # a planned goal: another solution where the controller's is not valid
             ok = ok & valid(q_star)
             if not bool(ok.all()) and cache is not None and key in cache and cache[key].shape == s.shape:
-                q_c, ok_c = _solve(robot, p, cache[key], 0, tol)
+                q_c, ok_c = robot.inverse_kinematics(p, cache[key], tol=tol, max_iters=IK_RETRY.max_iters)
                 ok_c = ok_c & valid(q_c) & ~ok
                 q_star, ok = torch.where(ok_c[..., None], q_c, q_star), ok | ok_c
         if not bool(ok.all()) and (valid is not None or robot.analytic_dh is None):
-            q_retry, ok_retry = _restarts(robot, p, seed.detach(), tol, valid)
+            q_retry, ok_retry = robot.retry_ik(p, seed.detach(), IK_RETRY, valid, tol)
             q_star = torch.where(ok[..., None], q_star, q_retry)
             ok = ok | ok_retry
         if not bool(ok.all()) and valid is not None:
-            q_any, ok_any = _restarts(robot, p, seed.detach(), tol, None)
+            q_any, ok_any = robot.retry_ik(p, seed.detach(), IK_RETRY, None, tol)
             if bool(ok_any.all()) and strict:
                 raise InfeasibleError(f"{what}: every inverse-kinematics solution found is in collision")
             q_star = torch.where(ok[..., None], q_star, q_any)  # not strict: the nearest one, valid or not
