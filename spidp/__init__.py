@@ -11,8 +11,10 @@ The public API does what ``spidp-transpile`` does::
     result = job.optimize()
     result.write()            # the program, report, plots and 3D view, together
 
-Plugin authors need ``spidp.hookimpl`` and the modules ``spidp.skill``, ``spidp.signatures``
-and ``spidp.ir``. Names are imported on first use, so ``import spidp`` stays fast.
+Plugin authors need ``spidp.hookimpl`` and the public modules ``spidp.skill``,
+``spidp.signatures``, ``spidp.ir``, ``spidp.diagnostics``, ``spidp.robot``, ``spidp.motion``,
+``spidp.objective`` and ``spidp.testing`` (docs/plugins.md, "The public API"). Names are
+imported on first use, so ``import spidp`` stays fast.
 """
 from importlib.metadata import PackageNotFoundError, version as _version
 
