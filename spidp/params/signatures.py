@@ -7,10 +7,12 @@ lives here, in one registry that plugins can extend with their own skills.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Collection
 
 from spidp.lang import ir
 from spidp.lang.diagnostics import SpidpError
 from spidp.lang.source import SourceText
+from spidp.params.defaults import MOVEJ_A, MOVEJ_V
 
 SLOT_KINDS = frozenset({"pose", "joints", "pose_or_joints", "scalar", "vector6", "vector3",
                         "vector", "int", "bool", "string", "selection"})
@@ -134,7 +136,7 @@ def _sig(name: str, *slots: Slot, doc: str = "", motion: bool = False) -> Signat
 URSCRIPT_SIGNATURES: tuple[Signature, ...] = (
     # motion
     _sig("movej", Slot("q", "pose_or_joints", None, REQUIRED, True, "joint target (a pose is solved by IK)"),
-         _accel(1.4, "rad/s^2", ACCEL_BOUNDS), _speed(1.05, "rad/s", JOINT_SPEED_BOUNDS), _time(0, (0.0, 10.0)),
+         _accel(MOVEJ_A, "rad/s^2", ACCEL_BOUNDS), _speed(MOVEJ_V, "rad/s", JOINT_SPEED_BOUNDS), _time(0, (0.0, 10.0)),
          _blend(0, BLEND_BOUNDS), doc="move in joint space", motion=True),
     _sig("movel", Slot("pose", "pose_or_joints", None, REQUIRED, True, "tool target"),
          _accel(1.2, bounds=ACCEL_BOUNDS), _speed(0.25, bounds=TOOL_SPEED_BOUNDS), _time(0, (0.0, 10.0)),
@@ -216,7 +218,7 @@ URSCRIPT_SIGNATURES: tuple[Signature, ...] = (
 def _motion_skill(name: str, doc: str, target: object = REQUIRED, joint_space: bool = False) -> Signature:
     """The MoveArm family. MoveArm moves in joint space: its ``v``/``a`` are the leading joint's
     speed and acceleration (rad/s, rad/s^2, movej's defaults); the others move the tool (m/s)."""
-    v, a = ((1.05, "rad/s"), (1.4, "rad/s^2")) if joint_space else ((0.25, "m/s"), (1.2, "m/s^2"))
+    v, a = ((MOVEJ_V, "rad/s"), (MOVEJ_A, "rad/s^2")) if joint_space else ((0.25, "m/s"), (1.2, "m/s^2"))
     v_bounds = JOINT_SPEED_BOUNDS if joint_space else TOOL_SPEED_BOUNDS
     return _sig(name, Slot("target", "pose_or_joints", None, target, True, "target"),
                 Slot("v", "scalar", v[1], v[0], True, "speed", aliases=("speed",), bounds=v_bounds),
@@ -258,6 +260,26 @@ SKILL_SIGNATURES: tuple[Signature, ...] = (
 def default_table() -> SignatureTable:
     """A fresh table with every built-in signature; each caller may extend its own copy."""
     return SignatureTable(URSCRIPT_SIGNATURES + SKILL_SIGNATURES)
+
+
+def program_names(program: ir.Program) -> set[str]:
+    """Names no skill of that name may take in ``program``: the functions it defines (they
+    shadow a skill, as in any language) and, in URScript, the skill pseudocode's own skills
+    (Place, Grasp, MoveArm, ...): only ``[skills.map]`` makes a URScript function a skill."""
+    names = {n.name for n in program.walk() if isinstance(n, ir.FuncDef)}
+    if program.language == "urscript":
+        names |= {s.name for s in SKILL_SIGNATURES}
+    return names
+
+
+def program_table(program: ir.Program, table: SignatureTable | None = None,
+                  mapped: Collection[str] = ()) -> SignatureTable:
+    """``table`` (default: the built-in one) as ``program`` sees it: without the names that are
+    the program's own (``program_names``), unless ``[skills.map]`` maps them (``mapped``). A call
+    of a hidden name is the program's function, or an unknown one, never that skill."""
+    table = table if table is not None else default_table()
+    hidden = program_names(program) - set(mapped)
+    return SignatureTable([table.lookup(n) for n in table.names() if n not in hidden])
 
 
 def bind(signature: Signature, call: ir.Call, source: SourceText | None = None) -> dict[str, ir.Argument]:
