@@ -103,7 +103,9 @@ def _scene_toml(scene) -> str:
 def safety_cases(workdir: Path, per_kind: int = 1, seed: int = 0) -> list[Case]:
     """bench/safety.py's problems as programs: a joint move to the start and a planned one to the
     goal, with the problem's tool, held object (a peg or a cup, held from the start; the box has
-    no executor model and is left out) and scene."""
+    no executor model and is left out) and scene. They are one-shot transfers: the output check's
+    restart (the program run again from its end, a straight move back through the obstacle the
+    plan went around) is off."""
     safety = _bench_module(ROOT / "bench" / "safety.py", "spidp_bench_safety")
     cases = []
     for i, p in enumerate(safety.problems(per_kind, seed)):
@@ -124,7 +126,8 @@ def safety_cases(workdir: Path, per_kind: int = 1, seed: int = 0) -> list[Case]:
         prog, cfg = folder / "program.script", folder / "program.toml"
         prog.write_text(text)
         cfg.write_text(f'[scene]\nfile = "{scene}"\n\n[robot]\nmodel = "ur5"\nstart = [{fmt(p.start)}]\n\n'
-                       f'{tool}\n{task}\n[optimizer]\niterations = 3\nseed = 0\n\n[plan]\n"movej[2]" = {{}}\n')
+                       f'{tool}\n{task}\n[optimizer]\niterations = 3\nseed = 0\n\n[plan]\n"movej[2]" = {{}}\n\n'
+                       '[check]\nrestart = false\n')   # one transfer, not a cell's cycle: its way back is no motion of it
         cases.append(Case(f"safety {i} {p.kind}", "safety", prog, cfg))
     return cases
 

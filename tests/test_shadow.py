@@ -6,6 +6,9 @@ from pathlib import Path
 import pytest
 import torch
 
+import spidp
+from spidp.executor import execute
+from spidp.params.find import call_labels
 from spidp.lang.diagnostics import InfeasibleError
 from spidp.frontends import skillcode, urscript
 from spidp.optimize.optimizer import OptimizerConfig, optimize
@@ -178,3 +181,22 @@ def test_a_nested_demonstration_literal_reaches_the_skill():
     transfer = next(b for b in job.world().shadow.statements if b.stmt.name == "Transfer")
     demo = job.world().shadow.arguments(transfer, {})["demonstration"]
     assert len(demo) == 3 and all(len(q) == 6 for q in demo)
+
+
+def test_a_target_from_where_the_robot_stands_is_timed_as_the_controller_runs_it(tmp_path: Path) -> None:
+    """``pose_trans(get_actual_tcp_pose(), ...)`` is the TCP where the statement before ended
+    (an insertion from where a search found the hole): the shadow times the move, not zero."""
+    prog = tmp_path / "p.script"
+    prog.write_bytes(b"def p():\r\n\tmovej([1.5708, -1.5708, 1.5708, -1.5708, -1.5708, 0.0], a=1.4, v=1.05)\r\n"
+                     b"\t$ 2 \"MoveL\"\r\n\tmovel(pose_trans(get_actual_tcp_pose(), p[0, 0, 0.05, 0, 0, 0]), a=0.5, v=0.05)\r\n"
+                     b"end\r\n")
+    job = spidp.load_job(prog, spidp.JobOptions(write_program=False))
+    world = job.world()
+    with torch.no_grad():
+        traj = world.shadow.forward({}, world.start_q[None])
+    predicted = {job.labels.get(b.stmt.index): float(traj.durations[0, j]) for j, b in enumerate(traj.statements)}
+    program = urscript.parse(prog.read_text(), str(prog))
+    ex = execute(program, robot=world.robot, start_q=tuple(float(x) for x in world.start_q))
+    executed = {label: seconds for label, _, seconds, _ in ex.statement_times(call_labels(program))}
+    assert predicted["movel[1]"] > 1.0                          # 5 cm at 5 cm/s
+    assert predicted["movel[1]"] == pytest.approx(executed["movel[1]"], abs=1e-9)

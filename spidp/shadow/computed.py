@@ -1,8 +1,10 @@
 """Pose targets that a program computes from known values, as the controller evaluates them:
 ``pose_trans(a, b)`` (``a`` then ``b`` in ``a``'s frame) and ``pose_add(a, b)`` (positions added,
 ``b``'s rotation applied after ``a``'s) of parameters, literal poses and such expressions, e.g.
-``movel(pose_trans(Hole_p, p[0, 0, 0.015, 0, 0, 0]))``. Differentiable in the parameters; a
-target that depends on anything else (``get_actual_tcp_pose()``, a socket) stays unknown."""
+``movel(pose_trans(Hole_p, p[0, 0, 0.015, 0, 0, 0]))``. ``get_actual_tcp_pose()`` is the TCP where
+the shadow's previous statement ended (where the controller stands when it evaluates the target,
+e.g. on from where a search found the hole). Differentiable in the parameters; a target that
+depends on anything else (a variable set at run time, a socket) stays unknown."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -15,6 +17,7 @@ from spidp.params.find import Parameter
 from spidp.planner.lie import vec_to_pose
 
 FUNCTIONS = {"pose_trans": ("p_from", "p_from_to"), "pose_add": ("p_1", "p_2")}
+ACTUAL_TCP = "get_actual_tcp_pose"      # an operand: the TCP where the robot stands
 
 
 @dataclass
@@ -32,6 +35,9 @@ def computed_pose(expr: ir.Node, calls_index: dict[int, int], by_use: dict) -> C
         return None
     operands = []
     for slot, arg in zip(FUNCTIONS[expr.name], args):
+        if isinstance(arg.value, ir.Call) and arg.value.name == ACTUAL_TCP and not arg.value.args:
+            operands.append(ACTUAL_TCP)
+            continue
         use = (calls_index[id(expr)], slot)
         if use in by_use:
             operands.append(by_use[use])
@@ -51,13 +57,16 @@ def computed_pose(expr: ir.Node, calls_index: dict[int, int], by_use: dict) -> C
 
 
 def evaluate(pose: ComputedPose, value_of: Callable[[Parameter], Tensor | None],
-             tensor: Callable[[list], Tensor]) -> Tensor | None:
+             tensor: Callable[[list], Tensor], tcp: Tensor | None = None) -> Tensor | None:
     """The pose (K, 4, 4) for the parameter values ``value_of`` gives (a pose (K, 4, 4) per
-    parameter; None where one is unknown)."""
+    parameter; None where one is unknown) with the robot's TCP at ``tcp`` (K, 4, 4; None: not
+    known here)."""
     mats = []
     for op in pose.operands:
         if isinstance(op, ComputedPose):
-            m = evaluate(op, value_of, tensor)
+            m = evaluate(op, value_of, tensor, tcp)
+        elif isinstance(op, str):
+            m = tcp
         elif isinstance(op, Parameter):
             m = value_of(op)
         else:

@@ -270,7 +270,10 @@ class ShadowProgram:
             b.stmt.blends = bool(sig is not None and sig.motion)
         return cls(program, params, bound, ctx)
 
-    def arguments(self, b: BoundStatement, values: Mapping[str, Tensor]) -> dict[str, Any]:
+    def arguments(self, b: BoundStatement, values: Mapping[str, Tensor],
+                  state: RobotState | None = None) -> dict[str, Any]:
+        """The statement's arguments for ``values``; ``state``: where the robot stands when it
+        evaluates them (a target computed from ``get_actual_tcp_pose()`` needs it)."""
         args: dict[str, Any] = dict(b.constants)
         for slot, p in b.params.items():
             if p.name in values:
@@ -281,8 +284,9 @@ class ShadowProgram:
                 args[slot] = p.value  # a fixed non-numeric or nested value (string, bool, demonstration)
             else:
                 args[slot] = None
+        tcp = None if state is None else self.ctx.robot.tcp_pose(state.q)
         for slot, spec in b.computed.items():
-            args[slot] = evaluate(spec, lambda p: self._pose_value(p, values), self.ctx.tensor)
+            args[slot] = evaluate(spec, lambda p: self._pose_value(p, values), self.ctx.tensor, tcp)
         for slot, value in list(args.items()):
             if isinstance(value, list) and value and all(isinstance(v, (int, float)) for v in value):
                 t = self.ctx.tensor(value).unsqueeze(0)
@@ -321,7 +325,7 @@ class ShadowProgram:
         segments = []
         for b in self.statements:
             try:
-                out = b.skill(b.stmt, self.arguments(b, values), state, self.ctx)
+                out = b.skill(b.stmt, self.arguments(b, values, state), state, self.ctx)
             except SpidpError as err:
                 if err.span is None:
                     self._locate(err, b)
