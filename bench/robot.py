@@ -13,7 +13,9 @@ import time
 
 import torch
 
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.attachments import Attachment
+
+from spidp.planner.robot import Robot
 
 
 def per_call_ms(fn, reps: int = 50) -> float:

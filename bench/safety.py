@@ -49,7 +49,8 @@ from spidp.planner.dgpmp2 import plan
 from spidp.planner.problem import PlannerConfig, PlanProblem
 from spidp.planner.threads import cpu_threads
 from spidp.planner.fcl_reference import FclRobot, sweep
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, load_scene, make_pose, rotvec_to_matrix
 from spidp.planner.sdf import SDF
 from spidp.planner.tool import Tool, ToolShape, pose_matrix

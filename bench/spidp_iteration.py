@@ -36,7 +36,8 @@ import spidp
 from spidp.params.defaults import HOME_Q
 from spidp.planner.checker import check_trajectory
 from spidp.planner.lie import so3_exp
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import Robot
 from spidp.planner.scene import load_scene
 from spidp.shadow.objectives import evaluate
 

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from spidp.executor.trajectory import blended_joint_moves
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, make_pose
 from spidp.planner.sdf import SDF
 from spidp.shadow import viachain

@@ -15,7 +15,8 @@ import torch
 
 from spidp.planner.certify import certify_path, motion_bound
 from spidp.planner.checker import check_trajectory
-from spidp.planner.robot import Attachment, Robot, ur_urdf_path
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import Robot, ur_urdf_path
 from spidp.planner.scene import Obstacle, Scene, make_pose, rotvec_to_matrix
 from spidp.planner.tool import Tool
 

@@ -12,7 +12,8 @@ import torch
 
 from spidp.planner.bodies import TOOL_TIP_DISTANCE, robot_bodies
 from spidp.planner.certify import Allowance, certify_path, motion_bound, touching
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, make_pose, rotvec_to_matrix
 from spidp.planner.tool import Tool
 from spidp.skills.gripper import OBJECTS

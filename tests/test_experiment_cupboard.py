@@ -70,7 +70,8 @@ def test_top_down_tool_cannot_reach_into_a_compartment(cb):
     import torch
     from spidp.planner.checker import check_trajectory
     from spidp.planner.lie import vec_to_pose
-    from spidp.planner.robot import Attachment, Robot
+    from spidp.planner.attachments import Attachment
+    from spidp.planner.robot import Robot
     from spidp.planner.scene import load_scene
 
     scene = load_scene(str(cb.SCENE))

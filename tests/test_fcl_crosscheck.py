@@ -25,7 +25,8 @@ from spidp.planner.certify import certify_path
 from spidp.planner.checker import MESH_COVER, Clearance, body_clearance
 from spidp.planner.fcl_reference import FclRobot, geometry, obstacle_object, sweep, transform
 from spidp.planner.meshes import MESH_LINKS, link_meshes
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, load_mesh, make_pose, rotvec_to_matrix
 from spidp.planner.spheres import inside_mesh
 from spidp.planner.tool import Tool, ToolShape, pose_matrix

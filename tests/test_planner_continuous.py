@@ -12,7 +12,8 @@ from spidp.planner.dgpmp2 import plan
 from spidp.planner.factors import gp_interpolation, gp_matrices, gp_speed_bound
 from spidp.planner.linearize import linearize
 from spidp.planner.problem import PlannerConfig, PlanProblem
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, make_pose
 from spidp.planner.sdf import SDF
 

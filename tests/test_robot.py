@@ -8,7 +8,8 @@ import torch
 import trimesh
 
 from spidp.lang.diagnostics import ConfigError
-from spidp.planner.robot import UR_DH, Attachment, Robot, ur_urdf_path
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import UR_DH, Robot, ur_urdf_path
 from spidp.planner.spheres import fit_spheres
 
 D = torch.float64

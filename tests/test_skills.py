@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from spidp.planner.lie import vec_to_pose
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import Robot
 from spidp.planner.scene import load_scene
 from spidp.planner.sdf import SDF
 from spidp.shadow.blends import DT

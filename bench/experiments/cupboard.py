@@ -154,7 +154,7 @@ def make_data() -> dict:
     import torch
     from spidp.planner.checker import check_trajectory
     from spidp.planner.lie import vec_to_pose
-    from spidp.planner.robot import Attachment
+    from spidp.planner.attachments import Attachment
 
     DATA.mkdir(parents=True, exist_ok=True)
     index = {}

@@ -27,7 +27,8 @@ from spidp.lang import ir
 from spidp.params.find import call_labels
 from spidp.params.task import held_at_start, object_name
 from spidp.planner.checker import obstacle_distance
-from spidp.planner.robot import TOOL_LINK, Attachment
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import TOOL_LINK
 from spidp.planner.scene import Scene
 from spidp.skills.gripper import OBJECTS
 

@@ -49,7 +49,8 @@ import torch
 from ..planner.bodies import TOOL_TIP as TIP
 from ..planner.bodies import DEFAULT_RESOLUTION, Body
 from ..planner.certify import TOOL_TIP_DISTANCE, Allowance, touching
-from ..planner.robot import Attachment, TOOL_LINK
+from ..planner.attachments import Attachment
+from ..planner.robot import TOOL_LINK
 from spidp.skills.gripper import OBJECTS
 
 CONTACT_TRAVEL = 0.03     # m of TCP travel next to the grasp, release or contact phase

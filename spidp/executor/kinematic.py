@@ -14,7 +14,7 @@ import torch
 from ..planner.certify import certify_path
 from ..planner.checker import obstacle_distance
 from ..planner.lie import pose_to_vec
-from ..planner.robot import Attachment
+from ..planner.attachments import Attachment
 from spidp.params.task import held_at_start, object_name
 from . import contact as cm
 from .backend import Collision, ForceMode, InsertCommand, Outcome, PlaceCommand, Samples, SearchCommand

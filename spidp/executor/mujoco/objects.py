@@ -14,7 +14,7 @@ import numpy as np
 from spidp.lang.diagnostics import ConfigError
 from spidp.params.task import object_name
 from ...planner.bodies import Body, shape_at
-from ...planner.robot import Attachment
+from ...planner.attachments import Attachment
 from ...planner.spheres import fit_spheres
 from ..contact import object_size
 from .config import task_value
