@@ -19,7 +19,7 @@ from spidp.params.task import held_at_start, object_name
 from . import contact as cm
 from .backend import Collision, ForceMode, InsertCommand, Outcome, PlaceCommand, Samples, SearchCommand
 from .intended_contact import MotionRules, Neighbour, RunRules, held_body
-from .kinematics import Kinematics
+from .ik_tracking import Kinematics
 
 
 class KinematicWorld:
