@@ -228,7 +228,7 @@ def test_bad_problems_are_config_errors(robot):
 
 def _tcp_path_distance(robot, q, demo_poses):
     """Mean TCP distance (m) between the waypoints and the demonstration resampled to them."""
-    from spidp.planner.demo import resample_poses
+    from spidp.planner.demonstrations import resample_poses
     ref = resample_poses(demo_poses, q.shape[0])[:, :3, 3]
     return (robot.tcp_pose(q)[:, :3, 3] - ref).norm(dim=-1).mean().item()
 
@@ -348,7 +348,7 @@ def test_gradient_wrt_demonstration_matches_finite_differences(robot, mode, form
     """d(loss of the plan)/d(demo) through PlanProblem.demo, (M, 4, 4) or (M, 7), against central
     differences. Parameters: each demo position's offset across the segment (2 per pose) and along it
     (1 per pose: this moves the arc-length parameters, so where the waypoints sample the demo, which
-    spidp/planner/demo.py differentiates too) and each rotation (axis-angle increment on the 4x4
+    spidp/planner/demonstrations.py differentiates too) and each rotation (axis-angle increment on the 4x4
     form, the raw quaternion on the 7 form). No waypoint sits on a demo pose (8 samples of 4
     evenly spaced poses), so the resampling is smooth in all of them.
 

@@ -337,7 +337,7 @@ def test_the_interpreter_only_talks_to_the_backend_protocol(robot):
     the same joint samples as the kinematic world without a scene."""
     from spidp.executor import ExecutorConfig, WorldBackend, run_program
     from spidp.executor.backend import Collision, Outcome, Samples
-    from spidp.executor.kinematic import KinematicWorld
+    from spidp.executor.kinematic_world import KinematicWorld
 
     class Follower:
         dt, world = DT, None

@@ -36,7 +36,7 @@ def test_ray_gives_the_serial_results_and_a_syntax_error_fails_alone(programs, t
     from spidp.app.scale import run_on_ray
 
     paths = programs + [tmp_path / "broken.script"]
-    serial = [batch.run_program(p, _options(p)) for p in paths]
+    serial = [batch.transpile_one(p, _options(p)) for p in paths]
     seen = []
     parallel = run_on_ray(paths, _options, False, seen.append, jobs=2)
     assert [o.exit_code for o in parallel] == [o.exit_code for o in serial] == [0, 0, 0, 2]
@@ -59,7 +59,7 @@ def crash_once(path: Path, options: JobOptions, want_diff: bool) -> batch.Outcom
     if not marker.exists():
         marker.write_text("1")
         os._exit(1)
-    return batch.run_program(path, options, want_diff)
+    return batch.transpile_one(path, options, want_diff)
 
 
 def test_a_killed_worker_is_retried(programs, tmp_path):

@@ -130,7 +130,7 @@ def test_all_failing_or_interrupted_runs_write_nothing(programs, tmp_path, monke
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
-    monkeypatch.setattr(tune, "run_program", interrupted)
+    monkeypatch.setattr(tune, "transpile_one", interrupted)
     code, _, err = run_tune([str(programs[0]), "--trials", "1", "--iterations", "1", "--out", str(out)])
     assert code == 130 and "interrupted; nothing was written" in err and not out.exists()
 

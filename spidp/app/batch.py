@@ -3,7 +3,7 @@
 ``expand`` turns the command line's programs, folders and globs into program files (a folder
 gives the programs directly in it that a frontend reads, never spidp's own ``*.optimized.*``
 outputs). Each program gets its config the usual way (``config_for``: ``prog.script.toml``, else
-``prog.toml`` next to it) unless one ``--config`` is given for all. ``run_program`` runs one job
+``prog.toml`` next to it) unless one ``--config`` is given for all. ``transpile_one`` runs one job
 to an ``Outcome``: its rendered error and exit code, or its summary and the bytes of every output
 file. Outputs are committed by the caller (``commit_outcome``), so a task that dies leaves
 nothing behind, and a failed program does not stop the others.
@@ -102,7 +102,7 @@ def options_for(program: Path, base: JobOptions, several: bool, use_found_config
                    viz=Path(base.viz) / f"{stem}.html" if base.viz else None)
 
 
-def run_program(path: Path, options: JobOptions, want_diff: bool = False) -> Outcome:
+def transpile_one(path: Path, options: JobOptions, want_diff: bool = False) -> Outcome:
     """One program's job, start to end, in this process (Ctrl-C propagates)."""
     from spidp.app.job import load_job
 
@@ -165,7 +165,7 @@ def run_serial(paths: list[Path], options: Callable[[Path], JobOptions], want_di
     """Every program in turn in this process; ``done`` sees each outcome as it is committed."""
     out = []
     for path in paths:
-        outcome = commit_outcome(run_program(path, options(path), want_diff))
+        outcome = commit_outcome(transpile_one(path, options(path), want_diff))
         done(outcome)
         out.append(outcome)
     return out

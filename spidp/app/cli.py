@@ -242,7 +242,7 @@ def _run(args: argparse.Namespace) -> int:
         print(_params_json(job) if args.json else _params_table(job))
         return 0
     if not several:
-        outcome = batch.commit_outcome(batch.run_program(paths[0], options(paths[0]), args.diff), base.progress)
+        outcome = batch.commit_outcome(batch.transpile_one(paths[0], options(paths[0]), args.diff), base.progress)
         _print_outcome(outcome, args.diff, header=False)
         if outcome.ok and only_print:
             print(f"{PROG}: no program was written: --diff without -o or --in-place only prints the diff",

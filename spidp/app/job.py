@@ -133,10 +133,10 @@ class Job:
     skills: dict[str, Any]
     mapped: frozenset[str]
     labels: dict[int, str]              # call index -> "movej[2]"
-    plan: dict[int, dict]               # call index -> planning options (planned, demo, waypoints, tolerance)
+    planned: dict[int, dict]            # call index -> planning options of a planned statement (demo, waypoints, tolerance)
     weights: dict[str, float]
     optimizer: dict[str, Any]           # OptimizerConfig keys
-    planner: dict[str, Any]             # [planner] overrides of PlannerConfig (and "waypoints")
+    planner_settings: dict[str, Any]    # [planner] overrides of PlannerConfig (and "waypoints")
     robot_model: str
     robot_named: bool                   # the user named the arm (config, scene or --robot)
     start: tuple[float, ...] | None     # None: the home configuration
@@ -163,7 +163,7 @@ class Job:
         """Whether ``optimize`` runs the shadow program (and so needs the world): there are free
         parameters, planned statements or a scene to check against, and iterations are not 0;
         or the job only checks the program as written (``check_only``)."""
-        return self.check_only or (self.iterations != 0 and bool(self.free or self.plan or self.scene_path))
+        return self.check_only or (self.iterations != 0 and bool(self.free or self.planned or self.scene_path))
 
     @property
     def check_only(self) -> bool:
@@ -272,9 +272,9 @@ def _load(prog: Path, options: JobOptions, text: str | None) -> Job:
     optimizer = _optimizer(config, options, settings)
     return Job(path=prog, source=source, program=program, config=config, options=options, params=params,
                table=table, skills=skills, mapped=mapped, labels=labels,
-               plan=plan if optimizer["iterations"] else {},      # --iterations 0: the program as written
+               planned=plan if optimizer["iterations"] else {},      # --iterations 0: the program as written
                weights=weights, optimizer=optimizer,
-               planner={**(config.section("planner") if config is not None else {}), **settings.get("planner", {})},
+               planner_settings={**(config.section("planner") if config is not None else {}), **settings.get("planner", {})},
                robot_model=model, robot_named=named,
                start=tuple(float(v) for v in robot_cfg["start"]) if "start" in robot_cfg else None,
                tcp=tool_offset_vector(program, config), tool_table=tool_table, tool_base=tool_base,

@@ -102,7 +102,7 @@ def run_job(job: Job) -> JobResult:
         progress.step(done, total, f"objective {figures['objective']:.4g}")
 
     phase = (f"optimize ({settings['iterations']} iterations)" if settings["iterations"]
-             else "plan and evaluate the program" if job.plan else "evaluate the program")
+             else "plan and evaluate the program" if job.planned else "evaluate the program")
     with progress.phase(phase):
         result = optimize(world.shadow, job.free, world.start_q, job.weights, world.objectives,
                           OptimizerConfig(**settings, on_iteration=step))

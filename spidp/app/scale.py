@@ -1,7 +1,7 @@
 """Jobs as Ray tasks: a local Ray that spidp starts and stops itself, or an existing cluster.
 
 Each program is one task that declares its resources (CPU threads, a GPU with ``--device
-cuda``), sets torch's thread count to them and runs the job (``spidp.app.batch.run_program``);
+cuda``), sets torch's thread count to them and runs the job (``spidp.app.batch.transpile_one``);
 the task returns the outcome with the bytes of every output, and this process commits them, so
 a worker that dies (Ray retries the task, ``max_retries``) never leaves a file behind. Seeds
 belong to each job, so results do not depend on which worker ran what. Before the tasks start,
@@ -28,7 +28,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
-from spidp.app.batch import Outcome, commit_outcome, run_program
+from spidp.app.batch import Outcome, commit_outcome, transpile_one
 from spidp.app.job import JobOptions
 from spidp.lang.diagnostics import EXIT_INTERRUPTED, SpidpError
 
@@ -120,7 +120,7 @@ def prebuild_scenes(paths: list[Path], options: Callable[[Path], JobOptions]) ->
 
 def run_on_ray(paths: list[Path], options: Callable[[Path], JobOptions], want_diff: bool,
                done: Callable[[Outcome], None], jobs: int, address: str | None = None,
-               device: str = "cpu", threads: int = 1, runner: Runner = run_program) -> list[Outcome]:
+               device: str = "cpu", threads: int = 1, runner: Runner = transpile_one) -> list[Outcome]:
     """Run every program as a Ray task, at most ``jobs`` at a time; ``done`` sees each outcome
     when it is committed. Returns the outcomes in the order of ``paths``."""
     gpus = 1 if str(device).startswith("cuda") else 0

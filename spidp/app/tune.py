@@ -19,7 +19,7 @@ collision-free scores ``PENALTY``. A setting's score is the mean over the progra
 earlier setting, the defaults first, so a setting must be strictly better to be written. A
 program that fails with every setting counts 0 for all (it cannot tell them apart).
 
-Each (setting, program) pair is one job (``spidp.app.batch.run_program``), in this process or
+Each (setting, program) pair is one job (``spidp.app.batch.transpile_one``), in this process or
 as a Ray task (``spidp.app.scale.run_on_ray``). Settings travel by value, so a cluster needs only
 the programs, their configs and scenes at the same paths on every node.
 """
@@ -37,7 +37,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from spidp.app.batch import Outcome, config_for, expand, run_program
+from spidp.app.batch import Outcome, config_for, expand, transpile_one
 from spidp.app.cli import Parser, int_at_least, run_command
 from spidp.app.job import JobOptions
 from spidp.lang.diagnostics import EXIT_INTERRUPTED, ConfigError, InfeasibleError
@@ -137,11 +137,11 @@ class PairRunner:
     def __call__(self, key: Path, options: JobOptions, want_diff: bool = False) -> Outcome:
         program, text = self.pairs[key]
         if not text:
-            return replace(run_program(program, options, want_diff), path=key)
+            return replace(transpile_one(program, options, want_diff), path=key)
         with tempfile.TemporaryDirectory(prefix="spidp-tune-") as folder:
             settings = Path(folder) / "settings.toml"
             settings.write_text(text, encoding="utf-8")
-            return replace(run_program(program, replace(options, settings=settings), want_diff), path=key)
+            return replace(transpile_one(program, replace(options, settings=settings), want_diff), path=key)
 
 
 def evaluate(programs: Sequence[Path], settings: Sequence[Setting], iterations: int, *, jobs: int = 1,

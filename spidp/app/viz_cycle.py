@@ -21,7 +21,7 @@ import torch
 from spidp.app.job import Job
 from spidp.executor.callmap import CallMap
 from spidp.executor.core import ExecutorConfig, run_program, task_of
-from spidp.executor.kinematic import KinematicWorld
+from spidp.executor.kinematic_world import KinematicWorld
 from spidp.executor.motions import check_motions, nominal_task
 from spidp.lang import ir
 from spidp.params.find import call_labels

@@ -73,10 +73,10 @@ def build_world(job: "Job") -> World:
                                     f"{robot.sphere_link_names[worst]} is {-float(clearance[worst]) * 1000:.1f} mm "
                                     f"inside an obstacle of {scene.name}")
     ctx = SkillContext(robot=robot, scene=scene, sdf=sdf, task=task, device=dev,
-                       planner_config=_planner_config(job), waypoints=job.planner.get("waypoints"), tolerance=job.tolerance,
+                       planner_config=_planner_config(job), waypoints=job.planner_settings.get("waypoints"), tolerance=job.tolerance,
                        generator=torch.Generator().manual_seed(0))
     from spidp.skills.opaque import Opaque
-    shadow = ShadowProgram.build(job.program, job.params, skills, job.table, ctx, Opaque(), job.plan,
+    shadow = ShadowProgram.build(job.program, job.params, skills, job.table, ctx, Opaque(), job.planned,
                                  mapped=job.mapped)
     if held:
         shadow.start_holding, shadow.start_attachment = held
@@ -192,4 +192,4 @@ def _planner_config(job: "Job"):
     from spidp.planner.problem import PlannerConfig
 
     known = {f.name for f in fields(PlannerConfig)}
-    return PlannerConfig(**{k: v for k, v in job.planner.items() if k in known})
+    return PlannerConfig(**{k: v for k, v in job.planner_settings.items() if k in known})

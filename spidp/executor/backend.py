@@ -8,7 +8,7 @@ per control cycle (``dt``, UR: 8 ms). A backend decides *what physically happens
 those commands, runs the contact statements against the part, grasps and releases the task
 object, records what happened and reports collisions.
 
-Two backends implement ``WorldBackend``: ``spidp.executor.kinematic.KinematicWorld`` (the
+Two backends implement ``WorldBackend``: ``spidp.executor.kinematic_world.KinematicWorld`` (the
 robot follows the commands exactly; exact collision checks with a protective stop; the
 analytic time-stepped contact model of ``spidp.executor.contact``; the task's noise drawn from
 the seed) and the MuJoCo world of ``spidp.executor.mujoco`` (the ``sim`` extra).

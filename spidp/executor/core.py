@@ -5,7 +5,7 @@ It shares no code with the shadow skills. The statement semantics (``spidp.execu
 argument evaluation from the IR, executed calls, via-point blocks, blends, UR's time laws) turn
 the program into joint commands at the control rate; a world backend (``spidp.executor.backend``)
 decides what physically happens. ``execute`` runs today's kinematic world
-(``spidp.executor.kinematic``: every free-space motion certified with a protective stop at a
+(``spidp.executor.kinematic_world``: every free-space motion certified with a protective stop at a
 contact that intended contact does not allow, the time-stepped contact model, seeded task noise).
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ from ..planner.threads import cpu_threads
 from .backend import Collision, WorldBackend
 from .callmap import CallMap
 from .interpreter import Interpreter, StatementRecord
-from .kinematic import KinematicWorld
+from .kinematic_world import KinematicWorld
 
 UR5_HOME = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 

@@ -21,7 +21,7 @@ check does not check the contact phases themselves against the part (they press 
 The rules take a motion's joint rows and what comes before and after it on the program's
 paths; they know nothing of how the check runs, so every judge can apply them. The output check
 (``spidp.executor.motions``) takes the neighbours from every path of the program; the two judges
-(``spidp.executor.kinematic``, ``spidp.executor.mujoco``) from the run, through ``RunRules``:
+(``spidp.executor.kinematic_world``, ``spidp.executor.mujoco``) from the run, through ``RunRules``:
 
 - a motion after a grasp, a release or a contact phase has its "out of" exemptions for sure;
   its "into" exemptions are provisional until the next statement shows whether a grasp, a

@@ -40,7 +40,7 @@ from . import contact as cm
 from .backend import ForceMode, InsertCommand, PlaceCommand, SearchCommand, WorldBackend
 from .callmap import IO_CALLS, CallMap, MappedFunction
 from .ik_tracking import Kinematics
-from .profiles import retime
+from .timelaws import retime
 from .trajectory import Blender, arc_poses, joint_path, line_poses, speed_profile
 from .values import Env, PoseValue, Unevaluable, Unknown, is_pose
 

@@ -50,7 +50,7 @@ from ..planner.certify import certify_path
 from .core import UR5_HOME, ExecutorConfig, default_robot, task_of
 from .intended_contact import Exemption, Neighbour, exemptions
 from .interpreter import CommandedMotion, Interpreter
-from .kinematic import KinematicWorld
+from .kinematic_world import KinematicWorld
 from .paths import MAX_TRAILS, CheckSettings, Exploration, Skipped, explore
 
 NOISE_FREE = {"part_offset": [0.0, 0.0, 0.0], "position_uncertainty": 0.0, "hole_sigma": 0.0,

@@ -1,7 +1,7 @@
 """Commanded motion at the control rate: the joint move, the TCP line and UR's blend, as the
 interpreter runs them (and as ``spidp.emit.viapoints`` predicts the executed via-point blocks).
 
-- ``joint_path``: movej/MoveArm, the trapezoid of ``profiles.Trapezoid`` on the leading joint,
+- ``joint_path``: movej/MoveArm, the trapezoid of ``timelaws.Trapezoid`` on the leading joint,
   the other joints scaled to arrive together, its speed capped so that no joint exceeds the
   robot model's limit.
 - ``line_poses``: movel/movep/Approach/Transfer/Depart, the TCP poses of the straight line
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..planner.lie import so3_exp, so3_log
-from .profiles import Trapezoid, control_times, leading_speed_cap, retime
+from .timelaws import Trapezoid, control_times, leading_speed_cap, retime
 
 Fk = Callable[[np.ndarray], np.ndarray]     # joints (..., dof) -> TCP poses (..., 4, 4)
 

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from spidp.lang.diagnostics import ConfigError, InfeasibleError
 from .checker import fixed_spheres
-from .demo import as_poses, resample_poses
+from .demonstrations import as_poses, resample_poses
 from .factors import Priors, gp_matrices, priors
 from .problem import PlannerConfig
 from .sdf import SDF

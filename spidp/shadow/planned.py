@@ -14,7 +14,7 @@ clearance term is sampled on that executed chain.
 
 The demonstration and the number of waypoints come from the statement's options (annotations,
 the ``[plan]`` table), else from the skill's own arguments (``demonstration=``, ``waypoints=``):
-a demonstration is a CSV file of TCP poses (``spidp.planner.demo.load_demo_csv``; a relative
+a demonstration is a CSV file of TCP poses (``spidp.planner.demonstrations.load_demo_csv``; a relative
 path is taken from the working directory) or joint configurations (M, dof), turned into TCP
 poses by forward kinematics.
 """
@@ -29,7 +29,7 @@ from torch import Tensor
 from spidp.params.defaults import movej_defaults
 from spidp.planner.dgpmp2 import plan
 from spidp.planner.problem import PlannerConfig, PlanProblem
-from spidp.planner.demo import load_demo_csv
+from spidp.planner.demonstrations import load_demo_csv
 from spidp.shadow.blends import DT, Chain, joint_chain, tcp_positions
 from spidp.shadow.clearance import path_clearance
 from spidp.shadow.profile import synchronized_speed, trapezoid_duration
@@ -139,7 +139,7 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
         terms["clearance"] = torch.cat([path_clearance(p[None], state.attachment, ctx) for p in paths])
     tcp = robot.tcp_pose(q)
     if demo is not None:  # mean squared TCP distance (m^2) from the demonstration, resampled to the path
-        from spidp.planner.demo import as_poses, resample_poses
+        from spidp.planner.demonstrations import as_poses, resample_poses
         ref = resample_poses(as_poses(demo), n)[..., :3, 3]
         terms["demonstration"] = (tcp[..., :3, 3] - ref[None]).pow(2).sum(-1).mean(-1)
     return SkillOutput(q=q, tcp=tcp, wrench=q.new_zeros(k, n, 6), duration=duration,
