@@ -14,14 +14,8 @@ The public API does what ``spidp-transpile`` does::
 Plugin authors need ``spidp.hookimpl`` and the modules ``spidp.skill``, ``spidp.signatures``
 and ``spidp.ir``. Names are imported on first use, so ``import spidp`` stays fast.
 """
-from importlib.metadata import PackageNotFoundError, version as _version
-
-try:
-    __version__ = _version("spidp")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0+local"
-
-from spidp.plugins.hookspecs import hookimpl  # noqa: E402  (the one import plugin authors need)
+from spidp.plugins.hookspecs import hookimpl  # the one import plugin authors need
+from spidp.version import __version__
 
 _LAZY = {
     "load_job": "spidp.app.job", "JobOptions": "spidp.app.job", "Job": "spidp.app.job",

@@ -10,6 +10,7 @@ from spidp.lang.diagnostics import InfeasibleError
 from spidp.frontends import skillcode, urscript
 from spidp.optimize.optimizer import OptimizerConfig, optimize
 from spidp.app.job import JobOptions, load_job
+from spidp.plugins import manager as plugins
 from spidp.shadow.program import executed_calls
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -46,12 +47,12 @@ end
 
 
 def names(program) -> list[str]:
-    return [c.name for _, c in executed_calls(program)]
+    return [c.name for _, c in executed_calls(program, plugins.skills())]
 
 
 def test_polyscope_single_def_runs_its_body_once():
     program = urscript.parse(POLYSCOPE, "prog.script")
-    calls = executed_calls(program)
+    calls = executed_calls(program, plugins.skills())
     # the thread's movej/sync, the uncalled def and the other if branches are not executed;
     # the user def is inlined; the while body runs once
     assert [c.name for _, c in calls] == ["set_tcp", "movej", "movel", "sleep"]

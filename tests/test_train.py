@@ -13,7 +13,8 @@ from spidp.params.config import parse_config
 from spidp.lang.diagnostics import ConfigError
 from spidp.planner.robot import Robot
 from spidp.planner.scene import load_scene
-from spidp.shadow.residual import ResidualModel, load_model, load_residuals, load_samples, save_model
+from spidp.app.recordings import load_samples
+from spidp.shadow.residual import ResidualModel, load_model, load_residuals, save_model
 from spidp.executor.rtde import read_rtde_csv
 from spidp.shadow.skill import RobotState, SkillContext, Statement
 from spidp.skills.contact import Insert, SpiralSearch

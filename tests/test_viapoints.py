@@ -263,8 +263,8 @@ def test_parameters_refs_and_executed_calls_ignore_the_block(robot, scene) -> No
     calls = list(out.calls())
     assert statement_refs(out)["movej[3]"] == [i for i, c in enumerate(calls)
                                                if out.source.snippet(c.span).startswith("movej([3.435")][0]
-    executed = [out.source.snippet(c.span)[:12] for _, c in executed_calls(out)]
-    assert executed == [plain.source.snippet(c.span)[:12] for _, c in executed_calls(plain)]
+    executed = [out.source.snippet(c.span)[:12] for _, c in executed_calls(out, plugins.skills())]
+    assert executed == [plain.source.snippet(c.span)[:12] for _, c in executed_calls(plain, plugins.skills())]
     assert len(executed) == 3
 
 
@@ -292,12 +292,12 @@ def test_assignment_of_a_skill_call_runs_and_mapped_functions_are_not_inlined() 
             "  y = sqrt(2)\n"
             "end\n")
     program = urscript.parse(text, "m.script")
-    names = [c.name for _, c in executed_calls(program)]
+    names = [c.name for _, c in executed_calls(program, plugins.skills())]
     assert names == ["movej", "movej"]   # the assigned movej runs; an unmapped user function is not a skill
-    mapped = [c.name for _, c in executed_calls(program, mapped=frozenset({"spiral_search"}))]
+    mapped = [c.name for _, c in executed_calls(program, plugins.skills(), mapped=frozenset({"spiral_search"}))]
     assert mapped == ["movej", "spiral_search", "movej"]
     inline = ("def prog():\n  def helper():\n    movel(p[0, 0, 0.1, 0, 0, 0])\n  end\n"
               "  helper()\nend\n")
     p2 = urscript.parse(inline, "i.script")
-    assert [c.name for _, c in executed_calls(p2)] == ["movel"]
-    assert [c.name for _, c in executed_calls(p2, mapped=frozenset({"helper"}))] == ["helper"]
+    assert [c.name for _, c in executed_calls(p2, plugins.skills())] == ["movel"]
+    assert [c.name for _, c in executed_calls(p2, plugins.skills(), mapped=frozenset({"helper"}))] == ["helper"]

@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from spidp.lang.diagnostics import ConfigError, SpidpError
-from spidp.shadow.residual import (SIDECAR_FORMAT, ResidualModel, errors, load_samples, make_batch, numeric_slots, save_model)
+from spidp.app.recordings import load_samples
+from spidp.shadow.residual import (SIDECAR_FORMAT, ResidualModel, errors, make_batch, numeric_slots, save_model)
 from spidp.app.cli import Parser
 
 

@@ -23,6 +23,7 @@ from .backend import Collision, WorldBackend
 from .callmap import CallMap
 from .interpreter import Interpreter, StatementRecord
 from .kinematic_world import KinematicWorld
+from .paths import run_one_path
 
 UR5_HOME = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 
@@ -108,7 +109,7 @@ def run_program(program: ir.Program, backend: WorldBackend, robot, start_q, task
     interp = Interpreter(program, backend, robot, start_q, task, config, scene=scene,
                          mapping=CallMap.build(task, mapping))
     with cpu_threads(1):  # many small IK batches: one thread ran 6-20x faster on the 2-core machine
-        interp.run()
+        run_one_path(interp)   # the judges' one path (spidp.executor.paths)
     rec = backend.samples()
     interp.note_collision()          # a contact found only when the program ended (nothing followed it)
     eos = np.zeros(len(rec.statement), dtype=bool)

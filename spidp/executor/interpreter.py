@@ -209,12 +209,6 @@ class Interpreter:
         new.backend = fork_backend(self.backend, (self.kin.robot, self.start_robot, self.scene))
         return new
 
-    def run(self) -> None:
-        """Run the judges' one path (``spidp.executor.paths``: the first branch of an ``if``,
-        ``while`` bodies once, user functions inlined with their arguments)."""
-        from .paths import run_one_path
-        run_one_path(self)
-
     # ------------------------------------------------------------------ evaluation
     def eval(self, e, depth: int = 0):
         if depth > 50:

@@ -85,7 +85,7 @@ def parse_annotations(program: ir.Program, verbs: dict[str, frozenset[str]] | No
 
 
 def annotation_settings(program: ir.Program) -> list[ParamSetting]:
-    """The ``free``/``fixed`` annotations as settings for ``spidp.config.apply_settings``."""
+    """The ``free``/``fixed`` annotations as settings for ``spidp.params.find.apply_settings``."""
     return [_setting(a) for a in parse_annotations(program) if a.verb in ("free", "fixed")]
 
 

@@ -8,13 +8,17 @@ fixed parameter with the reason, so a user can see why it is not optimized.
 """
 from __future__ import annotations
 
+import difflib
+import math
 from dataclasses import dataclass, field
-from typing import Iterator, Union
+from typing import Iterator, Mapping, Union
 
 from spidp.lang import ir
+from spidp.lang.diagnostics import ConfigError, InfeasibleError, Problems
 from spidp.params.annotations import annotation_settings
-from spidp.params.config import Config, ParamSetting, apply_settings
+from spidp.params.config import Config, ParamSetting
 from spidp.params.defaults import IK_FUNCTION
+from spidp.params.patterns import examples, matches
 from spidp.params.signatures import Signature, SignatureTable, Slot, bind, default_table
 from spidp.lang.source import Span
 
@@ -300,3 +304,121 @@ def _calls_with_scope(program: ir.Program, assigns: dict[str, list[ir.Assign]], 
             elif isinstance(value, list):
                 children.extend(v for v in value if isinstance(v, ir.Node))
         stack.extend((c, scope) for c in reversed(children))
+
+
+# ---------------------------------------------------------------- applying settings
+LAYERS = ("annotation", "config", "command line")   # later layers override earlier ones
+
+
+def apply_settings(params: list[Parameter], settings: list[ParamSetting],
+                   labels: Mapping[int, str] | None = None) -> None:
+    """Mark parameters free or fixed: patterns first, then names, each in layer order, so a
+    later layer overrides an earlier one and a name overrides a pattern; one layer naming a
+    parameter twice is an error. ``labels`` (call index -> ``movel[2]``) lets patterns match
+    uses. Every bad setting is reported; they are raised together."""
+    labels = labels or {}
+    by_name = {p.name: p for p in params}
+    seen: dict[tuple[str, str], ParamSetting] = {}
+    problems = Problems()
+    order = sorted(settings, key=lambda s: (not s.pattern, LAYERS.index(s.layer) if s.layer in LAYERS else 0))
+    for setting in order:
+        if setting.pattern:
+            problems.attempt(_apply_pattern, params, setting, labels)
+            continue
+        param = by_name.get(setting.name)
+        if param is None:
+            problems.add(setting.error(ConfigError, f"no parameter named {setting.name!r}",
+                                       [_suggestion(setting.name, list(by_name))]))
+            continue
+        previous = seen.get((setting.layer, setting.name))
+        if previous is not None:
+            problems.add(setting.error(ConfigError, f"{setting.name} is set twice (also {previous.origin})"))
+            continue
+        seen[(setting.layer, setting.name)] = setting
+        problems.attempt(_apply, param, setting)
+    problems.raise_any()
+
+
+def _apply_pattern(params: list[Parameter], setting: ParamSetting, labels: Mapping[int, str]) -> None:
+    """A pattern frees (or fixes) every parameter it matches that can be free; without bounds
+    of its own each takes its slot's default bounds (the job gives them, ``freed_by``)."""
+    matched = [p for p in params if matches(setting.name, p, labels)]
+    if not matched:
+        raise setting.error(ConfigError, f"the pattern {setting.name!r} matches no parameter",
+                            [examples(params, labels)])
+    usable = [p for p in matched if p.optimizable]
+    if setting.free and not usable:
+        reasons = sorted({p.reason for p in matched})
+        raise setting.error(ConfigError, f"the pattern {setting.name!r} matches {len(matched)} "
+                                         f"parameter{'s' if len(matched) > 1 else ''}, none of which can be free",
+                            [f"{matched[0].name}: {reasons[0]}"])
+    problems = Problems()
+    origin = f"{setting.origin} (pattern {setting.name})"
+    for param in usable:
+        if not setting.free:
+            param.free, param.bounds, param.reason, param.freed_by = False, None, f"fixed by {origin}", None
+        elif setting.has_bounds:
+            if problems.attempt(_apply, param, setting):
+                param.reason = origin
+        else:
+            param.free, param.bounds, param.freed_by, param.reason = True, None, setting, origin
+    problems.raise_any()
+
+
+def _apply(param: Parameter, setting: ParamSetting) -> bool:
+    """Apply one setting to one parameter; True when it was applied."""
+    if not setting.free:
+        param.free, param.bounds, param.reason = False, None, f"fixed by {setting.origin}"
+        param.freed_by = None
+        return True
+    if not param.optimizable:
+        raise setting.error(ConfigError, f"{param.name} cannot be free: {param.reason}")
+    initial = param.initial()
+    lower, upper = _bounds(param, setting, initial)
+    for i, (lo, hi) in enumerate(zip(lower, upper)):
+        if lo > hi:
+            where = f" (element {i + 1})" if len(initial) > 1 else ""
+            raise setting.error(ConfigError, f"the bounds of {param.name} are reversed{where}: "
+                                             f"lower {lo:g} > upper {hi:g}", ["swap lower and upper"])
+    for i, (lo, v, hi) in enumerate(zip(lower, initial, upper)):
+        if not lo <= v <= hi:
+            where = f" element {i + 1}" if len(initial) > 1 else ""
+            raise setting.error(
+                InfeasibleError,
+                f"bounds of {param.name} exclude its initial value:{where} {v:g} is outside [{lo:g}, {hi:g}]",
+                [f"initial value: {param.value!r}"])
+    param.free, param.reason, param.freed_by = True, setting.origin, None
+    bounded = any(math.isfinite(x) for x in lower + upper)
+    param.bounds = (lower, upper) if bounded else None
+    return True
+
+
+def _bounds(param: Parameter, setting: ParamSetting, initial: list[float]) -> tuple[list[float], list[float]]:
+    n = len(initial)
+
+    def expand(values: list[float] | None, what: str, fill: float) -> list[float]:
+        if values is None:
+            return [fill] * n
+        if len(values) == 1:
+            return values * n
+        if len(values) != n:
+            raise setting.error(ConfigError, f"{what} for {param.name} has {len(values)} values; "
+                                             f"{param.kind} {param.name} has {n}")
+        return list(values)
+
+    if setting.delta is not None:
+        delta = expand(setting.delta, "delta", 0.0)
+        if any(d < 0 for d in delta):
+            raise setting.error(ConfigError, f"delta for {param.name} must not be negative: {setting.delta}")
+        return [v - d for v, d in zip(initial, delta)], [v + d for v, d in zip(initial, delta)]
+    return expand(setting.lower, "lower", -math.inf), expand(setting.upper, "upper", math.inf)
+
+
+def _suggestion(name: str, names: list[str]) -> str:
+    close = difflib.get_close_matches(name, names, n=3, cutoff=0.5)
+    if close:
+        return "did you mean: " + ", ".join(close) + "?"
+    if not names:
+        return "the program has no parameters"
+    shown = ", ".join(names[:8]) + (", ..." if len(names) > 8 else "")
+    return f"parameters are: {shown}"

@@ -17,6 +17,7 @@ import pluggy
 from spidp.plugins import builtin_frontends, builtin_objectives, hookspecs
 from spidp.lang.diagnostics import ConfigError, SpidpError
 from spidp.plugins.hookspecs import ParseFunction
+from spidp.version import __version__
 
 AUTOLOAD_ENV = "SPIDP_DISABLE_PLUGIN_AUTOLOAD"
 
@@ -208,8 +209,6 @@ def signature_table(pm: pluggy.PluginManager | None = None):
 
 def plugin_listing(pm: pluggy.PluginManager | None = None) -> list[dict]:
     """Loaded plugins with their versions and what each provides (for ``--list-plugins``)."""
-    from spidp import __version__
-
     pm = pm or get_plugin_manager()
     versions = {pm.get_name(plugin): (dist.project_name, dist.version)
                 for plugin, dist in pm.list_plugin_distinfo()}

@@ -71,28 +71,25 @@ class ProgramTrajectory:
         return out
 
 
-def executed_calls(program: ir.Program, mapped: frozenset[str] = frozenset(),
-                   known: Collection[str] | None = None) -> list[tuple[int, ir.Call]]:
+def executed_calls(program: ir.Program, known: Collection[str],
+                   mapped: frozenset[str] = frozenset()) -> list[tuple[int, ir.Call]]:
     """The statement calls of one program cycle, in execution order, with their index in
     ``program.calls()`` (``executed_statements`` without the call-site bindings)."""
-    return [(i, c) for i, c, _ in executed_statements(program, mapped, known)]
+    return [(i, c) for i, c, _ in executed_statements(program, known, mapped)]
 
 
-def executed_statements(program: ir.Program, mapped: frozenset[str] = frozenset(),
-                        known: Collection[str] | None = None) -> list[tuple[int, ir.Call, dict[str, ir.Expr]]]:
+def executed_statements(program: ir.Program, known: Collection[str],
+                        mapped: frozenset[str] = frozenset()) -> list[tuple[int, ir.Call, dict[str, ir.Expr]]]:
     """The statement calls of one program cycle, in execution order, with their index in
     ``program.calls()`` and, inside a user function, what its parameters are bound to (the call
     site's argument expressions, resolved through outer calls).
 
     ``mapped`` names functions that stand for a skill (config mappings of user functions):
     they are executed as one statement, never inlined, even where the program defines them.
-    An assignment whose value is a call of a known skill (``known``, default the registered
-    skills) or of a mapped function (``found = spiral_search(...)``) is an executed statement
+    An assignment whose value is a call of a known skill (``known``: the caller's skills, e.g.
+    a job's) or of a mapped function (``found = spiral_search(...)``) is an executed statement
     too. Calls inside spidp's generated blocks (``Program.generated``) are skipped."""
     index = {id(c): i for i, c in enumerate(program.calls())}
-    if known is None:
-        from spidp.plugins.manager import skills as registered
-        known = set(registered())
     generated = program.generated
     funcs: dict[str, ir.FuncDef] = {}
     for node in program.walk():
@@ -233,7 +230,7 @@ class ShadowProgram:
         calls_index = {id(c): i for i, c in enumerate(program.calls())}
         base_dir = str(Path(program.source.name).parent)  # relative file arguments (a demonstration CSV)
         bound = []
-        for index, call, binding in executed_statements(program, frozenset(mapped), known=set(skills)):
+        for index, call, binding in executed_statements(program, set(skills), frozenset(mapped)):
             line = program.source.line_col(call.span.start)[0]
             stmt = Statement(index, call.name, line,
                              {"base_dir": base_dir, **(options or {}).get(index, {})})
