@@ -41,8 +41,8 @@ import torch
 import trimesh
 
 import spidp.executor.motions as output_check
-from spidp.app.job import JobOptions, load_job
-from spidp.app.run import run_job
+from spidp.app.api import load_job
+from spidp.app.job import JobOptions
 from spidp.planner.certify import certify_path
 from spidp.planner.checker import Clearance, obstacle_distance
 from spidp.planner.dgpmp2 import plan
@@ -223,7 +223,7 @@ def example_checks(iterations: int) -> list[float]:
         for program, config in EXAMPLES:
             job = load_job(ROOT / "examples" / program, JobOptions(config=str(ROOT / "examples" / config),
                                                                   iterations=iterations, write_program=False))
-            run_job(job)
+            job.optimize()
     finally:
         output_check.certify_path = certify
     return times

@@ -99,9 +99,9 @@ def run_spidp(program: Path, config: Path) -> SpidpVerdict:
             outcome, refused = "refused", match.group(1) if match else None
             detail = exc.message + (f" (line {line})" if line else "")
             motions = []
-        probe = dataclasses.replace(job, accept=frozenset(job.labels.values()))
+        probe = dataclasses.replace(job.job, accept=frozenset(job.labels.values()))
         t1 = time.perf_counter()
-        listed = check_output(probe, job.source.text)
+        listed = check_output(probe, job.world(), job.source.text)
         check_s = time.perf_counter() - t1
     except SpidpError as exc:
         return SpidpVerdict("error", exc.message, total_s=time.perf_counter() - t0)

@@ -6,7 +6,7 @@
     one outer iteration (shadow forward + objectives, then backward) is timed: median of several
     after a warm-up, forward and backward separately. ``--batch K`` runs K copies of the program's
     values at once (K plans per planned motion), ``--device`` puts the job on that device.
-(2) ``Job.optimize`` on each shipped example program with its own config
+(2) ``LoadedJob.optimize`` on each shipped example program with its own config
     (examples/peg_in_hole.script with examples/peg_in_hole.script.toml, examples/pick_and_place.spi
     with examples/pick_and_place.toml), printing objective before/after and wall time.
 

@@ -95,8 +95,9 @@ def _write_if_changed(path: Path, text: str) -> None:
 def variants() -> list[tuple[Path, str]]:
     """Write the held-out variants (idempotent) and return them with how each was made."""
     from spidp.app.batch import config_for
-    from spidp.app.job import JobOptions, load_job
-    from spidp.app.run import rounded
+    from spidp.app.api import load_job
+    from spidp.app.job import JobOptions
+    from spidp.app.result import rounded
     from spidp.emit.writer import render
 
     VARIANTS.mkdir(parents=True, exist_ok=True)

@@ -14,12 +14,14 @@ The public API does what ``spidp-transpile`` does::
 Plugin authors need ``spidp.hookimpl`` and the modules ``spidp.skill``, ``spidp.signatures``
 and ``spidp.ir``. Names are imported on first use, so ``import spidp`` stays fast.
 """
+import importlib
+
 from spidp.plugins.hookspecs import hookimpl  # the one import plugin authors need
 from spidp.version import __version__
 
 _LAZY = {
-    "load_job": "spidp.app.job", "JobOptions": "spidp.app.job", "Job": "spidp.app.job",
-    "JobResult": "spidp.app.run",
+    "load_job": "spidp.app.api", "LoadedJob": "spidp.app.api", "JobOptions": "spidp.app.job", "Job": "spidp.app.job",
+    "JobResult": "spidp.app.result",
 }
 
 __all__ = ["__version__", "hookimpl", *_LAZY]
@@ -27,6 +29,5 @@ __all__ = ["__version__", "hookimpl", *_LAZY]
 
 def __getattr__(name: str):
     if name in _LAZY:
-        import importlib
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'spidp' has no attribute {name!r}")

@@ -11,7 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from spidp.app.job import JobOptions, load_job
+from spidp.app.api import load_job
+
+from spidp.app.job import JobOptions
 from spidp.executor.judges import JUDGES, job_mapping, judge
 from spidp.executor.motions import check_motions
 

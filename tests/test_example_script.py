@@ -7,7 +7,9 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from spidp.app.job import JobOptions, load_job
+from spidp.app.api import load_job
+
+from spidp.app.job import JobOptions
 from spidp.executor import execute
 from spidp.executor.callmap import CallMap
 from spidp.executor.motions import check_motions

@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from spidp.app.cli import StderrProgress
-from spidp.app.job import JobOptions, arm_limits, load_job
+from spidp.app.api import load_job
+from spidp.app.job import JobOptions, arm_limits
 from spidp.lang.diagnostics import ConfigError
 from spidp.testing import run_cli
 

@@ -8,7 +8,9 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from spidp.app.job import JobOptions, load_job
+from spidp.app.api import load_job
+
+from spidp.app.job import JobOptions
 from spidp.lang.diagnostics import SpidpError
 
 pytestmark = pytest.mark.usefixtures("no_third_party_plugins")

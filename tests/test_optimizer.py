@@ -5,7 +5,8 @@ import pytest
 
 from spidp.frontends import urscript
 from spidp.optimize.optimizer import OptimizerConfig, optimize
-from spidp.app.job import JobOptions, load_job
+from spidp.app.api import load_job
+from spidp.app.job import JobOptions
 
 TINY = """# spidp: free movel[1].v bounds=[0.05, 0.8]
 movej([0, -1.5708, 1.5708, -1.5708, -1.5708, 0], a=1.4, v=1.05)

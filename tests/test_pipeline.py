@@ -9,7 +9,8 @@ import torch
 from spidp.params.config import parse_config
 from spidp.lang.diagnostics import ConfigError
 from spidp.frontends import urscript
-from spidp.app.job import JobOptions, load_job, tool_offset_vector
+from spidp.app.api import load_job
+from spidp.app.job import JobOptions, tool_offset_vector
 
 PROGRAM = """def prog():
   set_tcp(p[0.0, 0.0, .150000, 0.0, 0.0, 0.0])

@@ -16,7 +16,8 @@ import trimesh
 
 from spidp.app.outputs import commit
 from spidp.optimize.optimizer import OptimizerConfig, optimize
-from spidp.app.job import JobOptions, load_job
+from spidp.app.api import load_job
+from spidp.app.job import JobOptions
 from spidp.planner.scene import Obstacle, Scene, make_pose, rotvec_to_matrix
 from spidp.app.plots import DPI, PLANNED_HIGHLIGHT, before_after, plot_files, skill_colours
 from spidp.app.viz import Z_UP_TO_Y_UP, obstacle_mesh, viz_html
@@ -51,7 +52,7 @@ def _has_colour(img: np.ndarray, hex_colour: str, tol: float = 0.06) -> int:
 def test_write_plots_writes_two_valid_pngs(run, tmp_path):
     job, result = run
     out = tmp_path / "plots" / "nested"           # created on demand
-    paths = commit({out / name: data for name, data in plot_files(job, result).items()})
+    paths = commit({out / name: data for name, data in plot_files(job.job, job.world(), result).items()})
     assert [p.name for p in paths] == ["convergence.png", "tcp_path.png"]
     assert all(p.parent == out for p in paths)
     conv, tcp = (_read_png(p) for p in paths)
@@ -68,13 +69,13 @@ def test_write_plots_writes_two_valid_pngs(run, tmp_path):
     assert _has_colour(tcp, blended) > 200
     # atomic writes leave no temporary files, and a second run replaces the figures
     assert sorted(p.name for p in out.iterdir()) == ["convergence.png", "tcp_path.png"]
-    assert commit({out / name: data for name, data in plot_files(job, result).items()}) == paths
+    assert commit({out / name: data for name, data in plot_files(job.job, job.world(), result).items()}) == paths
     assert sorted(p.name for p in out.iterdir()) == ["convergence.png", "tcp_path.png"]
 
 
 def test_before_and_after_paths_follow_the_parameters(run):
     job, result = run
-    (before, _), (after, traj) = before_after(job, result)
+    (before, _), (after, traj) = before_after(job.world(), result)
     assert [s.name for s in before] == [b.stmt.name for b in job.world().shadow.statements]
     assert [s.planned for s in after] == [seg.plan is not None for seg in traj.segments]
     assert any(s.planned for s in after)
@@ -112,7 +113,7 @@ def _nodes(glb: bytes) -> dict[str, dict]:
 def test_write_viz_of_the_peg_example_shows_the_scene_and_plays_the_contact_phases(run, tmp_path):
     job, _ = run
     path = tmp_path / "view.html"
-    assert commit({path: viz_html(job, job.source.text)}) == [path]
+    assert commit({path: viz_html(job.job, job.world(), job.source.text)}) == [path]
     text, data, glb = _page(path)
     nodes = _nodes(glb)
     for o in job.world().scene.obstacles:
@@ -155,9 +156,9 @@ def test_every_obstacle_kind_becomes_a_mesh_in_the_view(run, tmp_path):
     np.testing.assert_allclose(meshes["post"].bounds, [[-0.43, 0.37, 0.0], [-0.37, 0.43, 0.5]], atol=1e-9)
     assert meshes["floor"].bounds[1][2] == pytest.approx(-0.06)  # the top face is the plane
     assert meshes["block_copy"].volume == pytest.approx(block.mesh.volume)
-    job2 = dataclasses.replace(job, _world=dataclasses.replace(job.world(), scene=Scene("all_kinds", obstacles)))
+    world2 = dataclasses.replace(job.world(), scene=Scene("all_kinds", obstacles))
     path = tmp_path / "sub" / "kinds.html"
-    commit({path: viz_html(job2, job2.source.text)})
+    commit({path: viz_html(job.job, world2, job.source.text)})
     text, data, glb = _page(path)
     nodes = _nodes(glb)
     for o in obstacles:
@@ -184,7 +185,7 @@ def test_the_view_shows_the_tool(tmp_path):
                                             '[robot.tool]\npreset = "parallel_gripper"\n')
     job = load_job(prog, JobOptions(config=tmp_path / "t.script.toml", iterations=0, write_program=False))
     path = tmp_path / "v.html"
-    commit({path: viz_html(job, job.source.text)})
+    commit({path: viz_html(job.job, job.world(), job.source.text)})
     text, data, glb = _page(path)
     tool = _nodes(glb)["tool"]
     assert data["tool"] == job.world().tool.describe() and job.world().tool.describe() in text

@@ -9,7 +9,8 @@ import torch
 from spidp.lang.diagnostics import InfeasibleError
 from spidp.frontends import skillcode, urscript
 from spidp.optimize.optimizer import OptimizerConfig, optimize
-from spidp.app.job import JobOptions, load_job
+from spidp.app.api import load_job
+from spidp.app.job import JobOptions
 from spidp.plugins import manager as plugins
 from spidp.shadow.program import executed_calls
 

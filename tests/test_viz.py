@@ -22,9 +22,10 @@ import numpy as np
 import pytest
 import torch
 
-from spidp.app.job import JobOptions, load_job
+from spidp.app.api import load_job
+
+from spidp.app.job import JobOptions
 from spidp.app.outputs import commit
-from spidp.app.run import run_job
 from spidp.app.viz import COLOURS, GHOST_PREFIX, Z_UP_TO_Y_UP, _open_time, viz_html
 from spidp.app.viz_cycle import DT
 from spidp.planner.checker import obstacle_distance
@@ -70,7 +71,7 @@ def view(tmp_path_factory):
     (tmp / "t.script.toml").write_text(CONFIG)
     job = load_job(tmp / "t.script", JobOptions(config=tmp / "t.script.toml", write_program=False,
                                                 viz=tmp / "view.html"))
-    result = run_job(job)
+    result = job.optimize()
     assert result.changed
     path = tmp / "view.html"
     assert commit({path: result.extra_files[path]}) == [path]
@@ -199,14 +200,14 @@ def test_without_a_start_the_page_opens_at_the_program_s_own_start(view):
     job, _, _ = view
     from spidp.app.viz_cycle import cycle
 
-    c = cycle(job, job.program)
+    c = cycle(job.job, job.world(), job.program)
     assert _open_time(job, c) == 0.0
-    assert _open_time(dataclasses.replace(job, start=None), c) == pytest.approx(c.motions[0].end)
+    assert _open_time(dataclasses.replace(job.job, start=None), c) == pytest.approx(c.motions[0].end)
 
 
 def test_an_unchanged_program_has_no_ghost(view):
     job, _, _ = view
-    text = viz_html(job, job.source.text).decode("utf-8")
+    text = viz_html(job.job, job.world(), job.source.text).decode("utf-8")
     data = json.loads(re.search(r'id="spidp-data">(.*?)</script>', text, re.S).group(1))
     assert [p["key"] for p in data["programs"]] == ["output"]
     assert "input:upper_arm_link" not in text and "program unchanged" in text

@@ -3,7 +3,7 @@ two shelves of examples/scenes/table_cupboard.toml, judged by both executors sid
 
 Per trial the script writes a skill-pseudocode program (approach, grasp, depart, carry, place,
 release, depart) with the trial's target and demonstration, optimizes it through the public API
-(``spidp.load_job`` / ``Job.optimize``: SPI-DP, the carry planned with DGPMP2-ND, its via-point
+(``spidp.load_job`` / ``LoadedJob.optimize``: SPI-DP, the carry planned with DGPMP2-ND, its via-point
 block emitted so that the executed carry follows the plan), and runs the emitted program on the
 kinematic executor (``spidp.executor.execute``) and on the MuJoCo executor
 (``spidp.executor.mujoco.execute_mujoco``), the same seed for both. Everything measured comes
@@ -593,7 +593,7 @@ def write_doc(path: Path, command: str, s: dict, exp1, exp2, args, wall: float, 
          "- Program per trial: Approach(grasp), Grasp, Depart(lift), MoveArm(pre_place, demonstration) (the carry, "
          f"planned), Place(4 cm above the resting pose, {PLACE_FORCE:g} N, {args.place_speed:g} m/s), Release, "
          "Depart(out of the cupboard).",
-         "- Optimized through the public API (`spidp.load_job`, `Job.optimize`); the output (with the carry's "
+         "- Optimized through the public API (`spidp.load_job`, `LoadedJob.optimize`); the output (with the carry's "
          "via-point block, which keeps the executed blended path within 3 mm of the planned one) is run on both "
          "executors with the trial's seed: the kinematic world (exact collision checks of every control step, the "
          "analytic placing model) and MuJoCo (contact physics, a position servo at 125 Hz, force-controlled placing).",

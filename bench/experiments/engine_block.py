@@ -90,7 +90,7 @@ def number_text(v: float) -> str:
 
 class Experiment:
     """The base program, its config and world; draws, transpiles and executes programs through
-    the public API (``spidp.load_job``, ``Job.optimize``, the executors)."""
+    the public API (``spidp.load_job``, ``LoadedJob.optimize``, the executors)."""
 
     def __init__(self, iterations: int, lr: float | None = None) -> None:
         self.options = spidp.JobOptions(config=CONFIG, iterations=iterations, lr=lr, write_program=False)
@@ -289,7 +289,7 @@ def run_baselines(exp: Experiment, trial: int, evals: int, candidates: int | Non
     budget = opt.wall_s
     per_it = opt.wall_s / max(1, len(opt.history))
     finals = {"SPI-DP": ([(per_it * (i + 1), h) for i, h in enumerate(opt.history)], result.text, len(opt.history))}
-    for name, fn in (("CMA-ES", run_cma), ("random search", run_random)):   # candidates by Job.objective
+    for name, fn in (("CMA-ES", run_cma), ("random search", run_random)):   # candidates by LoadedJob.objective
         obj = ShadowObjective(exp.job(text, seed=init_seed))
         trace, z, count = fn(obj, None if candidates else budget, init_seed, candidates)
         finals[name] = (trace, exp.transpile_fixed(exp.program_text(obj.values(z))), count)

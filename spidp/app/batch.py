@@ -18,8 +18,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterable
 
-from spidp.app.job import SILENT, JobOptions, Progress
+from spidp.app.job import SILENT, Job, JobOptions, Progress, read_job
+from spidp.app.outputs import commit
+from spidp.app.result import JobResult, unchanged
 from spidp.lang.diagnostics import SpidpError
+from spidp.plugins.manager import frontends
 
 EXIT_OK = 0
 
@@ -46,7 +49,6 @@ class Outcome:
 
 
 def _frontend_extensions() -> set[str]:
-    from spidp.plugins.manager import frontends
     return {ext for fe in frontends().values() for ext in fe.extensions}
 
 
@@ -104,12 +106,10 @@ def options_for(program: Path, base: JobOptions, several: bool, use_found_config
 
 def transpile_one(path: Path, options: JobOptions, want_diff: bool = False) -> Outcome:
     """One program's job, start to end, in this process (Ctrl-C propagates)."""
-    from spidp.app.job import load_job
-
     t0 = time.perf_counter()
     try:
-        job = load_job(path, options)
-        result = job.optimize()
+        job = read_job(path, options)
+        result = optimized(job) if job.will_optimize else unchanged(job)
         files = result.files()
         return Outcome(path, EXIT_OK, summary=result.summary, diff=result.diff() if want_diff else "",
                        files=files, seconds=time.perf_counter() - t0, result_line=_result_line(result),
@@ -117,6 +117,21 @@ def transpile_one(path: Path, options: JobOptions, want_diff: bool = False) -> O
     except SpidpError as err:
         return Outcome(path, err.exit_code, error=err.render(), seconds=time.perf_counter() - t0,
                        result_line=err.message, worker=f"pid {os.getpid()}", peak_rss_mb=_peak_rss_mb())
+
+
+def heavy():
+    """``spidp.app.api``, the half of the app that needs torch and the planner, loaded on first
+    use: ``--version``, ``--help``, ``--list-params`` and a job with nothing to optimize never
+    import it (the one such gate of the app)."""
+    from spidp.app import api   # torch and the planner: only work that needs them loads them
+    return api
+
+
+def optimized(job: Job) -> JobResult:
+    """The result of a job that optimizes: its world built and SPI-DP run (``spidp.app.api``)."""
+    loaded = heavy().LoadedJob(job)
+    loaded.world()                        # a bad scene or start is an error before the first iteration
+    return loaded.optimize()
 
 
 def _peak_rss_mb() -> float:
@@ -148,8 +163,6 @@ def _result_line(result) -> str:
 
 def commit_outcome(outcome: Outcome, progress: Progress | None = None) -> Outcome:
     """Write a successful outcome's files (together); a write failure becomes its error."""
-    from spidp.app.outputs import commit
-
     if not outcome.ok or not outcome.files:
         return outcome
     try:

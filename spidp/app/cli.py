@@ -28,8 +28,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator, NoReturn, Sequence
 
-from spidp import __version__
+from spidp.app import batch
+from spidp.app.job import JobOptions, param_record, pattern_matches, read_job
+from spidp.app.report import finite
+from spidp.app.scale import run_on_ray
 from spidp.lang.diagnostics import EXIT_INTERRUPTED, SpidpError
+from spidp.plugins.manager import plugin_listing
+from spidp.version import __version__
 
 PROG = "spidp-transpile"
 
@@ -208,13 +213,9 @@ def run_command(prog: str, body: Callable[[], int]) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     if args.list_plugins:
-        from spidp.plugins.manager import plugin_listing
         rows = plugin_listing()
         print(json.dumps(rows, indent=2) if args.json else _plugins_table(rows))
         return 0
-    from spidp.app import batch
-    from spidp.app.job import JobOptions, load_job
-
     paths = batch.expand(args.programs)
     several = len(paths) > 1 or len(args.programs) > 1 or any(Path(p).is_dir() for p in args.programs)
     if several and (args.output or args.in_place or args.list_params):
@@ -238,7 +239,7 @@ def _run(args: argparse.Namespace) -> int:
         return batch.options_for(path, base, several, use_found_config=not args.no_config)
 
     if args.list_params:
-        job = load_job(paths[0], options(paths[0]))
+        job = read_job(paths[0], options(paths[0]))
         print(_params_json(job) if args.json else _params_table(job))
         return 0
     if not several:
@@ -250,7 +251,6 @@ def _run(args: argparse.Namespace) -> int:
         return outcome.exit_code
     done = lambda o: _print_outcome(o, args.diff, header=True)  # noqa: E731
     if args.jobs > 1 or args.ray_address:
-        from spidp.app.scale import run_on_ray
         outcomes = run_on_ray(paths, options, args.diff, done, jobs=args.jobs, address=args.ray_address,
                               device=args.device)
     else:
@@ -324,14 +324,11 @@ class StderrProgress:
 
 # ---------------------------------------------------------------- output formats
 def _params_json(job) -> str:
-    from spidp.app.job import param_record
-    from spidp.app.report import finite
     records = [finite(param_record(job, p)) for p in job.params]
     return json.dumps(records, indent=2, ensure_ascii=False)
 
 
 def _params_table(job) -> str:
-    from spidp.app.job import param_record, pattern_matches
     header = ("NAME", "KIND", "VALUE", "AT", "STATUS", "BOUNDS", "REASON")
     rows = [header]
     for p in job.params:

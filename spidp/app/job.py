@@ -11,11 +11,9 @@ Every problem of the config and the options is collected (``spidp.lang.diagnosti
 and reported in one error, each at its line. ``JobOptions.progress`` (a ``Progress``) is told of
 every phase and iteration; the CLI prints it.
 
-Loading stays light (no torch, no trimesh) until the job needs the world: the scene, the robot
-model with its tool, the start state and the shadow program are built by ``Job.world()`` (called
-by ``load_job`` when the job will optimize, so a bad scene or a start in collision is still
-found before the first iteration). ``Job.optimize()`` (``spidp.app.run``) runs SPI-DP and
-returns a ``JobResult`` whose ``write()`` commits every output together.
+``Job`` is a plain record: reading it stays light (no torch, no trimesh). The heavy half (scene,
+robot with its tool, start state, shadow program) is ``spidp.app.world.build_world(job)``; the
+façade that loads, builds the world, optimizes and writes is ``spidp.app.api`` (``spidp.load_job``).
 """
 from __future__ import annotations
 
@@ -28,7 +26,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Mapping, Protocol, Sequence
+from typing import Any, Iterator, Mapping, Protocol, Sequence
 
 from spidp.lang import ir
 from spidp.lang.diagnostics import ConfigError, Problems, SpidpError
@@ -44,10 +42,7 @@ from spidp.params.task import known_task_keys, unknown_task_keys
 from spidp.params.urscript_builtins import BUILTINS, E_SERIES_ONLY
 from spidp.plugins import manager as plugins
 from spidp.plugins.builtin_objectives import DEFAULT_WEIGHTS
-
-if TYPE_CHECKING:
-    from spidp.app.run import JobResult
-    from spidp.app.world import World
+from spidp.shadow.mapping import mapped_skills
 
 DEFAULT_ROBOT = "ur5"
 DEFAULT_TOLERANCE = 0.003   # m: executed blended path vs planned path (TCP), per planned motion
@@ -148,7 +143,6 @@ class Job:
     tolerance: float
     outputs: Outputs
     notes: list[str] = field(default_factory=list)
-    _world: "World | None" = field(default=None, repr=False)
 
     @property
     def free(self) -> list[Parameter]:
@@ -177,48 +171,16 @@ class Job:
     def progress(self) -> Progress:
         return self.options.progress or SILENT
 
-    def world(self) -> "World":
-        """The scene, robot, tool, start state and shadow program (built once, on demand)."""
-        if self._world is None:
-            from spidp.app.world import build_world  # torch: only a job that needs the world imports it
-            with self.progress.phase("build the scene, SDF, robot and shadow program"):
-                self._world = build_world(self)
-        return self._world
-
-    def optimize(self) -> "JobResult":
-        """Run SPI-DP (or write the program back unchanged when there is nothing to do)."""
-        from spidp.app.run import run_job
-        return run_job(self)
-
-    def objective(self, values: Mapping[str, Any]):
-        """The job's weighted objective (K,) and its terms for K candidate values of the free
-        parameters (name -> (K, size) values), without gradients and with one torch thread, as
-        the optimizer evaluates it: what another search method (CMA-ES, random search) compares."""
-        import torch
-
-        from spidp.planner.threads import cpu_threads
-        from spidp.shadow.objectives import evaluate
-
-        world = self.world()
-        vals = {name: torch.as_tensor(v, dtype=torch.float64, device=world.start_q.device) for name, v in values.items()}
-        k = next(iter(vals.values())).shape[0] if vals else 1
-        with torch.no_grad(), cpu_threads(1 if world.start_q.device.type == "cpu" else None):
-            traj = world.shadow.forward(vals, world.start_q.expand(k, -1))
-            return evaluate(traj, world.shadow.ctx, self.weights, world.objectives)
-
 
 # ---------------------------------------------------------------- loading
-def load_job(path: str | os.PathLike, options: JobOptions | None = None, *, text: str | None = None) -> Job:
-    """Read, build and check the whole job for the program at ``path`` (see the module docstring).
+def read_job(path: str | os.PathLike, options: JobOptions | None = None, *, text: str | None = None) -> Job:
+    """Read, build and check the job record for the program at ``path`` (see the module docstring).
     With ``text`` the program is that text instead of the file's (``path`` still names it in
     messages, picks the frontend and places relative files and default outputs). Every problem
     of the config and the options is reported in one error, each at its line."""
     options = options or JobOptions()
     with (options.progress or SILENT).phase("parse"):
-        job = _load(Path(path), options, text)
-    if job.will_optimize:
-        job.world()
-    return job
+        return _load(Path(path), options, text)
 
 
 def _load(prog: Path, options: JobOptions, text: str | None) -> Job:
@@ -352,8 +314,6 @@ def skill_tables(program: ir.Program, config: Config | None) -> tuple[SignatureT
     plugins' skills plus the ``[skills.map]`` wrappers of the config (spidp.shadow.mapping). The
     table leaves out the names that are the program's own (``program_names``): a call of one is
     the program's function, or an unknown one, never that skill."""
-    from spidp.shadow.mapping import mapped_skills
-
     table = plugins.signature_table()
     skills = {name: reg.skill for name, reg in plugins.skills().items()}
     signatures, wrappers = mapped_skills(program, config, skills)

@@ -20,6 +20,8 @@ import torch
 
 from spidp.optimize.optimizer import OptimizationResult
 from spidp.app.job import Job
+from spidp.app.viz import obstacle_mesh
+from spidp.app.world import World
 
 DPI = 110
 BEFORE_STYLE = {"linestyle": "--", "alpha": 0.55, "linewidth": 1.2}
@@ -39,17 +41,17 @@ class PathSegment:
     q: np.ndarray        # (N, dof) joint configurations
 
 
-def program_trajectory(job: Job, values: dict[str, list[float]]):
+def program_trajectory(world: World, values: dict[str, list[float]]):
     """One forward pass of the shadow program (no gradient) for the given free-parameter values."""
-    dev = job.world().start_q.device
+    dev = world.start_q.device
     vals = {name: torch.as_tensor(v, dtype=torch.float64, device=dev).reshape(1, -1) for name, v in values.items()}
     with torch.no_grad():
-        return job.world().shadow.forward(vals, job.world().start_q[None])
+        return world.shadow.forward(vals, world.start_q[None])
 
 
-def tcp_segments(job: Job, values: dict[str, list[float]]) -> tuple[list[PathSegment], object]:
+def tcp_segments(world: World, values: dict[str, list[float]]) -> tuple[list[PathSegment], object]:
     """Per executed statement its TCP path, plus the trajectory itself (for end states)."""
-    traj = program_trajectory(job, values)
+    traj = program_trajectory(world, values)
     out = []
     for b, seg in zip(traj.statements, traj.segments):
         out.append(PathSegment(b.stmt.name, b.stmt.line, b.stmt.index, seg.plan is not None,
@@ -58,16 +60,16 @@ def tcp_segments(job: Job, values: dict[str, list[float]]) -> tuple[list[PathSeg
     return out, traj
 
 
-def before_after(job: Job, result: OptimizationResult):
+def before_after(world: World, result: OptimizationResult):
     """TCP segments and trajectories with the initial and the optimized values."""
-    before = tcp_segments(job, result.initial)
-    after = tcp_segments(job, result.values)
+    before = tcp_segments(world, result.initial)
+    after = tcp_segments(world, result.values)
     return before, after
 
 
 def skill_colours(names) -> dict[str, str]:
     """A stable colour per skill name (order of first appearance, tab10 then tab20)."""
-    from matplotlib import colormaps
+    from matplotlib import colormaps   # matplotlib: only --plot loads it (half a second)
     palette = [colormaps["tab10"](i) for i in range(10)] + [colormaps["tab20"](i) for i in range(1, 20, 2)]
     out: dict[str, str] = {}
     for n in names:
@@ -78,7 +80,7 @@ def skill_colours(names) -> dict[str, str]:
 
 
 def _png(fig) -> bytes:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.backends.backend_agg import FigureCanvasAgg   # matplotlib: only --plot loads it
     FigureCanvasAgg(fig)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=DPI)
@@ -87,7 +89,7 @@ def _png(fig) -> bytes:
 
 def _figure(width: float, height: float):
     # A bare Figure with an Agg canvas: no pyplot, no global backend switch, no display needed.
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure   # matplotlib: only --plot loads it
     return Figure(figsize=(width, height), layout="constrained")
 
 
@@ -130,13 +132,12 @@ def convergence_figure(job: Job, result: OptimizationResult):
     return fig
 
 
-def _obstacle_rects(job: Job):
+def _obstacle_rects(world: World):
     """(name, lo (3,), hi (3,)) axis-aligned bounds of every bounded obstacle of the scene."""
-    if job.world().scene is None:
+    if world.scene is None:
         return []
-    from spidp.app.viz import obstacle_mesh
     out = []
-    for o in job.world().scene.obstacles:
+    for o in world.scene.obstacles:
         if o.kind == "plane":
             continue
         lo, hi = obstacle_mesh(o).bounds
@@ -144,15 +145,15 @@ def _obstacle_rects(job: Job):
     return out
 
 
-def tcp_path_figure(job: Job, result: OptimizationResult, before=None, after=None):
-    from matplotlib.lines import Line2D
+def tcp_path_figure(job: Job, world: World, result: OptimizationResult, before=None, after=None):
+    from matplotlib.lines import Line2D   # matplotlib: only --plot loads it
     from matplotlib.patches import Rectangle
 
-    (seg_b, _), (seg_a, _) = (before, after) if before is not None else before_after(job, result)
+    (seg_b, _), (seg_a, _) = (before, after) if before is not None else before_after(world, result)
     colours = skill_colours([s.name for s in seg_a + seg_b])
     fig = _figure(12.0, 5.6)
     axes = fig.subplots(1, 2)
-    rects = _obstacle_rects(job)
+    rects = _obstacle_rects(world)
     for ax, (i, j), label in zip(axes, ((0, 1), (0, 2)), ("x-y (top view)", "x-z (side view)")):
         for name, lo, hi in rects:
             ax.add_patch(Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], facecolor="#d8d2c4",
@@ -186,8 +187,8 @@ def tcp_path_figure(job: Job, result: OptimizationResult, before=None, after=Non
     return fig
 
 
-def plot_files(job: Job, result: OptimizationResult) -> dict[str, bytes]:
+def plot_files(job: Job, world: World, result: OptimizationResult) -> dict[str, bytes]:
     """``convergence.png`` and ``tcp_path.png`` as PNG bytes by file name (written by the job's
     result together with its other outputs)."""
     return {"convergence.png": _png(convergence_figure(job, result)),
-            "tcp_path.png": _png(tcp_path_figure(job, result))}
+            "tcp_path.png": _png(tcp_path_figure(job, world, result))}

@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import math
 import shlex
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from spidp.app.job import Job
 from spidp.params.find import Parameter
+
+if TYPE_CHECKING:
+    from spidp.app.world import World   # the heavy half: only its type here, so the report stays light
 
 #: the value (before its weight) of each built-in objective term, as the summary names it
 UNITS = {"cycle_time": "EOS loss, not s", "success": "-log p", "path_length": "m", "force_limit": "N^2",
@@ -53,9 +56,9 @@ def motion_record(job: Job, m) -> dict[str, Any]:
             "accepted": (not m.ok) and m.label in job.accept}
 
 
-def report(job: Job, result, checks: list[dict], motions: list = (), timing: dict | None = None) -> dict[str, Any]:
+def report(job: Job, world: World, result, checks: list[dict], motions: list = (),
+           timing: dict | None = None) -> dict[str, Any]:
     """The ``--report`` document (docs/report.md); every number finite (None where not)."""
-    world = job.world()
     params = []
     for p in job.params:
         after = result.values.get(p.name)
@@ -71,7 +74,7 @@ def report(job: Job, result, checks: list[dict], motions: list = (), timing: dic
         "robot": {"model": world.robot.name, "named": job.robot_named,
                   "tool": world.tool.describe() if world.tool is not None else None},
         "scene": world.scene.name if world.scene is not None else None,
-        "collision_check": collision_check_line(job, motions),
+        "collision_check": collision_check_line(world, motions),
         "objective": {"weights": job.weights, "before": result.objective_before, "after": result.objective_after,
                       "terms_before": result.terms_before, "terms_after": result.terms_after},
         "predicted_cycle_time_s": {"before": result.cycle_time_before, "after": result.cycle_time_after,
@@ -112,9 +115,8 @@ def stop_lines(checks: list[dict]) -> list[str]:
     return lines
 
 
-def collision_check_line(job: Job, motions: list = ()) -> str:
+def collision_check_line(world: World, motions: list = ()) -> str:
     """How many of the output's executed motions (the report's ``motions``) were certified."""
-    world = job.world()
     if world.scene is None:
         return "no collision check was made: no scene was given (--scene or [scene] file)"
     checked = [m for m in motions if m.checked]
@@ -152,8 +154,7 @@ def _param_label(p: Parameter | None, name: str) -> str:
     return f"{name} ({unit})" if unit else name
 
 
-def summary(job: Job, result, checks: list[dict], motions: list = (), timing: dict | None = None) -> str:
-    world = job.world()
+def summary(job: Job, world: World, result, checks: list[dict], motions: list = (), timing: dict | None = None) -> str:
     by_name = {p.name: p for p in job.params}
     after = timing["predicted_cycle_time_s"] if timing else result.cycle_time_after
     rows = [("", "before", "after"),
@@ -186,7 +187,7 @@ def summary(job: Job, result, checks: list[dict], motions: list = (), timing: di
                  f"best start {result.best_start}")
     tool = world.tool.describe() if world.tool is not None else "none"
     lines.append(f"robot: {world.robot.name}{'' if job.robot_named else ' (default)'}, tool: {tool}")
-    lines.append(collision_check_line(job, motions))
+    lines.append(collision_check_line(world, motions))
     lines += [f"{job.path}:{m.line}:{m.col}: not certified: {m.label}{_start(m)}: {m.not_certified}"
               for m in motions if m.not_certified is not None]
     lines += [f"{job.path}: {line}" for line in stop_lines(checks)]

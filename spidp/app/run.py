@@ -9,91 +9,40 @@ moves, TCP lines through IK, blended via-point blocks, with the tool and the hel
 motion that is not collision-free, or that the controller cannot run, raises ``InfeasibleError``
 (exit 3) at its statement unless the user accepted it (``--accept-collision``). Then the report,
 the plots and the 3D view are rendered. Nothing is written to disk here: ``JobResult.write()``
-commits all outputs together, and only a run that succeeded has a result.
+(``spidp.app.result``) commits all outputs together, and only a run that succeeded has a result.
 """
 from __future__ import annotations
 
-import difflib
-import json
-from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any
+from dataclasses import replace
 
+import torch
+
+from spidp.app import report as rep
 from spidp.app.job import Job
-from spidp.app.outputs import commit
+from spidp.app.plots import plot_files
+from spidp.app.result import DECIMALS, JobResult, rounded
+from spidp.app.viz import viz_html
+from spidp.app.world import World
 from spidp.emit.blocks import Block
+from spidp.emit.viapoints import body_for, marker, via_points
 from spidp.emit.writer import render
+from spidp.executor import ExecutorConfig, execute
+from spidp.executor.callmap import CallMap
+from spidp.executor.motions import check_motions, nominal_task
+from spidp.executor.paths import CheckSettings
 from spidp.lang.diagnostics import InfeasibleError
-from spidp.lang.source import encode_text
-
-DECIMALS = 6  # optimized values are written with at most 6 decimals (1 um, 1 urad, 1 uN)
-
-
-@dataclass
-class JobResult:
-    """Everything a successful job produced, in memory until ``write``."""
-
-    job: Job
-    text: str                                   # the output program
-    values: dict[str, list[float]]              # new value of every free parameter
-    blocks: list[Block]
-    optimization: Any = None                    # spidp.optimize.optimizer.OptimizationResult or None
-    checks: list[dict] = field(default_factory=list)   # the planned motions (as planned)
-    motions: list = field(default_factory=list)        # every executed motion of the output (MotionCheck)
-    report: dict | None = None
-    summary: str = ""
-    extra_files: dict[Path, bytes] = field(default_factory=dict)   # plots and the 3D view
-    timing: dict | None = None                  # predicted durations of the output, beside the controller model's
-
-    @property
-    def changed(self) -> bool:
-        return self.text != self.job.source.text
-
-    def files(self) -> dict[Path, bytes]:
-        """Every output file and its bytes (program, report, plots, 3D view)."""
-        out: dict[Path, bytes] = {}
-        if self.job.outputs.program is not None:
-            out[self.job.outputs.program] = encode_text(self.text)
-        if self.job.outputs.report is not None and self.report is not None:
-            out[self.job.outputs.report] = encode_text(json.dumps(self.report, indent=2, allow_nan=False) + "\n")
-        out.update(self.extra_files)
-        return out
-
-    def write(self) -> list[Path]:
-        """Commit every output together (``spidp.app.outputs.commit``)."""
-        return commit(self.files())
-
-    def diff(self) -> str:
-        """A unified diff of the input against the output program."""
-        old, new = self.job.source.text, self.text
-        target = self.job.outputs.program or self.job.path
-        lines = difflib.unified_diff(old.splitlines(keepends=True), new.splitlines(keepends=True),
-                                     fromfile=str(self.job.path), tofile=str(target))
-        text = "".join(line if line.endswith("\n") else line + "\n" for line in lines)
-        return encode_text(text).decode("utf-8", "replace")  # undecodable bytes shown as U+FFFD
+from spidp.optimize.optimizer import OptimizerConfig, optimize
+from spidp.params.defaults import movej_defaults
+from spidp.params.find import call_labels
+from spidp.planner.certify import certify_path
+from spidp.plugins.manager import frontend_for
+from spidp.shadow.blends import DT
 
 
-def rounded(values: list[float], bounds) -> list[float]:
-    """Values rounded to ``DECIMALS`` and kept inside their bounds: the optimizer's digits past
-    a micrometre are noise, and a shorter literal is easier to review."""
-    if bounds is None:
-        return [round(v, DECIMALS) for v in values]
-    lo, hi = bounds
-    return [min(max(round(v, DECIMALS), a), b) for v, a, b in zip(values, lo, hi)]
-
-
-def run_job(job: Job) -> JobResult:
+def run_job(job: Job, world: World) -> JobResult:
+    """SPI-DP on ``job`` in ``world``, the checks, the via-point blocks and every output (see the
+    module docstring); a job with nothing to optimize is ``spidp.app.result.unchanged``."""
     progress = job.progress
-    if not job.will_optimize:
-        from spidp.app.report import unchanged_summary
-        text = render(job.program, job.params, {}, [])
-        return JobResult(job, text, {}, [], summary=unchanged_summary(job))
-    import torch
-
-    from spidp.app import report as rep
-    from spidp.optimize.optimizer import OptimizerConfig, optimize
-
-    world = job.world()
     settings = dict(job.optimizer)
     if not job.free:
         settings["iterations"] = 0     # nothing to optimize: one evaluation plans and checks the motions
@@ -112,7 +61,7 @@ def run_job(job: Job) -> JobResult:
     with progress.phase("certify the planned motions"):
         with torch.no_grad():
             traj = world.shadow.forward(values, world.start_q[None])
-        checks = check_planned(job, traj)
+        checks = check_planned(job, world, traj)
     bad = [c for c in checks if not c["collision_free"] and c["label"] not in job.accept]
     if bad:
         c = bad[0]
@@ -124,37 +73,35 @@ def run_job(job: Job) -> JobResult:
                                      f"--accept-collision {c['label']} accepts it (the report says so)",
                                      "no output was written"])
     with progress.phase("via-points of the planned motions"):
-        blocks = planned_blocks(job, traj, values, checks)
+        blocks = planned_blocks(job, world, traj, values, checks)
     text = render(job.program, job.params, result.values, blocks)
     with progress.phase("check every motion of the output"):
         # --iterations 0 changes nothing: the program's collisions are reported, not refused
-        motions = check_output(replace(job, accept=frozenset(job.labels.values())) if job.check_only else job, text)
+        motions = check_output(replace(job, accept=frozenset(job.labels.values())) if job.check_only else job, world,
+                               text)
     with progress.phase("timing on the controller model"):
         predicted = predicted_statements(job, traj, checks)
         timing = {"predicted_cycle_time_s": sum(p["duration_s"] for p in predicted), "statements": predicted,
-                  "controller": controller_timing(job, text, predicted)}
+                  "controller": controller_timing(job, world, text, predicted)}
     out = JobResult(job, text, result.values, blocks, result, checks, motions=motions, timing=timing)
     with progress.phase("report"):
-        out.report = rep.report(job, result, checks, motions, timing)
-        out.summary = rep.summary(job, result, checks, motions, timing)
+        out.report = rep.report(job, world, result, checks, motions, timing)
+        out.summary = rep.summary(job, world, result, checks, motions, timing)
     if job.outputs.plot is not None:
-        from spidp.app.plots import plot_files
         with progress.phase("plots"):
-            out.extra_files.update({job.outputs.plot / name: data for name, data in plot_files(job, result).items()})
+            out.extra_files.update({job.outputs.plot / name: data
+                                    for name, data in plot_files(job, world, result).items()})
     if job.outputs.viz is not None:
-        from spidp.app.viz import viz_html
         with progress.phase("3D page"):
-            out.extra_files[job.outputs.viz] = viz_html(job, text, motions)
+            out.extra_files[job.outputs.viz] = viz_html(job, world, text, motions)
     return out
 
 
-def check_planned(job: Job, traj) -> list[dict]:
+def check_planned(job: Job, world: World, traj) -> list[dict]:
     """The certified verdict on every planned motion of the best result, as planned (its
     waypoints joined by straight joint moves)."""
-    world = job.world()
     if world.scene is None:
         return []
-    from spidp.planner.certify import certify_path
 
     calls = list(job.program.calls())
     out = []
@@ -174,24 +121,19 @@ def check_planned(job: Job, traj) -> list[dict]:
 
 def check_settings(job: Job):
     """The output check's ``[check]`` keys (``spidp.executor.paths.CheckSettings``)."""
-    from spidp.executor.paths import CheckSettings
 
     section = job.config.section("check") if job.config is not None else {}
     keys = {k: section[k] for k in ("restart", "max_paths", "max_iterations") if k in section}
     return CheckSettings(**keys)
 
 
-def check_output(job: Job, text: str) -> list:
+def check_output(job: Job, world: World, text: str) -> list:
     """Every motion of the output program from every start the controller can reach it in,
     certified (``spidp.executor.motions.check_motions``); raises ``InfeasibleError`` at the first
     one that collides or cannot run, unless it is accepted, and with ``--require-certified`` at
     the first one that is not certified."""
-    world = job.world()
     if world.scene is None:
         return []
-    from spidp.executor.callmap import CallMap
-    from spidp.executor.motions import check_motions
-    from spidp.plugins.manager import frontend_for
 
     program = frontend_for(job.path, job.options.frontend).parse(text, str(job.path))
     mapping = CallMap.from_skills({n: s for n, s in job.skills.items() if n in job.mapped})
@@ -240,18 +182,14 @@ def _scalar(value, default: float) -> float:
         return default
 
 
-def planned_blocks(job: Job, traj, values, checks: list[dict]) -> list[Block]:
+def planned_blocks(job: Job, world: World, traj, values, checks: list[dict]) -> list[Block]:
     """One generated via-point block per planned statement of the best result (its first
     execution where a statement runs more than once): the via-chain the shadow program chose and
     timed (``SkillOutput.via``), certified and, where it touches, repaired
     (``spidp.emit.viapoints``). Adds the via-point figures to ``checks``: among them
     ``predicted_s``, the time of the written chain as the controller runs it, and its stops."""
-    world = job.world()
     if world.scene is None:
         return []  # no scene: nothing to check the via-points against, the program stays as it is
-    from spidp.emit.viapoints import body_for, marker, via_points
-    from spidp.params.defaults import movej_defaults
-    from spidp.shadow.blends import DT
 
     default_a, default_v = movej_defaults()
     calls = list(job.program.calls())
@@ -307,17 +245,10 @@ def predicted_statements(job: Job, traj, checks: list[dict]) -> list[dict]:
     return out
 
 
-def controller_timing(job: Job, text: str, predicted: list[dict]) -> dict:
+def controller_timing(job: Job, world: World, text: str, predicted: list[dict]) -> dict:
     """The output program's time on the controller model (``spidp.executor``'s kinematic world,
     nominal task, no collision stop): its cycle time, and per predicted statement the executed
     duration (the moves of a via-point block count to their planned statement) beside it."""
-    from spidp.executor import ExecutorConfig, execute
-    from spidp.executor.callmap import CallMap
-    from spidp.executor.motions import nominal_task
-    from spidp.params.find import call_labels
-    from spidp.plugins.manager import frontend_for
-
-    world = job.world()
     program = frontend_for(job.path, job.options.frontend).parse(text, str(job.path))
     mapping = CallMap.from_skills({n: s for n, s in job.skills.items() if n in job.mapped})
     ex = execute(program, world.scene, nominal_task(world.task), robot=world.robot.to(device="cpu"),

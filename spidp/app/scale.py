@@ -28,8 +28,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
-from spidp.app.batch import Outcome, commit_outcome, transpile_one
-from spidp.app.job import JobOptions
+from spidp.app.batch import Outcome, commit_outcome, heavy, transpile_one
+from spidp.app.job import JobOptions, scene_path_of
 from spidp.lang.diagnostics import EXIT_INTERRUPTED, SpidpError
 
 EXIT_WORKER_DIED = 1
@@ -39,7 +39,7 @@ Runner = Callable[[Path, JobOptions, bool], Outcome]
 
 def import_ray(jobs: int):
     try:
-        import ray
+        import ray   # ray: an optional extra (spidp[ray]); only --jobs N or --ray-address load it
     except ImportError:
         raise SpidpError(f"--jobs {jobs} runs the programs as Ray tasks, and Ray is not installed",
                          notes=["pip install 'spidp[ray]'  (or run with --jobs 1)"]) from None
@@ -88,7 +88,7 @@ class RaySession:
 
 def _task(runner: Runner, path: Path, options: JobOptions, want_diff: bool, threads: int) -> Outcome:
     """The body of one Ray task: torch's threads set to what the task declared, then the job."""
-    import torch
+    import torch   # torch: the command itself does not need it, a task that runs a job does
     torch.set_num_threads(threads)
     outcome = runner(path, options, want_diff)
     ctx = __import__("ray").get_runtime_context()
@@ -98,7 +98,6 @@ def _task(runner: Runner, path: Path, options: JobOptions, want_diff: bool, thre
 def prebuild_scenes(paths: list[Path], options: Callable[[Path], JobOptions]) -> list[Path]:
     """Build the SDF of every scene the jobs use, once, into the on-disk cache they all read.
     A job whose scene cannot be found or loaded is left to report it itself."""
-    from spidp.app.job import scene_path_of
 
     scenes: list[Path] = []
     for path in paths:
@@ -108,13 +107,7 @@ def prebuild_scenes(paths: list[Path], options: Callable[[Path], JobOptions]) ->
             continue
         if scene is not None and scene not in scenes:
             scenes.append(scene)
-    from spidp.planner.scene import load_scene
-    from spidp.planner.sdf import SDF
-    for scene in scenes:
-        try:
-            SDF.build(load_scene(scene))
-        except SpidpError:
-            continue
+    heavy().build_scene_caches(scenes)
     return scenes
 
 
@@ -158,7 +151,7 @@ def run_on_ray(paths: list[Path], options: Callable[[Path], JobOptions], want_di
 
 
 def _collect(ray, ref, path: Path, seconds: float) -> Outcome:
-    from ray import exceptions as rex
+    from ray import exceptions as rex   # ray: loaded by import_ray already, an optional extra
     try:
         return ray.get(ref)
     except rex.RayTaskError as exc:   # a bug inside the job: its traceback is the message
@@ -171,5 +164,5 @@ def _collect(ray, ref, path: Path, seconds: float) -> Outcome:
 
 
 def _local_gpus() -> int:
-    import torch
+    import torch   # torch: only a command that asks for GPUs counts them
     return torch.cuda.device_count()

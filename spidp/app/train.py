@@ -18,16 +18,26 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from spidp.lang.diagnostics import ConfigError, SpidpError
 from spidp.app.recordings import load_samples
 from spidp.shadow.residual import (SIDECAR_FORMAT, ResidualModel, errors, make_batch, numeric_slots, save_model)
 from spidp.app.cli import Parser
+from spidp.app.job import tool_offset_vector
+from spidp.executor.core import ExecutorConfig, UR5_HOME, default_robot, kinematic_world, run_program, task_of
+from spidp.executor.mujoco import MujocoWorld
+from spidp.executor.rtde import write_rtde_csv
+from spidp.lang.numfmt import format_like
+from spidp.lang.splice import Edit, splice
+from spidp.params.find import scan_parameters
+from spidp.planner.lie import pose_to_vec, vec_to_pose
+from spidp.planner.scene import load_scene
+from spidp.plugins import manager as plugins
 
 
 # ---------------------------------------------------------------- data generation
 def _parse_program(path: Path, text: str):
-    from spidp.plugins import manager as plugins
     return plugins.frontend_for(path).parse(text, str(path))
 
 
@@ -36,12 +46,10 @@ EXECUTORS = ("kinematic", "mujoco")
 
 def _backend(executor: str, robot, start_q, scene, task: dict, seed: int, dt: float, config):
     """The world a recording runs in: the kinematic executor's or MuJoCo's (the ``sim`` extra)."""
-    from spidp.executor.core import kinematic_world
 
     if executor == "kinematic":
         return kinematic_world(robot, start_q, scene, task, seed, dt, config)
     if executor == "mujoco":
-        from spidp.executor.mujoco import MujocoWorld
         return MujocoWorld(robot, start_q, scene, task, seed, dt)
     raise ConfigError(f"unknown executor {executor!r}", notes=[f"executors: {', '.join(EXECUTORS)}"])
 
@@ -49,9 +57,6 @@ def _backend(executor: str, robot, start_q, scene, task: dict, seed: int, dt: fl
 def _program_robot(program):
     """The default arm with the program's own TCP offset (its first literal ``set_tcp``) from the
     start: a world that holds an object at the TCP from the first cycle (MuJoCo's peg) holds it there."""
-    from spidp.app.job import tool_offset_vector
-    from spidp.executor.core import default_robot
-    from spidp.planner.lie import vec_to_pose
 
     tcp = tool_offset_vector(program, None)
     robot = default_robot()
@@ -84,12 +89,6 @@ def record_dataset(program: str | Path, scene=None, task: dict | None = None, se
     ``(lo, hi)``: each run draws every element uniformly from it with
     ``numpy.random.default_rng(seed)``. The sidecar lists every executed statement with its
     evaluated arguments (numbers only) and success, the TCP offset the program set and the executor."""
-    from spidp.executor.core import UR5_HOME, ExecutorConfig, run_program, task_of
-    from spidp.executor.rtde import write_rtde_csv
-    from spidp.lang.numfmt import format_like
-    from spidp.lang.splice import Edit, splice
-    from spidp.params.find import scan_parameters
-    from spidp.planner.lie import pose_to_vec
 
     if executor not in EXECUTORS:
         raise ConfigError(f"unknown executor {executor!r}", notes=[f"executors: {', '.join(EXECUTORS)}"])
@@ -152,7 +151,7 @@ def train(skill, skill_name: str, data_dir: str | Path, epochs: int = 200, val_f
           progress: bool = True) -> tuple[ResidualModel, dict]:
     """Train a residual for ``skill`` on the recordings of ``data_dir``; returns the model and a
     report with the held-out errors of the prior (``prior``) and of prior + residual (``residual``)."""
-    from tqdm import tqdm
+
 
     torch.manual_seed(seed)
     data = load_samples(data_dir, skill, skill_name, samples=samples)
@@ -254,7 +253,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error("--val-frac must lie in [0, 1)")
         if args.epochs < 1:
             parser.error("--epochs must be at least 1")
-        from spidp.plugins import manager as plugins
         skills = {name: reg.skill for name, reg in plugins.skills().items()}
         if args.skill not in skills:
             raise ConfigError(f"unknown skill {args.skill!r}", notes=[f"skills: {', '.join(sorted(skills))}"])
@@ -275,7 +273,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _generate(args) -> int:
     scene = None
     if args.scene:
-        from spidp.planner.scene import load_scene
         scene = load_scene(args.scene)
     vary = {}
     for item in args.vary:

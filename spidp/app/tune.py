@@ -39,7 +39,9 @@ from typing import Any, Callable, Sequence
 
 from spidp.app.batch import Outcome, config_for, expand, transpile_one
 from spidp.app.cli import Parser, int_at_least, run_command
-from spidp.app.job import JobOptions
+from spidp.app.job import JobOptions, read_job
+from spidp.app.outputs import commit
+from spidp.app.scale import run_on_ray
 from spidp.lang.diagnostics import EXIT_INTERRUPTED, ConfigError, InfeasibleError
 
 PROG = "spidp-tune"
@@ -158,7 +160,6 @@ def evaluate(programs: Sequence[Path], settings: Sequence[Setting], iterations: 
     runner, keys = PairRunner(pairs), list(pairs)
     report = done or (lambda o: None)
     if jobs > 1 or address:
-        from spidp.app.scale import run_on_ray
         outcomes = run_on_ray(keys, base.__getitem__, False, report, jobs=jobs, address=address, runner=runner)
         if any(o.exit_code == EXIT_INTERRUPTED for o in outcomes):
             raise KeyboardInterrupt
@@ -394,7 +395,6 @@ def _tune_and_write(args: argparse.Namespace) -> int:
     result = tune(programs, args.trials, iterations=args.iterations, seed=args.seed, jobs=args.jobs,
                   address=args.ray_address, holdout=holdout, method=args.method,
                   done=lambda line: print(line, file=sys.stderr))
-    from spidp.app.outputs import commit
     commit({out: result.file_text().encode("utf-8")})
     print(result.table())
     print(f"wrote {out} ({result.best.label}: {result.best.describe()})")
@@ -404,7 +404,6 @@ def _tune_and_write(args: argparse.Namespace) -> int:
 def _checked(args: argparse.Namespace) -> tuple[list[Path], list[Path], Path]:
     """The programs, the held-out programs and the output, all checked before any work: every
     program loads (syntax, config, parameters), the sets are disjoint, the output is writable."""
-    from spidp.app.job import load_job
 
     programs, holdout = expand(args.programs), expand(args.holdout) if args.holdout else []
     both = {p.resolve() for p in programs} & {p.resolve() for p in holdout}
@@ -412,7 +411,7 @@ def _checked(args: argparse.Namespace) -> tuple[list[Path], list[Path], Path]:
         raise ConfigError(f"--holdout {sorted(both)[0]} is also a program to tune on",
                           notes=["a held-out program must not be part of the search"])
     for path in programs + holdout:
-        load_job(path, JobOptions(config=config_for(path), iterations=0, write_program=False))
+        read_job(path, JobOptions(config=config_for(path), iterations=0, write_program=False))
     out = Path(args.out)
     folder = out.parent if str(out.parent) else Path(".")
     if out.is_dir():

@@ -37,6 +37,7 @@ import trimesh
 from spidp.app.job import Job
 from spidp.app.viz_cycle import Cycle, Motion, cycle, held_object
 from spidp.app.viz_gltf import Mesh, Node, glb
+from spidp.app.world import World
 from spidp.lang.source import encode_text
 from spidp.planner.meshes import MESH_LINKS, link_meshes
 from spidp.plugins.manager import frontend_for
@@ -169,12 +170,12 @@ def program_data(key: str, title: str, c: Cycle, nodes: dict[str, str]) -> dict:
                          "min_clearance": _clearance(m.min_clearance), "mark": _mark(m)} for m in c.motions]}
 
 
-def _frame(job: Job, cycles: list[Cycle], robot) -> dict:
+def _frame(world: World, cycles: list[Cycle], robot) -> dict:
     """Where the camera looks: the points it must show (the corners of the bounded obstacles,
     the link origins and TCP along the cycles with a margin for the links' bodies, a square of
     the base plane), their bounds, and a side to look from (away from the obstacles, turned a
     little, so the arm is in front of them)."""
-    scene = job.world().scene
+    scene = world.scene
     obstacles = [o for o in scene.obstacles if o.kind != "plane"] if scene is not None else []
     corners = [trimesh.bounds.corners(obstacle_mesh(o).bounds) for o in obstacles]
     with torch.no_grad():
@@ -204,7 +205,7 @@ def _open_time(job: Job, c: Cycle) -> float:
 
 
 # ------------------------------------------------------------------------------------ geometry
-def geometry(job: Job, cycles: dict[str, Cycle], robot) -> tuple[bytes, dict[str, dict[str, str]], list[dict]]:
+def geometry(world: World, cycles: dict[str, Cycle], robot) -> tuple[bytes, dict[str, dict[str, str]], list[dict]]:
     """The glTF binary, each program's node names (link/tool/object -> node) and the obstacles."""
     meshes: list[Mesh] = []
     nodes: list[Node] = [Node("spidp_base", matrix=Z_UP_TO_Y_UP)]
@@ -219,18 +220,18 @@ def geometry(job: Job, cycles: dict[str, Cycle], robot) -> tuple[bytes, dict[str
         return len(nodes) - 1
 
     obstacles = []
-    scene = job.world().scene
+    scene = world.scene
     for o in scene.obstacles if scene is not None else []:
         add_node(o.name, 0, add_mesh(o.name, obstacle_mesh(o), "movable" if o.movable else "obstacle"))
         obstacles.append({"name": o.name, "kind": o.kind, "movable": bool(o.movable)})
     parts = {link: add_mesh(link, mesh, "arm") for link, mesh in link_meshes(robot.name).items()}
-    tool = job.world().tool
+    tool = world.tool
     if tool is not None:
         parts["tool"] = add_mesh("tool", tool.mesh(), "tool")
     for name in sorted(set().union(*(c.objects() for c in cycles.values()))):
         parts[name] = add_mesh(name, object_mesh(name), "object")
     with torch.no_grad():
-        rest = robot.fk(job.world().start_q.detach().cpu().double()).numpy()
+        rest = robot.fk(world.start_q.detach().cpu().double()).numpy()
     flange = rest[-1] @ np.linalg.inv(robot.tcp_offset.detach().cpu().double().numpy())
     rest_pose = {"base_link": np.eye(4), "tool": flange,
                  **{link: rest[k] for k, link in enumerate(MESH_LINKS[1:])}}
@@ -332,18 +333,17 @@ def page(meta: dict, gltf: bytes, legend: str, clearances: str) -> str:
         "OPEN": f"{meta['open_t']:.3f}"})
 
 
-def viz_html(job: Job, text: str, motions: list | None = None) -> bytes:
+def viz_html(job: Job, world: World, text: str, motions: list | None = None) -> bytes:
     """The 3D view (UTF-8 HTML) of ``job``'s output program ``text`` and its input. ``motions``:
     the output check's ``MotionCheck`` list of ``text`` (computed here when None)."""
-    world = job.world()
     robot = world.robot.to(device="cpu", dtype=torch.float64)
     changed = text != job.source.text
     output_program = frontend_for(job.path, job.options.frontend).parse(text, str(job.path)) if changed \
         else job.program
-    cycles = {"output": cycle(job, output_program, motions if world.scene is not None else None)}
+    cycles = {"output": cycle(job, world, output_program, motions if world.scene is not None else None)}
     if changed:
-        cycles["input"] = cycle(job, job.program)
-    gltf, nodes, obstacles = geometry(job, cycles, robot)
+        cycles["input"] = cycle(job, world, job.program)
+    gltf, nodes, obstacles = geometry(world, cycles, robot)
     titles = {"output": "output" if changed else "program (unchanged)", "input": "before optimization"}
     programs = [program_data(key, titles[key], c, nodes[key]) for key, c in cycles.items()]
     out = cycles["output"]
@@ -357,7 +357,7 @@ def viz_html(job: Job, text: str, motions: list | None = None) -> bytes:
             "start_note": start_note, "open_t": round(_open_time(job, out), 4),
             "duration": round(max(c.duration for c in cycles.values()), 6),
             "cycle_s": {k: round(c.duration, 6) for k, c in cycles.items()},
-            "chain": chain(robot), "frame": _frame(job, list(cycles.values()), robot),
+            "chain": chain(robot), "frame": _frame(world, list(cycles.values()), robot),
             "grid": {"step": 0.1, "major": 0.5},
             "colours": {k: list(v) for k, v in COLOURS.items()},
             "obstacles": obstacles, "programs": programs}

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from spidp.app.job import Job
+from spidp.app.world import World
 from spidp.executor.callmap import CallMap
 from spidp.executor.core import ExecutorConfig, run_program, task_of
 from spidp.executor.kinematic_world import KinematicWorld
@@ -100,12 +101,11 @@ def job_mapping(job: Job) -> CallMap:
     return CallMap.from_skills({n: s for n, s in job.skills.items() if n in job.mapped})
 
 
-def checked_motions(job: Job, program: ir.Program, motions: list | None = None) -> list[dict]:
+def checked_motions(job: Job, world: World, program: ir.Program, motions: list | None = None) -> list[dict]:
     """The output check's verdict on each executed motion of ``program`` (``check_motions``;
     ``motions``: the check already made): label, statement, line, time span, least clearance
     and its configuration (``certificate.at``). A program that collides is checked all the same."""
     if motions is None:
-        world = job.world()
         motions = check_motions(program, world.robot, world.scene, world.task, start_q=world.start_q,
                                 mapping=job_mapping(job))
     motions = [m for m in motions if m.first_run]     # the rows of the one run the page plays (not other paths)
@@ -114,9 +114,8 @@ def checked_motions(job: Job, program: ir.Program, motions: list | None = None) 
              "at": getattr(m.certificate, "at", None)} for m in motions]
 
 
-def cycle(job: Job, program: ir.Program, motions: list | None = None) -> Cycle:
+def cycle(job: Job, world: World, program: ir.Program, motions: list | None = None) -> Cycle:
     """``program`` run for one cycle as the output check runs it (see the module docstring)."""
-    world = job.world()
     robot = world.robot.to(device="cpu", dtype=torch.float64)
     start_q = tuple(float(x) for x in world.start_q.detach().cpu().reshape(-1))
     task = nominal_task(task_of(world.scene, world.task))
@@ -132,7 +131,7 @@ def cycle(job: Job, program: ir.Program, motions: list | None = None) -> Cycle:
     holding, tcp = _holding(interp, task), _tcp(interp, robot)
     commanded = [m for m in interp.motions if m.kind != "gripper"]
     out = []
-    for row in checked_motions(job, program, motions):
+    for row in checked_motions(job, world, program, motions):
         cm = min(commanded, key=lambda m: abs(m.start - row["start"])) if commanded else None
         attachment = held_object(cm.holding) if cm is not None else None
         at = row["at"]

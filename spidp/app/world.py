@@ -1,31 +1,38 @@
 """The heavy half of a job: scene, robot with its tool, start state and shadow program.
 
-Built once per job (``Job.world()``), before the first iteration, so that a bad scene, an
-unloadable tool mesh, an unknown arm or a start in collision is reported before any work.
+Built once per job (``build_world(job)``, by the façade ``spidp.app.api`` before the first
+iteration), so that a bad scene, an unloadable tool mesh, an unknown arm or a start in collision
+is reported before any work.
 """
 from __future__ import annotations
 
 import copy
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
+from spidp.app.job import Job
 from spidp.lang.diagnostics import ConfigError, InfeasibleError, Problems
 from spidp.lang.tomlpos import TomlFile
-from spidp.params.schema import nearest
-from spidp.params.task import known_task_keys, unknown_task_keys
 from spidp.params.defaults import HOME_Q
+from spidp.params.schema import nearest
+from spidp.params.task import held_at_start, known_task_keys, object_name, unknown_task_keys
+from spidp.planner.lie import vec_to_pose
+from spidp.planner.problem import PlannerConfig
+from spidp.planner.robot import Robot
+from spidp.planner.scene import load_scene
+from spidp.planner.sdf import SDF
+from spidp.planner.tool import Tool
 from spidp.plugins import manager as plugins
 from spidp.shadow.program import ShadowProgram
+from spidp.shadow.residual import load_residuals
 from spidp.shadow.skill import SkillContext
-
-if TYPE_CHECKING:
-    from spidp.app.job import Job
-
+from spidp.skills.gripper import OBJECTS
+from spidp.skills.opaque import Opaque
 
 
 @dataclass
@@ -42,7 +49,7 @@ class World:
     notes: list[str] = field(default_factory=list)
 
 
-def build_world(job: "Job") -> World:
+def build_world(job: Job) -> World:
     dev = torch.device(job.options.device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was given, but torch sees no CUDA device")
@@ -75,7 +82,6 @@ def build_world(job: "Job") -> World:
     ctx = SkillContext(robot=robot, scene=scene, sdf=sdf, task=task, device=dev,
                        planner_config=_planner_config(job), waypoints=job.planner_settings.get("waypoints"), tolerance=job.tolerance,
                        generator=torch.Generator().manual_seed(0))
-    from spidp.skills.opaque import Opaque
     shadow = ShadowProgram.build(job.program, job.params, skills, job.table, ctx, Opaque(), job.planned,
                                  mapped=job.mapped)
     if held:
@@ -84,7 +90,7 @@ def build_world(job: "Job") -> World:
     return World(robot, scene, sdf, start_q, shadow, objectives, task, skills, tool, notes)
 
 
-def _start_error(job: "Job", message: str) -> InfeasibleError:
+def _start_error(job: Job, message: str) -> InfeasibleError:
     """An error about the start: at the config's ``[robot] start``, else at the program with a
     note that the default home pose was used."""
     if job.start is not None and job.config is not None:
@@ -97,10 +103,8 @@ def _start_error(job: "Job", message: str) -> InfeasibleError:
 
 def _held_at_start(task: dict, device) -> tuple[str, Any] | None:
     """The task object in the gripper before the program runs (name, attachment), or None."""
-    from spidp.params.task import held_at_start, object_name
     if not held_at_start(task):
         return None
-    from spidp.skills.gripper import OBJECTS
     name = object_name(task)
     if name not in OBJECTS:
         raise ConfigError(f"[task] object {name!r} is held at the start, but no such object is known",
@@ -108,11 +112,9 @@ def _held_at_start(task: dict, device) -> tuple[str, Any] | None:
     return name, OBJECTS[name]().to(device=device, dtype=torch.float64)
 
 
-def _with_residuals(job: "Job") -> dict[str, Any]:
+def _with_residuals(job: Job) -> dict[str, Any]:
     """The job's skills, with copies carrying the config's ``[skills.residual]`` models (a model
     belongs to this job, not to the shared skill object)."""
-    from spidp.shadow.residual import load_residuals
-
     skills = dict(job.skills)
     residuals = job.config.section("skills").get("residual", {}) if job.config is not None else {}
     for name in residuals:
@@ -122,12 +124,9 @@ def _with_residuals(job: "Job") -> dict[str, Any]:
     return skills
 
 
-def _scene(job: "Job"):
+def _scene(job: Job):
     if job.scene_path is None:
         return None, None
-    from spidp.planner.scene import load_scene
-    from spidp.planner.sdf import SDF
-
     scene = load_scene(job.scene_path)
     extra = {k for s in job.skills.values() for k in getattr(s, "task_keys", {})}
     problems = Problems()
@@ -140,12 +139,9 @@ def _scene(job: "Job"):
     return scene, SDF.build(scene)
 
 
-def _robot(job: "Job"):
+def _robot(job: Job):
     """The arm (``Robot.ur(model)``, elbow limited to +-pi as UR recommends, so IK stays on the
     usual elbow branches) with the program's TCP and the tool on its flange."""
-    from spidp.planner.lie import vec_to_pose
-    from spidp.planner.robot import Robot
-
     robot = Robot.ur(job.robot_model, elbow_limit=math.pi)
     tcp = None
     if job.tcp is not None:
@@ -157,11 +153,9 @@ def _robot(job: "Job"):
     return robot, tool, notes
 
 
-def _tool(job: "Job", tcp: torch.Tensor | None):
+def _tool(job: Job, tcp: torch.Tensor | None):
     """The tool fixed to the flange: ``[robot.tool]`` of the config (or the scene); without one,
     a TCP offset stands for a tool of unknown shape, modelled as a capsule (and said so)."""
-    from spidp.planner.tool import Tool
-
     if job.tool_table is not None:
         in_config = job.config is not None and "tool" in job.config.section("robot")
         scene = None if in_config else TomlFile.read(job.scene_path, "scene file")
@@ -186,10 +180,6 @@ def _tool_key_path(key: str | None) -> tuple:
     return ("shape", int(match.group(1))) + ((match.group(2),) if match.group(2) else ())
 
 
-def _planner_config(job: "Job"):
-    from dataclasses import fields
-
-    from spidp.planner.problem import PlannerConfig
-
+def _planner_config(job: Job):
     known = {f.name for f in fields(PlannerConfig)}
     return PlannerConfig(**{k: v for k, v in job.planner_settings.items() if k in known})
