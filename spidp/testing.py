@@ -20,13 +20,24 @@ from __future__ import annotations
 import contextlib
 import difflib
 import io
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import torch
+
+from spidp.app.cli import main
 from spidp.emit.values import emit
+from spidp.lang.source import SourceText
+from spidp.params.config import load_config
 from spidp.params.defaults import HOME_Q
+from spidp.params.find import find_parameters
+from spidp.planner.lie import vec_to_pose
+from spidp.planner.robot import Robot
+from spidp.plugins.manager import frontend_for
+from spidp.shadow.skill import RobotState, SkillContext, Statement
 
 
 @dataclass(frozen=True)
@@ -44,8 +55,6 @@ def run_cli(args: Sequence[str]) -> CliResult:
     Usage errors (argparse) and ``--version`` end in ``SystemExit``; their code is returned
     like any other.
     """
-    from spidp.app.cli import main
-
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
@@ -100,11 +109,6 @@ def emit_with_values(program_path: str | os.PathLike[str], values: Mapping[str, 
                      frontend: str | None = None) -> str:
     """The program at ``program_path`` with the given parameter values written in, through
     the same parse -> find_parameters -> emit path as the CLI (for golden tests of edits)."""
-    from spidp.params.config import load_config
-    from spidp.params.find import find_parameters
-    from spidp.plugins.manager import frontend_for
-    from spidp.lang.source import SourceText
-
     source = SourceText.read(program_path)
     program = frontend_for(program_path, frontend).parse(source.text, str(program_path))
     params = find_parameters(program, load_config(config_path) if config_path else None)
@@ -116,9 +120,6 @@ def emit_with_values(program_path: str | os.PathLike[str], values: Mapping[str, 
 
 def pose(x: float, y: float, z: float, rx: float, ry: float, rz: float):
     """A URScript-style pose ``p[x, y, z, rx, ry, rz]`` as the (1, 4, 4) tensor skills take."""
-    import torch
-
-    from .planner.lie import vec_to_pose
     return vec_to_pose(torch.tensor([[x, y, z, rx, ry, rz]], dtype=torch.float64))
 
 
@@ -127,13 +128,6 @@ def skill_record(skill, args: Mapping[str, Any], start_q: Sequence[float] = HOME
     """Run ``skill`` once on the shipped UR5 and return a stable JSON record of its prediction:
     duration, success, end configuration and the TCP positions of ``samples`` steps, rounded to
     ``decimals``. Numbers in ``args`` become float64 tensors; pass poses with :func:`pose`."""
-    import json
-
-    import torch
-
-    from .planner.robot import Robot
-    from spidp.shadow.skill import RobotState, SkillContext, Statement
-
     ctx = SkillContext(robot=Robot.ur5(), task=dict(task or {}), samples=samples,
                        generator=torch.Generator().manual_seed(0))
     tensors = {k: (v if isinstance(v, torch.Tensor) or isinstance(v, (str, bool))

@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from spidp.planner.certify import certify_path
+from spidp.planner.checker import check_trajectory
 from spidp.shadow import viachain
 from spidp.shadow.blends import DT, joint_chain, tcp_positions
 
@@ -67,14 +69,10 @@ class ViaPoints:
 
 
 def _certify(robot, scene, q: np.ndarray, attachment, margin: float):
-    from spidp.planner.certify import certify_path
-
     return certify_path(robot, scene, torch.as_tensor(q, dtype=torch.float64), attachment=attachment, margin=margin)
 
 
 def _waypoint_clearance(robot, scene, q: np.ndarray, attachment) -> np.ndarray:
-    from spidp.planner.checker import check_trajectory
-
     if not len(q):
         return np.zeros(0)
     res = check_trajectory(robot, scene, torch.as_tensor(q, dtype=torch.float64), attachment=attachment,

@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from spidp.lang import ir
-from spidp.shadow.mapping import _matches
+from spidp.plugins.manager import skills as registered
+from spidp.shadow.mapping import _matches, mapped_skills
 
 IO_CALLS = ("set_standard_digital_out", "set_digital_out", "set_tool_digital_out", "set_configurable_digital_out")
 DEFAULT_SPIRAL_ARGS = {"radius": 0, "pitch": 1, "step": 2}   # spiral_search(max_radius, pitch, step, depth_gain)
@@ -95,9 +96,6 @@ class CallMap(dict):
     @classmethod
     def from_config(cls, program: ir.Program, config) -> "CallMap":
         """From the config's ``[skills.map]`` (ConfigError for a bad table, as the transpiler gives)."""
-        from spidp.plugins.manager import skills as registered
-        from spidp.shadow.mapping import mapped_skills
-
         _, wrappers = mapped_skills(program, config, {n: reg.skill for n, reg in registered().items()})
         return cls.from_skills(wrappers)
 

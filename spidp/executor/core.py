@@ -18,6 +18,7 @@ import numpy as np
 
 from spidp.lang import ir
 from ..planner.certify import PathPoint
+from ..planner.robot import Robot
 from ..planner.threads import cpu_threads
 from .backend import Collision, WorldBackend
 from .callmap import CallMap
@@ -80,7 +81,6 @@ _DEFAULT_ROBOT = None
 def default_robot():
     global _DEFAULT_ROBOT
     if _DEFAULT_ROBOT is None:
-        from ..planner.robot import Robot
         _DEFAULT_ROBOT = Robot.ur5(elbow_limit=math.pi)
     return _DEFAULT_ROBOT
 

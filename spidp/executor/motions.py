@@ -52,6 +52,7 @@ from .intended_contact import Exemption, Neighbour, exemptions
 from .interpreter import CommandedMotion, Interpreter
 from .kinematic_world import KinematicWorld
 from .paths import MAX_TRAILS, CheckSettings, Exploration, Skipped, explore
+from spidp.skills.gripper import OBJECTS
 
 NOISE_FREE = {"part_offset": [0.0, 0.0, 0.0], "position_uncertainty": 0.0, "hole_sigma": 0.0,
               "friction_sigma": 0.0, "jam_force_sigma": 0.0}
@@ -128,8 +129,6 @@ def held_object(name: str | None):
     once per process)."""
     if name is None or name in ("none", "object"):
         return None
-    from spidp.skills.gripper import OBJECTS
-
     if name not in OBJECTS:
         raise ConfigError(f"unknown task object {name!r}", notes=[f"known objects: {', '.join(sorted(OBJECTS))}"])
     return OBJECTS[name]()

@@ -17,10 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from spidp.lang.diagnostics import ConfigError, Problems
+from spidp.lang.diagnostics import ConfigError, Note, Problems
 from spidp.lang.source import SourceText, Span
 from spidp.lang.tomlpos import TomlFile
 from spidp.params.patterns import is_pattern
+from spidp.params.schema import check_tables, nearest
 
 PARAM_KEYS = ("free", "delta", "lower", "upper")
 
@@ -78,7 +79,6 @@ class Config:
 
     def note(self, message: str, *key: Any):
         """A note at the key ``key`` (for an error reported elsewhere)."""
-        from spidp.lang.diagnostics import Note
         return self.toml.note(message, key) if self.toml is not None else Note(message, path=self.path)
 
     def folder(self) -> Path:
@@ -108,8 +108,6 @@ def parse_config(text: str, name: str = "<config>", problems: Problems | None = 
 
 
 def _config(doc: TomlFile, problems: Problems | None) -> Config:
-    from spidp.params.schema import check_tables
-
     own = Problems() if problems is None else problems
     raw = dict(doc.data)
     check_tables(raw, doc, own)
@@ -136,7 +134,6 @@ def _param_setting(name: str, entry: Any, doc: TomlFile) -> ParamSetting:
     problems = Problems()
     for key in entry:
         if key not in PARAM_KEYS:
-            from spidp.params.schema import nearest
             problems.add(fail(f"unknown key {key!r}", key, [nearest(key, PARAM_KEYS)]))
     free = entry.get("free", True)
     if not isinstance(free, bool):

@@ -12,12 +12,16 @@ from __future__ import annotations
 
 import re
 from functools import lru_cache
-from typing import TYPE_CHECKING, Iterable, Mapping
-
-if TYPE_CHECKING:
-    from spidp.params.find import Parameter
+from typing import Iterable, Mapping, Protocol, Sequence
 
 WILDCARD = "*"
+
+
+class Parameter(Protocol):
+    """What a pattern reads of a parameter (``spidp.params.find.Parameter``)."""
+
+    name: str
+    uses: Sequence[tuple[int, str]]
 
 
 def is_pattern(name: str) -> bool:
@@ -30,7 +34,7 @@ def _regex(pattern: str) -> re.Pattern:
     return re.compile(".*".join(re.escape(part) for part in pattern.split(WILDCARD)) + r"\Z")
 
 
-def names_of(param: "Parameter", labels: Mapping[int, str]) -> list[str]:
+def names_of(param: Parameter, labels: Mapping[int, str]) -> list[str]:
     """The names a parameter answers to: its own, then ``call[k].slot`` for each use."""
     out = [param.name]
     for index, slot in param.uses:
@@ -41,13 +45,13 @@ def names_of(param: "Parameter", labels: Mapping[int, str]) -> list[str]:
     return out
 
 
-def matches(pattern: str, param: "Parameter", labels: Mapping[int, str]) -> bool:
+def matches(pattern: str, param: Parameter, labels: Mapping[int, str]) -> bool:
     """Whether ``pattern`` names ``param`` (by its name or one of its uses)."""
     regex = _regex(pattern)
     return any(regex.match(name) for name in names_of(param, labels))
 
 
-def examples(params: Iterable["Parameter"], labels: Mapping[int, str], limit: int = 6) -> str:
+def examples(params: Iterable[Parameter], labels: Mapping[int, str], limit: int = 6) -> str:
     """A few names patterns can match, for a note when one matched nothing."""
     seen: list[str] = []
     for p in params:

@@ -13,7 +13,7 @@ import math
 from typing import Any, Callable
 
 from spidp.lang.diagnostics import Problems
-from spidp.lang.tomlpos import TomlFile, locate  # noqa: F401  (locate: spidp.planner.tool finds its keys through it)
+from spidp.lang.tomlpos import TomlFile
 
 Check = Callable[[Any], str | None]   # value -> what is wrong with it, or None
 

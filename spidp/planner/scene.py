@@ -19,6 +19,7 @@ import trimesh
 from spidp.lang.diagnostics import ConfigError
 from spidp.lang.source import Span
 from spidp.lang.tomlpos import TomlFile
+from spidp.params.schema import nearest
 
 KINDS = ("box", "sphere", "cylinder", "plane", "mesh")
 DEFAULT_RESOLUTION = 0.01
@@ -305,14 +306,12 @@ def load_scene(path: str | Path) -> Scene:
     obstacles = [loader.obstacle(i, t) for i, t in enumerate(tables)]
     for key, value in data.items():   # what remains is the scene's description of the cell
         if key not in SCENE_TABLES:
-            from spidp.params.schema import nearest
             raise loader.error(f"unknown table [{key}] in the scene", loader.at(key),
                                [nearest(key, ["name", "grid", "obstacle", *SCENE_TABLES])])
         if not isinstance(value, dict):
             raise loader.error(f"[{key}] must be a table", None)
     for key in data.get("robot", {}):
         if key not in ("model", "tool"):
-            from spidp.params.schema import nearest
             raise loader.error(f"[robot] of a scene has no key {key!r}", loader.at("robot", key),
                                [nearest(key, ["model", "tool"])])
     seen: set[str] = set()

@@ -24,6 +24,7 @@ import trimesh
 
 from spidp.lang.diagnostics import ConfigError
 from spidp.lang.source import SourceText, Span
+from spidp.lang.tomlpos import locate
 from .bodies import DEFAULT_RESOLUTION, Body, Shape
 from .scene import frame_with_z, rotvec_to_matrix
 
@@ -300,8 +301,6 @@ def _load_tool_mesh(table: dict, base_dir: Path, error: ErrorFactory) -> tuple[t
 def tool_key_span(text: str, key: str | None, table: tuple[str, ...] = ()) -> Span | None:
     """Where ``key`` (as passed to ``from_table``'s error) is in TOML ``text`` whose tool table is
     ``table`` (``()`` for a tool file, ``("robot", "tool")`` in a config); None if not found."""
-    from spidp.params.schema import locate
-
     match = re.fullmatch(r"shape\[(\d+)\](?:\.(\w+))?", key or "")
     if match is None:
         return locate(text, table + ((key,) if key else ()))

@@ -14,16 +14,18 @@ from typing import Sequence
 
 import pluggy
 
-from spidp.plugins import builtin_frontends, builtin_objectives, hookspecs
 from spidp.lang.diagnostics import ConfigError, SpidpError
+from spidp.params.signatures import default_table
+from spidp.plugins import builtin_frontends, builtin_objectives, hookspecs
 from spidp.plugins.hookspecs import ParseFunction
+from spidp.shadow.skill import ShadowSkill
+from spidp.skills import builtin as builtin_skills
 from spidp.version import __version__
 
 AUTOLOAD_ENV = "SPIDP_DISABLE_PLUGIN_AUTOLOAD"
 
 
 def _default_plugins() -> tuple:
-    from spidp.skills import builtin as builtin_skills
     return (builtin_frontends, builtin_skills, builtin_objectives)
 
 
@@ -155,8 +157,6 @@ def _checked_skill_names(skill, plugin: str) -> tuple[str, ...]:
     """The statement names of a registered skill: those of its signatures. A skill without
     signatures, or whose ``names`` disagree with its signatures, is refused: its calls would
     silently run as opaque steps."""
-    from spidp.shadow.skill import ShadowSkill
-
     if not isinstance(skill, ShadowSkill):
         raise PluginError(f"plugin {plugin} registered {skill!r}, which is not a ShadowSkill instance")
     names = skill.statement_names()
@@ -197,8 +197,6 @@ def objectives(pm: pluggy.PluginManager | None = None) -> dict[str, RegisteredOb
 
 def signature_table(pm: pluggy.PluginManager | None = None):
     """The built-in signature table extended by the signatures of plugin skills."""
-    from spidp.params.signatures import default_table
-
     table = default_table()
     for reg in skills(pm).values():
         for sig in reg.skill.signatures:

@@ -298,7 +298,7 @@ def _fixed_value(value: Any, slot: Slot | None, ctx: SkillContext) -> Any:
     if isinstance(value, list):
         t = ctx.tensor([float(v) for v in value]).unsqueeze(0)
         if len(value) == 6 and slot is not None and slot.kind in _POSE_KINDS and slot.name != "q":
-            from spidp.planner.lie import vec_to_pose
+            from spidp.planner.lie import vec_to_pose   # torch: the job reads [skills.map] without it
             return vec_to_pose(t)
         return t
     return value

@@ -26,10 +26,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from spidp.lang.diagnostics import ConfigError
 from spidp.params.defaults import movej_defaults
 from spidp.planner.dgpmp2 import plan
 from spidp.planner.problem import PlannerConfig, PlanProblem
-from spidp.planner.demonstrations import load_demo_csv
+from spidp.planner.demonstrations import as_poses, load_demo_csv, resample_poses
 from spidp.shadow.blends import DT, Chain, joint_chain, tcp_positions
 from spidp.shadow.clearance import path_clearance
 from spidp.shadow.profile import synchronized_speed, trapezoid_duration
@@ -52,7 +53,6 @@ def _demo(stmt: Statement, ctx: SkillContext, arg: Any = None) -> Tensor | None:
         return None
     q = ctx.tensor(arg)
     if q.numel() == 0 or q.numel() % ctx.robot.dof:
-        from spidp.lang.diagnostics import ConfigError
         raise ConfigError(f"{stmt.name} at line {stmt.line}: a demonstration must be a CSV file or a list of "
                           f"{ctx.robot.dof}-joint configurations, got {q.numel()} numbers")
     return ctx.robot.tcp_pose(q.reshape(-1, ctx.robot.dof))
@@ -139,7 +139,6 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
         terms["clearance"] = torch.cat([path_clearance(p[None], state.attachment, ctx) for p in paths])
     tcp = robot.tcp_pose(q)
     if demo is not None:  # mean squared TCP distance (m^2) from the demonstration, resampled to the path
-        from spidp.planner.demonstrations import as_poses, resample_poses
         ref = resample_poses(as_poses(demo), n)[..., :3, 3]
         terms["demonstration"] = (tcp[..., :3, 3] - ref[None]).pow(2).sum(-1).mean(-1)
     return SkillOutput(q=q, tcp=tcp, wrench=q.new_zeros(k, n, 6), duration=duration,
