@@ -16,15 +16,15 @@ and ``spidp.ir``. Names are imported on first use, so ``import spidp`` stays fas
 """
 import importlib
 
-from spidp.plugins.hookspecs import hookimpl  # the one import plugin authors need
 from spidp.version import __version__
 
 _LAZY = {
+    "hookimpl": "spidp.plugins.hookspecs",   # the one name plugin authors need
     "load_job": "spidp.app.api", "LoadedJob": "spidp.app.api", "JobOptions": "spidp.app.job", "Job": "spidp.app.job",
     "JobResult": "spidp.app.result",
 }
 
-__all__ = ["__version__", "hookimpl", *_LAZY]
+__all__ = ["__version__", *_LAZY]
 
 
 def __getattr__(name: str):

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from spidp.app.cli import StderrProgress
+from spidp.app.commands import StderrProgress
 from spidp.app.api import load_job
 from spidp.app.job import JobOptions, arm_limits
 from spidp.lang.diagnostics import ConfigError
@@ -130,7 +130,7 @@ def test_progress_prints_each_phase_with_its_time_and_no_library_warning(prog, m
 
 def test_the_bar_on_a_terminal(monkeypatch, capsys):
     monkeypatch.setattr("sys.stderr.isatty", lambda: True, raising=False)
-    progress = StderrProgress()
+    progress = StderrProgress("spidp-transpile")
     progress.SHOWN = 0.0
     with progress.phase("optimize (4 iterations)"):
         progress.step(2, 4, "objective 1.5")
