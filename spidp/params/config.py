@@ -1,4 +1,4 @@
-"""The TOML config file, and how free/fixed settings from any origin are applied to parameters.
+"""The TOML config file and its free/fixed settings (``spidp.params.find.apply_settings`` applies them).
 
 A config lets a user optimize an exported program without editing it. Its ``[params."NAME"]``
 tables are checked strictly (they decide what the optimizer may change); other top-level tables

@@ -4,7 +4,8 @@ A parameter is what an argument of a known call resolves to: an inline literal, 
 bound by exactly one assignment to a literal (PolyScope's ``global Waypoint_1_p=p[...]``). The
 same variable used by several calls is one parameter with several uses. Everything that cannot
 be changed safely (computed values, reassigned variables, pins, IK seeds) is still reported, as a
-fixed parameter with the reason, so a user can see why it is not optimized.
+fixed parameter with the reason, so a user can see why it is not optimized. ``apply_settings``
+marks them free or fixed from the settings of annotations, the config and the command line.
 """
 from __future__ import annotations
 
