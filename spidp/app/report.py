@@ -74,7 +74,7 @@ def report(job: Job, world: World, result, checks: list[dict], motions: list = (
         "robot": {"model": world.robot.name, "named": job.robot_named,
                   "tool": world.tool.describe() if world.tool is not None else None},
         "scene": world.scene.name if world.scene is not None else None,
-        "collision_check": collision_check_line(world, motions),
+        "collision_check": collision_check_line(job, world, motions),
         "objective": {"weights": job.weights, "before": result.objective_before, "after": result.objective_after,
                       "terms_before": result.terms_before, "terms_after": result.terms_after},
         "predicted_cycle_time_s": {"before": result.cycle_time_before, "after": result.cycle_time_after,
@@ -115,7 +115,7 @@ def stop_lines(checks: list[dict]) -> list[str]:
     return lines
 
 
-def collision_check_line(world: World, motions: list = ()) -> str:
+def collision_check_line(job: Job, world: World, motions: list = ()) -> str:
     """How many of the output's executed motions (the report's ``motions``) were certified."""
     if world.scene is None:
         return "no collision check was made: no scene was given (--scene or [scene] file)"
@@ -187,7 +187,7 @@ def summary(job: Job, world: World, result, checks: list[dict], motions: list = 
                  f"best start {result.best_start}")
     tool = world.tool.describe() if world.tool is not None else "none"
     lines.append(f"robot: {world.robot.name}{'' if job.robot_named else ' (default)'}, tool: {tool}")
-    lines.append(collision_check_line(world, motions))
+    lines.append(collision_check_line(job, world, motions))
     lines += [f"{job.path}:{m.line}:{m.col}: not certified: {m.label}{_start(m)}: {m.not_certified}"
               for m in motions if m.not_certified is not None]
     lines += [f"{job.path}: {line}" for line in stop_lines(checks)]
