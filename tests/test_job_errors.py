@@ -208,13 +208,13 @@ def test_a_run_that_exits_3_writes_no_plot_no_view_no_report(tmp_path):
 
 def test_ctrl_c_while_loading_or_in_the_first_iteration_exits_130_in_one_line(tmp_path, monkeypatch):
     prog, before = _folder(tmp_path, config='[params."movej[2].v"]\nlower = 0.2\nupper = 2.5\n')
-    import spidp.app.world as world
+    import spidp.app.api as api
     import spidp.shadow.program as program
 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
     with monkeypatch.context() as m:
-        m.setattr(world, "build_world", interrupt)
+        m.setattr(api, "build_world", interrupt)   # where the façade looks it up
         r = _run(tmp_path, [str(prog), "--config", str(tmp_path / "c.toml"), *_outputs(tmp_path)], before)
     assert (r.exit_code, r.stderr) == (130, "spidp-transpile: interrupted; nothing was written\n")
     with monkeypatch.context() as m:
