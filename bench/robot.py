@@ -13,7 +13,8 @@ import time
 
 import torch
 
-from spidp.planner.robot import Attachment, IKRetry, Robot
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import IKRetry, Robot
 
 
 def solve(robot: Robot, target: torch.Tensor, seed: torch.Tensor, extra: int) -> torch.Tensor:

@@ -41,15 +41,16 @@ import torch
 import trimesh
 
 import spidp.executor.motions as output_check
-from spidp.app.job import JobOptions, load_job
-from spidp.app.run import run_job
+from spidp.app.api import load_job
+from spidp.app.job import JobOptions
 from spidp.planner.certify import certify_path
 from spidp.planner.checker import Clearance, obstacle_distance
 from spidp.planner.dgpmp2 import plan
 from spidp.planner.problem import PlannerConfig, PlanProblem
 from spidp.planner.threads import cpu_threads
 from spidp.planner.fcl_reference import FclRobot, sweep
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, load_scene, make_pose, rotvec_to_matrix
 from spidp.planner.sdf import SDF
 from spidp.planner.tool import Tool, ToolShape, pose_matrix
@@ -222,7 +223,7 @@ def example_checks(iterations: int) -> list[float]:
         for program, config in EXAMPLES:
             job = load_job(ROOT / "examples" / program, JobOptions(config=str(ROOT / "examples" / config),
                                                                   iterations=iterations, write_program=False))
-            run_job(job)
+            job.optimize()
     finally:
         output_check.certify_path = certify
     return times

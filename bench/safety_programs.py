@@ -105,12 +105,12 @@ def run_spidp(program: Path, config: Path, profile: cProfile.Profile | None = No
             outcome, refused = "refused", match.group(1) if match else None
             detail = exc.message + (f" (line {line})" if line else "")
             motions = []
-        probe = dataclasses.replace(job, accept=frozenset(job.labels.values()))
+        probe = dataclasses.replace(job.job, accept=frozenset(job.labels.values()))
         t1 = time.perf_counter()
         if profile is not None:
             profile.enable()
         try:
-            listed = check_output(probe, job.source.text)
+            listed = check_output(probe, job.world(), job.source.text)
         finally:
             if profile is not None:
                 profile.disable()

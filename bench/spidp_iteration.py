@@ -6,7 +6,7 @@
     one outer iteration (shadow forward + objectives, then backward) is timed: median of several
     after a warm-up, forward and backward separately. ``--batch K`` runs K copies of the program's
     values at once (K plans per planned motion), ``--device`` puts the job on that device.
-(2) ``Job.optimize`` on each shipped example program with its own config
+(2) ``LoadedJob.optimize`` on each shipped example program with its own config
     (examples/peg_in_hole.script with examples/peg_in_hole.script.toml, examples/pick_and_place.spi
     with examples/pick_and_place.toml), printing objective before/after and wall time.
 
@@ -36,7 +36,8 @@ import spidp
 from spidp.params.defaults import HOME_Q
 from spidp.planner.checker import check_trajectory
 from spidp.planner.lie import so3_exp
-from spidp.planner.robot import Attachment, Robot
+from spidp.planner.attachments import Attachment
+from spidp.planner.robot import Robot
 from spidp.planner.scene import load_scene
 from spidp.shadow.objectives import evaluate
 

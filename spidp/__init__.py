@@ -16,25 +16,20 @@ Plugin authors need ``spidp.hookimpl`` and the public modules ``spidp.skill``,
 ``spidp.objective`` and ``spidp.testing`` (docs/plugins.md, "The public API"). Names are
 imported on first use, so ``import spidp`` stays fast.
 """
-from importlib.metadata import PackageNotFoundError, version as _version
+import importlib
 
-try:
-    __version__ = _version("spidp")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0+local"
-
-from spidp.plugins.hookspecs import hookimpl  # noqa: E402  (the one import plugin authors need)
+from spidp.version import __version__
 
 _LAZY = {
-    "load_job": "spidp.app.job", "JobOptions": "spidp.app.job", "Job": "spidp.app.job",
-    "JobResult": "spidp.app.run",
+    "hookimpl": "spidp.plugins.hookspecs",   # the one name plugin authors need
+    "load_job": "spidp.app.api", "LoadedJob": "spidp.app.api", "JobOptions": "spidp.app.job", "Job": "spidp.app.job",
+    "JobResult": "spidp.app.result",
 }
 
-__all__ = ["__version__", "hookimpl", *_LAZY]
+__all__ = ["__version__", *_LAZY]
 
 
 def __getattr__(name: str):
     if name in _LAZY:
-        import importlib
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'spidp' has no attribute {name!r}")

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from spidp.app.job import JobOptions, load_job
+from spidp.app.api import load_job
+from spidp.app.job import JobOptions
 from spidp.executor import execute
 from spidp.executor.callmap import CallMap
 from spidp.executor.motions import check_motions

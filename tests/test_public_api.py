@@ -3,7 +3,8 @@
 Every dotted ``spidp.`` name that docs/ and README.md write as code (in backticks or a code
 block) must import; the built-in skills and frontends import only the public modules that
 docs/plugins.md lists (checked here on their source, and by the import-linter contract
-``builtin-plugins-public-api`` of pyproject.toml); each public module says what it holds.
+``builtin-plugins-public-api`` of pyproject.toml, which tests/test_layers.py runs with the others);
+each public module says what it holds.
 """
 from __future__ import annotations
 
@@ -76,7 +77,7 @@ def test_every_dotted_name_in_the_docs_resolves() -> None:
 def test_the_resolver_finds_attributes_and_refuses_what_is_not_there() -> None:
     from spidp.skill import ShadowSkill
     assert resolve("spidp.skill.ShadowSkill") is ShadowSkill
-    assert callable(resolve("spidp.plugins.get_plugin_manager.cache_clear"))
+    assert callable(resolve("spidp.plugins.manager.get_plugin_manager.cache_clear"))
     for missing in ("spidp.hookspecs", "spidp.skill.NoSuchThing", "spidp.mapping.mapped_skills"):
         with pytest.raises((ImportError, AttributeError)):
             resolve(missing)
@@ -102,16 +103,6 @@ def _spidp_imports(path: Path) -> list[tuple[int, str]]:
 def test_builtin_plugins_import_only_the_public_api(path: Path) -> None:
     internal = [f"{path.name}:{line}: {module}" for line, module in _spidp_imports(path) if module not in PUBLIC]
     assert not internal, "internal modules imported by a built-in plugin:\n" + "\n".join(internal)
-
-
-def test_the_import_contract_of_the_builtin_plugins_is_kept() -> None:
-    """``lint-imports`` (import-linter) on the contract in pyproject.toml, from the repository root
-    (where the graph finds skills/ and frontends/)."""
-    run = subprocess.run([sys.executable, "-c", "from importlinter.cli import lint_imports_command as c; c()",
-                          "--contract", "builtin-plugins-public-api", "--no-cache"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    assert "1 kept, 0 broken" in run.stdout
 
 
 @pytest.mark.parametrize("name", PUBLIC)

@@ -3,7 +3,7 @@
 ``expand`` turns the command line's programs, folders and globs into program files (a folder
 gives the programs directly in it that a frontend reads, never spidp's own ``*.optimized.*``
 outputs). Each program gets its config the usual way (``config_for``: ``prog.script.toml``, else
-``prog.toml`` next to it) unless one ``--config`` is given for all. ``run_program`` runs one job
+``prog.toml`` next to it) unless one ``--config`` is given for all. ``transpile_one`` runs one job
 to an ``Outcome``: its rendered error and exit code, or its summary and the bytes of every output
 file. Outputs are committed by the caller (``commit_outcome``), so a task that dies leaves
 nothing behind, and a failed program does not stop the others.
@@ -18,8 +18,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterable
 
-from spidp.app.job import SILENT, JobOptions, Progress
+from spidp.app.job import SILENT, Job, JobOptions, Progress, read_job
+from spidp.app.outputs import commit
+from spidp.app.result import JobResult, unchanged
 from spidp.lang.diagnostics import SpidpError
+from spidp.plugins.manager import frontends
 
 EXIT_OK = 0
 
@@ -46,7 +49,6 @@ class Outcome:
 
 
 def _frontend_extensions() -> set[str]:
-    from spidp.plugins.manager import frontends
     return {ext for fe in frontends().values() for ext in fe.extensions}
 
 
@@ -102,14 +104,12 @@ def options_for(program: Path, base: JobOptions, several: bool, use_found_config
                    viz=Path(base.viz) / f"{stem}.html" if base.viz else None)
 
 
-def run_program(path: Path, options: JobOptions, want_diff: bool = False) -> Outcome:
+def transpile_one(path: Path, options: JobOptions, want_diff: bool = False) -> Outcome:
     """One program's job, start to end, in this process (Ctrl-C propagates)."""
-    from spidp.app.job import load_job
-
     t0 = time.perf_counter()
     try:
-        job = load_job(path, options)
-        result = job.optimize()
+        job = read_job(path, options)
+        result = optimized(job) if job.will_optimize else unchanged(job)
         files = result.files()
         return Outcome(path, EXIT_OK, summary=result.summary, diff=result.diff() if want_diff else "",
                        files=files, seconds=time.perf_counter() - t0, result_line=_result_line(result),
@@ -117,6 +117,21 @@ def run_program(path: Path, options: JobOptions, want_diff: bool = False) -> Out
     except SpidpError as err:
         return Outcome(path, err.exit_code, error=err.render(), seconds=time.perf_counter() - t0,
                        result_line=err.message, worker=f"pid {os.getpid()}", peak_rss_mb=_peak_rss_mb())
+
+
+def heavy():
+    """``spidp.app.api``, the half of the app that needs torch and the planner, loaded on first
+    use: ``--version``, ``--help``, ``--list-params`` and a job with nothing to optimize never
+    import it (the one such gate of the app)."""
+    from spidp.app import api   # torch and the planner: only work that needs them loads them
+    return api
+
+
+def optimized(job: Job) -> JobResult:
+    """The result of a job that optimizes: its world built and SPI-DP run (``spidp.app.api``)."""
+    loaded = heavy().LoadedJob(job)
+    loaded.world()                        # a bad scene or start is an error before the first iteration
+    return loaded.optimize()
 
 
 def _peak_rss_mb() -> float:
@@ -148,8 +163,6 @@ def _result_line(result) -> str:
 
 def commit_outcome(outcome: Outcome, progress: Progress | None = None) -> Outcome:
     """Write a successful outcome's files (together); a write failure becomes its error."""
-    from spidp.app.outputs import commit
-
     if not outcome.ok or not outcome.files:
         return outcome
     try:
@@ -165,7 +178,7 @@ def run_serial(paths: list[Path], options: Callable[[Path], JobOptions], want_di
     """Every program in turn in this process; ``done`` sees each outcome as it is committed."""
     out = []
     for path in paths:
-        outcome = commit_outcome(run_program(path, options(path), want_diff))
+        outcome = commit_outcome(transpile_one(path, options(path), want_diff))
         done(outcome)
         out.append(outcome)
     return out

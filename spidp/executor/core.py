@@ -5,7 +5,7 @@ It shares no code with the shadow skills. The statement semantics (``spidp.execu
 argument evaluation from the IR, executed calls, via-point blocks, blends, UR's time laws) turn
 the program into joint commands at the control rate; a world backend (``spidp.executor.backend``)
 decides what physically happens. ``execute`` runs today's kinematic world
-(``spidp.executor.kinematic``: every free-space motion certified with a protective stop at a
+(``spidp.executor.kinematic_world``: every free-space motion certified with a protective stop at a
 contact that intended contact does not allow, the time-stepped contact model, seeded task noise).
 """
 from __future__ import annotations
@@ -18,11 +18,13 @@ import numpy as np
 from spidp.lang import ir
 from spidp.params.defaults import HOME_Q
 from ..planner.certify import PathPoint
+from ..planner.robot import ELBOW_LIMIT, Robot
 from ..planner.threads import cpu_threads
 from .backend import Collision, WorldBackend
 from .callmap import CallMap
 from .interpreter import Interpreter, StatementRecord
-from .kinematic import KinematicWorld
+from .kinematic_world import KinematicWorld
+from .paths import run_one_path
 
 
 @dataclass
@@ -77,7 +79,6 @@ _DEFAULT_ROBOT = None
 def default_robot():
     global _DEFAULT_ROBOT
     if _DEFAULT_ROBOT is None:
-        from ..planner.robot import ELBOW_LIMIT, Robot
         _DEFAULT_ROBOT = Robot.ur5(elbow_limit=ELBOW_LIMIT)
     return _DEFAULT_ROBOT
 
@@ -106,7 +107,7 @@ def run_program(program: ir.Program, backend: WorldBackend, robot, start_q, task
     interp = Interpreter(program, backend, robot, start_q, task, config, scene=scene,
                          mapping=CallMap.build(task, mapping))
     with cpu_threads(1):  # many small IK batches: one thread ran 6-20x faster on the 2-core machine
-        interp.run()
+        run_one_path(interp)   # the judges' one path (spidp.executor.paths)
     rec = backend.samples()
     interp.note_collision()          # a contact found only when the program ended (nothing followed it)
     eos = np.zeros(len(rec.statement), dtype=bool)

@@ -21,7 +21,7 @@ check does not check the contact phases themselves against the part (they press 
 The rules take a motion's joint rows and what comes before and after it on the program's
 paths; they know nothing of how the check runs, so every judge can apply them. The output check
 (``spidp.executor.motions``) takes the neighbours from every path of the program; the two judges
-(``spidp.executor.kinematic``, ``spidp.executor.mujoco``) from the run, through ``RunRules``:
+(``spidp.executor.kinematic_world``, ``spidp.executor.mujoco``) from the run, through ``RunRules``:
 
 - a motion after a grasp, a release or a contact phase has its "out of" exemptions for sure;
   its "into" exemptions are provisional until the next statement shows whether a grasp, a
@@ -49,7 +49,8 @@ import torch
 from ..planner.bodies import TOOL_TIP as TIP
 from ..planner.bodies import DEFAULT_RESOLUTION, Body
 from ..planner.certify import TOOL_TIP_DISTANCE, Allowance, touching
-from ..planner.robot import Attachment, TOOL_LINK
+from ..planner.attachments import Attachment
+from ..planner.robot import TOOL_LINK
 from spidp.skills.gripper import OBJECTS
 
 CONTACT_TRAVEL = 0.03     # m of TCP travel next to the grasp, release or contact phase

@@ -40,8 +40,8 @@ from ..planner.lie import so3_exp
 from . import contact as cm
 from .backend import ForceMode, InsertCommand, PlaceCommand, SearchCommand, WorldBackend
 from .callmap import IO_CALLS, CallMap, MappedFunction
-from .kinematics import Kinematics
-from .profiles import retime
+from .ik_tracking import Kinematics
+from .timelaws import retime
 from .trajectory import Blender, arc_poses, joint_path, line_poses, speed_profile
 from .values import Env, PoseValue, Unevaluable, Unknown, is_pose
 
@@ -209,12 +209,6 @@ class Interpreter:
         new.loops = dict(self.loops)
         new.backend = fork_backend(self.backend, (self.kin.robot, self.start_robot, self.scene))
         return new
-
-    def run(self) -> None:
-        """Run the judges' one path (``spidp.executor.paths``: the first branch of an ``if``,
-        ``while`` bodies once, user functions inlined with their arguments)."""
-        from .paths import run_one_path
-        run_one_path(self)
 
     # ------------------------------------------------------------------ evaluation
     def eval(self, e, depth: int = 0):

@@ -1,6 +1,5 @@
-"""Plugins: the hook specifications, the plugin manager and its registries, the built-in
-frontends. ``spidp.plugins.skills()``, ``frontends()``, ``objectives()`` and
-``get_plugin_manager()`` are the manager's functions."""
-from spidp.plugins.manager import (  # noqa: F401  (the registry functions, by their old path)
-    AUTOLOAD_ENV, Frontend, PluginError, RegisteredObjective, RegisteredSkill, frontend_for, frontends,
-    get_plugin_manager, objectives, plugin_listing, signature_table, skills)
+"""Plugins: the hook specifications (``spidp.plugins.hookspecs``), the plugin manager and its
+registries (``spidp.plugins.manager``: ``skills()``, ``frontends()``, ``objectives()``,
+``get_plugin_manager()``), the built-in frontends and objectives. The package imports none of
+them itself: the hook specifications are read by ``spidp.skill`` while the manager is still
+loading the built-in skills that import it."""

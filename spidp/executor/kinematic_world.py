@@ -14,12 +14,12 @@ import torch
 from ..planner.certify import certify_path
 from ..planner.checker import obstacle_distance
 from ..planner.lie import pose_to_vec
-from ..planner.robot import Attachment
+from ..planner.attachments import Attachment
 from spidp.params.task import held_at_start, object_name
 from . import contact as cm
 from .backend import Collision, ForceMode, InsertCommand, Outcome, PlaceCommand, Samples, SearchCommand
 from .intended_contact import MotionRules, Neighbour, RunRules, held_body
-from .kinematics import Kinematics
+from .ik_tracking import Kinematics
 
 
 class KinematicWorld:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from spidp.executor.kinematics import Kinematics
+from spidp.executor.ik_tracking import Kinematics
 from spidp.planner.robot import Robot
 from spidp.planner.scene import rotvec_to_matrix
 
