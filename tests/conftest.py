@@ -1,4 +1,8 @@
-"""Shared test options: ``--update-golden`` rewrites golden files instead of comparing them."""
+"""Shared test options: ``--update-golden`` rewrites golden files instead of comparing them.
+
+The tests run torch on one intra-op thread: with two, the BLAS behind it adapts its thread count
+to the machine's load (MKL's dynamic threads), which reorders reductions, and a busy machine then
+moved a golden via-point in the sixth decimal (measured: one run in three beside three CPU hogs)."""
 from __future__ import annotations
 
 import os
@@ -6,6 +10,7 @@ from pathlib import Path
 from typing import Callable
 
 import pytest
+import torch
 
 from spidp.testing import assert_golden, expected_name
 
@@ -19,6 +24,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     config.stash[_UPDATED_KEY] = []
+    torch.set_num_threads(1)
 
 
 @pytest.fixture
@@ -62,7 +68,6 @@ def float64():
     """float64 as torch's default dtype for one module (``usefixtures`` it per module), restored
     after: set at import, it would leak into every later module and make in-process results
     differ from those of Ray workers, which start with float32."""
-    import torch
 
     previous = torch.get_default_dtype()
     torch.set_default_dtype(torch.float64)
