@@ -21,10 +21,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = {"spidp": ROOT / "spidp", "spidp.frontends": ROOT / "frontends", "spidp.skills": ROOT / "skills"}
 MAX_FLOORS = 8
-# the gates that keep the job machinery off --version/--help (app/cli.py) and torch off listing
-# parameters (app/batch.py), torch off the job's [skills.map] reading (shadow/mapping.py), and
-# three in skills/ that the public-API work (issue 17 item 3) moves to the top: lower to 5 then
-MAX_LOCAL_OWN_IMPORTS = 6
+# issue 17's limit; three are used: the gates that keep the job machinery off --version/--help
+# (app/cli.py) and torch off listing parameters (app/batch.py) and off the job's [skills.map]
+# reading (shadow/mapping.py)
+MAX_LOCAL_OWN_IMPORTS = 5
 
 # cycles and floors of the import graph, by grimp (annotation-only imports left out, as the contracts do)
 GRAPH = """
