@@ -110,13 +110,31 @@ def test_experiment1_reduced(cb, exp1_rows):
     assert exp1_rows[0]["kinematic"]["adherence_mm"] < 20.0
 
 
+def _leaves(row: dict, prefix: str = ""):
+    for k, v in row.items():
+        if isinstance(v, dict):
+            yield from _leaves(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
 def test_trials_as_ray_tasks_give_the_serial_rows(cb, exp1_specs, exp1_rows):
+    """The same rows: every verdict, count and name exactly, every measured number within 1 % or
+    10 ms. Not bit for bit: two serial runs of the same trials already differ by that much (a
+    via move one 8 ms control cycle longer, 0.1 mm of adherence: run-to-run noise of the
+    optimization that is not found yet; the closing note of 2026-12-23 says so)."""
     pytest.importorskip("ray")
     parallel = cb.run_all(exp1_specs, jobs=2, log=lambda *_: None)
-
-    def same(rows):
-        return [{k: v for k, v in r.items() if k != "optimize_s"} for r in rows]   # wall time: the one difference
-    assert same(parallel) == same(exp1_rows)
+    assert len(parallel) == len(exp1_rows)
+    for got, want in zip(parallel, exp1_rows):
+        a, b = dict(_leaves(got)), dict(_leaves(want))
+        a.pop("optimize_s"), b.pop("optimize_s")                  # wall time
+        assert a.keys() == b.keys()
+        for key, value in b.items():
+            if isinstance(value, float) and not isinstance(value, bool):
+                assert a[key] == pytest.approx(value, rel=1e-2, abs=0.01), key
+            else:
+                assert a[key] == value, key
 
 
 def test_experiment2_reduced(cb):
