@@ -281,7 +281,7 @@ class ShadowProgram:
                 args[slot] = p.value  # a fixed non-numeric or nested value (string, bool, demonstration)
             else:
                 args[slot] = None
-        tcp = None if state is None else self.ctx.robot.tcp_pose(state.q)
+        tcp = None if state is None or not b.computed else self.ctx.robot.tcp_pose(state.q)
         for slot, spec in b.computed.items():
             args[slot] = evaluate(spec, lambda p: self._pose_value(p, values), self.ctx.tensor, tcp)
         for slot, value in list(args.items()):
