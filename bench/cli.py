@@ -6,7 +6,9 @@ in a new process (after one warm-up run that fills the Lark parser cache); the m
 printed, and a final JSON line holds every median plus whether torch or trimesh was imported
 (checked in a separate process that runs the same command in-process).
 
-Run: .venv/bin/python bench/cli.py [--repeats R]
+Run: .venv/bin/python bench/cli.py [--repeats R] [--smoke]
+
+``--smoke``: one timed run per command (the test suite's run, seconds).
 """
 from __future__ import annotations
 
@@ -60,14 +62,16 @@ def _heavy(args: list[str]) -> list[str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=None, help="timed runs per command (default 5, smoke 1)")
+    ap.add_argument("--smoke", action="store_true", help="one timed run per command (seconds)")
     args = ap.parse_args()
+    repeats = args.repeats or (1 if args.smoke else 5)
     env_note = f"python {sys.version.split()[0]}, {os.cpu_count()} cpus"
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, argv in commands(Path(tmp)).items():
             _time(argv)                                   # warm-up: Lark cache, file system cache
-            times = [_time(argv) for _ in range(args.repeats)]
+            times = [_time(argv) for _ in range(repeats)]
             heavy = _heavy(argv)
             results[name] = {"median_s": round(statistics.median(times), 3), "min_s": round(min(times), 3),
                              "imports": heavy}

@@ -11,9 +11,10 @@
    wine glass to the 4 targets, seed = target index: success, placing error (where the object's
    rim centre ends up against where it should rest) and the placing force's peak.
 
-Prints the figures and ends with one JSON line.
+Prints the figures and ends with one JSON line. ``--smoke`` (the test suite's run, seconds): one
+seed, 500 raw steps, one model build, the cup to target 0 only.
 
-    .venv-test/bin/python bench/mujoco_executor.py [--seeds N]
+    .venv-test/bin/python bench/mujoco_executor.py [--seeds N] [--smoke]
 """
 from __future__ import annotations
 
@@ -41,22 +42,23 @@ PROGRAM = ROOT / "bench" / "experiments" / "data" / "engine_block.spi"
 SCENE = ROOT / "examples" / "scenes" / "engine_block.toml"
 
 
-def place_into_cupboard() -> list[dict]:
+def place_into_cupboard(objects: tuple[str, ...], targets: int) -> list[dict]:
     from spidp.planner.lie import vec_to_pose
     robot = Robot.ur5(elbow_limit=ELBOW_LIMIT).with_tcp(vec_to_pose(torch.tensor(cupboard.TCP, dtype=torch.float64)))
     scene = load_scene(cupboard.SCENE)
     out = []
-    for obj in ("cup", "wine_glass"):
-        for t in range(len(cupboard.TARGETS)):
+    for obj in objects:
+        for t in range(targets):
             ps = cupboard.poses_for(obj, t)
             text = cupboard.PROGRAM.format(
                 object=obj, target=t, tcp=cupboard.fmt(cupboard.TCP), pre_grasp=cupboard.fmt(ps["pre_grasp"]),
                 grasp=cupboard.fmt(ps["grasp"]), pre_place=cupboard.fmt(ps["pre_place"]), pre_place_note="",
-                place=cupboard.fmt(ps["place"]), retreat=cupboard.fmt(ps["retreat"]), waypoints=16)
+                place=cupboard.fmt(ps["place"]), retreat=cupboard.fmt(ps["retreat"]), demo="demo.csv", waypoints=16,
+                force=cupboard.PLACE_FORCE, speed=cupboard.PLACE_SPEED)
             text = text.replace(', demonstration="demo.csv", waypoints=16', ", planned=false")
             prog = frontend_for("cupboard.spi").parse(text, "cupboard.spi")
             task = dict(scene.meta.get("task", {}), object=obj, object_position=[*cupboard.PICK, 0.0])
-            q0 = tuple(cupboard.start_joints(robot, ps["pre_grasp"]).tolist())
+            q0 = tuple(cupboard.start_joints(ps["pre_grasp"]))
             t0 = time.perf_counter()
             ex = execute_mujoco(prog, scene, task, seed=t, robot=robot, start_q=q0)
             wall = time.perf_counter() - t0
@@ -67,14 +69,18 @@ def place_into_cupboard() -> list[dict]:
                    "peak_force_n": round(float(ex.force[ex.statement == place, 2].max()), 2)}
             out.append(row)
             print(f"{obj} -> target {t}: success {row['success']}, placing error {row['placing_error_mm']:.2f} mm, "
-                  f"peak placing force {row['peak_force_n']:.1f} N (8 N commanded at 0.05 m/s), {wall:.2f} s wall")
+                  f"peak placing force {row['peak_force_n']:.1f} N ({cupboard.PLACE_FORCE:g} N commanded at {cupboard.PLACE_SPEED:g} m/s), {wall:.2f} s wall")
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seeds", type=int, default=None, help="engine-block runs (default 5, smoke 1)")
+    ap.add_argument("--smoke", action="store_true", help="one seed, 500 raw steps, one build, one placing (seconds)")
     args = ap.parse_args()
+    seeds = args.seeds or (1 if args.smoke else 5)
+    steps, builds = (500, 1) if args.smoke else (5000, 3)
+    objects, targets = (("cup",), 1) if args.smoke else (("cup", "wine_glass"), len(cupboard.TARGETS))
     prog = frontend_for(str(PROGRAM)).parse(PROGRAM.read_text(), str(PROGRAM))
     tcp = torch.eye(4, dtype=torch.float64)
     tcp[2, 3] = 0.10
@@ -83,7 +89,7 @@ def main() -> None:
     cfg = ExecutorConfig(stop_on_failure=False)
     execute_mujoco(prog, scene, None, seed=0, robot=robot, config=cfg)      # warm up (imports, mesh check)
     rows = []
-    for seed in range(args.seeds):
+    for seed in range(seeds):
         t0 = time.perf_counter()
         mx = execute_mujoco(prog, scene, None, seed=seed, robot=robot, config=cfg)
         t1 = time.perf_counter()
@@ -126,16 +132,15 @@ def main() -> None:
     q0 = q_above
     w = MujocoWorld(robot, q0, scene, dict(scene.meta["task"]), seed=0)
     import mujoco
-    n = 5000
     t0 = time.perf_counter()
-    for _ in range(n):
+    for _ in range(steps):
         mujoco.mj_step(w.m, w.d)
-    raw = (time.perf_counter() - t0) / (n * w.m.opt.timestep)
+    raw = (time.perf_counter() - t0) / (steps * w.m.opt.timestep)
     t0 = time.perf_counter()
-    for _ in range(3):
+    for _ in range(builds):
         MujocoWorld(robot, q0, scene, dict(scene.meta["task"]), seed=1)
-    build = (time.perf_counter() - t0) / 3
-    placing = place_into_cupboard()
+    build = (time.perf_counter() - t0) / builds
+    placing = place_into_cupboard(objects, targets)
     med = {k: statistics.median(r[k] for r in rows) for k in ("mujoco_s", "kinematic_s", "simulated_s")}
     per_sim = statistics.median(r["mujoco_s"] / r["simulated_s"] for r in rows)
     holes = [h["name"] for h in scene.meta["task"]["hole"]]

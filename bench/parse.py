@@ -4,7 +4,9 @@ Generates a deterministic 3000-line e-Series export (waypoint globals, labelled 
 I/O, force nodes), then times ``parse`` and a no-op re-emit that splices every number's own
 text back at its span. Prints the figures and ends with one JSON line.
 
-Run: .venv/bin/python bench/parse.py [--lines N] [--repeats R]
+Run: .venv/bin/python bench/parse.py [--lines N] [--repeats R] [--smoke]
+
+``--smoke``: 200 lines, one repeat (the test suite's run, under a second).
 """
 from __future__ import annotations
 
@@ -73,14 +75,17 @@ def re_emit(program: ir.Program) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--lines", type=int, default=3000)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--lines", type=int, default=None, help="program length (default 3000, smoke 200)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed runs, best taken (default 5, smoke 1)")
+    ap.add_argument("--smoke", action="store_true", help="200 lines, one repeat (under a second)")
     args = ap.parse_args()
-    text = generate_program(args.lines)
+    lines = args.lines or (200 if args.smoke else 3000)
+    repeats = args.repeats or (1 if args.smoke else 5)
+    text = generate_program(lines)
     n_lines = text.count("\n")
     parse(text)  # build the parser outside the timing
     parse_times, emit_times = [], []
-    for _ in range(args.repeats):
+    for _ in range(repeats):
         t0 = time.perf_counter()
         program = parse(text, "bench.script")
         t1 = time.perf_counter()
@@ -93,7 +98,7 @@ def main() -> None:
     parse_s, emit_s = min(parse_times), min(emit_times)
     total = parse_s + emit_s
     n_numbers = sum(isinstance(n, ir.Number) for n in program.walk())
-    print(f"{n_lines} lines, {len(text)} chars, {n_numbers} numbers; best of {args.repeats}")
+    print(f"{n_lines} lines, {len(text)} chars, {n_numbers} numbers; best of {repeats}")
     print(f"parse {parse_s * 1e3:.1f} ms, re-emit {emit_s * 1e3:.1f} ms, total {total * 1e3:.1f} ms, "
           f"{n_lines / total:,.0f} lines/s")
     print(json.dumps({"lines": n_lines, "parse_s": round(parse_s, 4), "emit_s": round(emit_s, 4),

@@ -1,7 +1,8 @@
 """Time a UR arm's kinematics (fused FK vs pytorch-kinematics, Jacobians) and IK convergence.
 
-Usage: python bench/robot.py [--robot NAME]  (default ur5; float64, CPU unless --device cuda).
-Prints figures, then a JSON line (naming the robot when --robot is given).
+Usage: python bench/robot.py [--robot NAME] [--smoke]  (default ur5; float64, CPU unless --device cuda).
+Prints figures, then a JSON line (naming the robot when --robot is given). ``--smoke``: batch 32
+only, 5 calls per timing, 20 IK targets, 2 single targets (the test suite's run, seconds).
 """
 from __future__ import annotations
 
@@ -46,24 +47,25 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (small ops stall on more)")
     ap.add_argument("--robot", default=None, help="UR model (default ur5)")
+    ap.add_argument("--smoke", action="store_true", help="batch 32, 5 calls per timing, 20 IK targets (seconds)")
     args = ap.parse_args()
+    batches, reps, n, n_single = ((32,), 5, 20, 2) if args.smoke else ((32, 512), 50, 200, 8)
     torch.set_num_threads(args.threads)
     robot = Robot.ur(args.robot or "ur5").to(device=args.device)
     chain = robot.chain.to(dtype=torch.float64, device=args.device)
     cup = Attachment.cup().to(device=args.device)
     g = torch.Generator().manual_seed(0)
     out: dict[str, float] = {}
-    for batch in (32, 512):
+    for batch in batches:
         q = ((torch.rand(batch, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
-        out[f"fk_ms_b{batch}"] = per_call_ms(lambda: robot.fk(q))
-        out[f"pk_fk_ms_b{batch}"] = per_call_ms(lambda: chain.forward_kinematics(q, end_only=False))
-        out[f"tcp_jacobian_ms_b{batch}"] = per_call_ms(lambda: robot.tcp_jacobian(q))
-        out[f"sphere_jacobian_ms_b{batch}"] = per_call_ms(lambda: robot.sphere_jacobian(q, cup))
+        out[f"fk_ms_b{batch}"] = per_call_ms(lambda: robot.fk(q), reps)
+        out[f"pk_fk_ms_b{batch}"] = per_call_ms(lambda: chain.forward_kinematics(q, end_only=False), reps)
+        out[f"tcp_jacobian_ms_b{batch}"] = per_call_ms(lambda: robot.tcp_jacobian(q), reps)
+        out[f"sphere_jacobian_ms_b{batch}"] = per_call_ms(lambda: robot.sphere_jacobian(q, cup), reps)
         print(f"batch {batch:4d}: fk {out[f'fk_ms_b{batch}']:.3f} ms (pytorch-kinematics all frames "
               f"{out[f'pk_fk_ms_b{batch}']:.3f} ms), tcp_jacobian {out[f'tcp_jacobian_ms_b{batch}']:.3f} ms, "
               f"sphere_jacobian ({robot.n_spheres}+{cup.radii.numel()} spheres) "
               f"{out[f'sphere_jacobian_ms_b{batch}']:.3f} ms")
-    n = 200
     q_true = ((torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
     target = robot.tcp_pose(q_true)
     seeds = ((torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
@@ -75,10 +77,10 @@ def main() -> None:
     t2 = time.perf_counter()
     out["ik_rate_random_seed"] = ok1.double().mean().item()
     out["ik_rate_random_seed_plus4"] = ok5.double().mean().item()
-    out["ik_ms_200_targets"] = 1000 * (t1 - t0)
-    out["ik_ms_200_targets_5_seeds"] = 1000 * (t2 - t1)
+    out[f"ik_ms_{n}_targets"] = 1000 * (t1 - t0)
+    out[f"ik_ms_{n}_targets_5_seeds"] = 1000 * (t2 - t1)
     singles = {"one_seed": [], "16_random_seeds": []}
-    for _ in range(8):   # one target at a time, as the planner and the skills call it
+    for _ in range(n_single):   # one target at a time, as the planner and the skills call it
         tgt = robot.tcp_pose(((torch.rand(6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device))
         seed = ((torch.rand(6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
         for key, extra in (("one_seed", 0), ("16_random_seeds", 16)):
@@ -87,12 +89,12 @@ def main() -> None:
             singles[key].append(1000 * (time.perf_counter() - t0))
     for key, v in singles.items():
         out[f"ik_ms_single_target_{key}_median"] = statistics.median(v)
-    print(f"IK, one target at a time (median of 8): one seed {out['ik_ms_single_target_one_seed_median']:.1f} ms, "
+    print(f"IK, one target at a time (median of {n_single}): one seed {out['ik_ms_single_target_one_seed_median']:.1f} ms, "
           f"16 random seeds {out['ik_ms_single_target_16_random_seeds_median']:.1f} ms "
           f"(closed-form UR seeds: {getattr(robot, 'analytic_dh', None) is not None})")
     print(f"IK, {n} random targets from one random seed each: {100 * out['ik_rate_random_seed']:.1f} % converged "
-          f"({out['ik_ms_200_targets']:.0f} ms); with 4 extra random seeds: "
-          f"{100 * out['ik_rate_random_seed_plus4']:.1f} % ({out['ik_ms_200_targets_5_seeds']:.0f} ms)")
+          f"({out[f'ik_ms_{n}_targets']:.0f} ms); with 4 extra random seeds: "
+          f"{100 * out['ik_rate_random_seed_plus4']:.1f} % ({out[f'ik_ms_{n}_targets_5_seeds']:.0f} ms)")
     named = {"robot": robot.name} if args.robot is not None else {}
     print(json.dumps({"bench": "robot", **named, "device": args.device, "threads": args.threads, **out}))
 
