@@ -1,7 +1,9 @@
 """SDF lookup benchmark: accuracy and speed of the two lookup methods, plus exact-checker speed.
 
-Run: .venv/bin/python bench/sdf.py [--resolution 0.01] [--repeats 50] [--device cpu]
-Prints a table and, last, one JSON line with every figure.
+Run: .venv/bin/python bench/sdf.py [--resolution 0.01] [--repeats 50] [--device cpu] [--smoke]
+Prints a table and, last, one JSON line with every figure. ``--smoke`` (the test suite's run,
+seconds): a 5 cm primitive grid, 2000 accuracy points, one query shape, 2 repeats, one build of
+one example scene, the checker on 8 configurations and 4 lines once.
 """
 from __future__ import annotations
 
@@ -80,10 +82,10 @@ def timed(fn, repeats: int, device: torch.device) -> float:
     return (time.perf_counter() - t) / repeats * 1e3
 
 
-def speed(sdf: SDF, repeats: int, device: torch.device) -> dict:
+def speed(sdf: SDF, repeats: int, device: torch.device, shapes=((32, 60), (16, 32, 60))) -> dict:
     out = {}
     gen = torch.Generator().manual_seed(0)
-    for shape in ((32, 60), (16, 32, 60)):
+    for shape in shapes:
         base = (torch.rand(shape + (3,), generator=gen, dtype=torch.float64) * torch.tensor([1.6, 1.6, 1.0], dtype=torch.float64)
                 + torch.tensor([-0.8, -0.8, 0.0], dtype=torch.float64)).to(device)
         for dtype in (torch.float64, torch.float32):
@@ -106,7 +108,7 @@ def speed(sdf: SDF, repeats: int, device: torch.device) -> dict:
     return out
 
 
-def checker_speed(repeats: int = 3) -> dict:
+def checker_speed(repeats: int = 3, configs: int = 40, lines: int = 20) -> dict:
     scene = load_scene(ROOT / "examples" / "scenes" / "engine_block.toml")
     block = scene.obstacle("engine_block")
     p = np.random.default_rng(1).normal(block.pose_np[:3, 3], 0.2, size=(4000, 3))
@@ -118,18 +120,18 @@ def checker_speed(repeats: int = 3) -> dict:
     lo = torch.tensor([-math.pi, -2.6, -2.6, -math.pi, -math.pi, -math.pi], dtype=torch.float64)
     hi = torch.tensor([math.pi, -0.5, 2.6, math.pi, math.pi, math.pi], dtype=torch.float64)
     g = torch.Generator().manual_seed(1)
-    qs = [lo + torch.rand(6, generator=g, dtype=torch.float64) * (hi - lo) for _ in range(80)]
+    qs = [lo + torch.rand(6, generator=g, dtype=torch.float64) * (hi - lo) for _ in range(configs + 2 * lines)]
     runs = []
     for _ in range(repeats):
         t = time.perf_counter()
-        for q in qs[:40]:
+        for q in qs[:configs]:
             check_trajectory(robot, scene, q[None])
-        for a, b in zip(qs[40:60], qs[60:80]):
+        for a, b in zip(qs[configs:configs + lines], qs[configs + lines:]):
             check_trajectory(robot, scene, torch.stack((a, b)), max_joint_step=0.02)
         runs.append(time.perf_counter() - t)
     return {"mesh_points": len(p), "mesh_faces": len(block.mesh.faces), "mesh_exact_ms": mesh_ms,
             "mesh_us_per_point": mesh_ms * 1e3 / len(p),
-            "check_40_configs_20_lines_s_median": statistics.median(runs), "check_repeats": repeats}
+            f"check_{configs}_configs_{lines}_lines_s_median": statistics.median(runs), "check_repeats": repeats}
 
 
 def build_figures(scene: Scene) -> dict:
@@ -156,24 +158,30 @@ def build_figures(scene: Scene) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--resolution", type=float, default=0.01)
-    ap.add_argument("--repeats", type=int, default=50)
+    ap.add_argument("--resolution", type=float, default=None, help="primitive grid (default 0.01 m, smoke 0.05)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed queries (default 50, smoke 2)")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--build-repeats", type=int, default=3, help="builds per example scene (medians)")
+    ap.add_argument("--build-repeats", type=int, default=None, help="builds per example scene (medians; default 3, smoke 1)")
+    ap.add_argument("--smoke", action="store_true", help="small grid, few points and repeats, one example scene (seconds)")
     args = ap.parse_args()
+    args.resolution = args.resolution or (0.05 if args.smoke else 0.01)
+    args.repeats = args.repeats or (2 if args.smoke else 50)
+    args.build_repeats = args.build_repeats or (1 if args.smoke else 3)
+    scenes = ("table_cupboard",) if args.smoke else ("table_cupboard", "engine_block", "cluttered_cell")
+    points, shapes, checks = (2000, ((32, 60),), (1, 8, 4)) if args.smoke else (20000, ((32, 60), (16, 32, 60)), (3, 40, 20))
     device = torch.device(args.device)
     scene = primitive_scene(args.resolution)
     t = time.perf_counter()
     sdf = SDF.build(scene, use_cache=False)
     build_s = time.perf_counter() - t
     build = {"primitive_grid_shape": list(sdf.static.shape), "primitive_build_s": build_s}
-    for name in ("table_cupboard", "engine_block", "cluttered_cell"):
+    for name in scenes:
         s = load_scene(ROOT / "examples" / "scenes" / f"{name}.toml")
         runs = [build_figures(s) for _ in range(args.build_repeats)]
         build[name] = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-    acc = accuracy(scene, sdf)
-    spd = speed(sdf, args.repeats, device)
-    chk = checker_speed()
+    acc = accuracy(scene, sdf, points)
+    spd = speed(sdf, args.repeats, device, shapes)
+    chk = checker_speed(*checks)
     print(f"grid {sdf.static.shape} at {args.resolution} m, built in {build_s:.2f} s; device {device}")
     for m, a in acc.items():
         print(f"{m:11s} accuracy on {a['n_points']} points within 10 cm: |d err| mean {a['dist_err_mean_mm']:.3f} mm"
@@ -182,8 +190,8 @@ def main() -> None:
     for k, v in spd.items():
         print(f"{k:32s} forward {v['forward_ms']:7.3f} ms   forward+backward {v['forward_backward_ms']:7.3f} ms")
     print(f"exact mesh distance: {chk['mesh_points']} points x {chk['mesh_faces']} faces in {chk['mesh_exact_ms']:.1f} ms")
-    print(f"check_trajectory, engine_block, 40 configurations + 20 straight lines: "
-          f"{chk['check_40_configs_20_lines_s_median']:.2f} s (median of {chk['check_repeats']})")
+    print(f"check_trajectory, engine_block, {checks[1]} configurations + {checks[2]} straight lines: "
+          f"{chk[f'check_{checks[1]}_configs_{checks[2]}_lines_s_median']:.2f} s (median of {chk['check_repeats']})")
     for k, v in build.items():
         if isinstance(v, dict):
             print(f"build {k} (median of {args.build_repeats}): {v['build_s']:.2f} s, traced peak "
