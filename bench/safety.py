@@ -20,10 +20,12 @@ tools and the standard objects: the largest amount by which it lies below FCL's 
 Targets: false_free = 0, success >= 99 % at the default waypoint count (issue 8); certification
 under 50 ms per motion (median), exact gap <= 1 mm, none above FCL (issue 15).
 
-Prints a row per kind, the exact-body figures and a final JSON line.
+Prints a row per kind, the exact-body figures and a final JSON line. ``--smoke`` (the test
+suite's run, seconds): one problem per kind, examples/peg_in_hole.script's output check at one
+iteration, the exact bodies of the first two arms on two configurations each.
 
-    .venv/bin/python bench/safety.py [--quick] [--per-kind N] [--seed S] [--waypoints N] [--exact-configs N]
-        [--example-iterations N]
+    .venv/bin/python bench/safety.py [--quick] [--smoke] [--per-kind N] [--seed S] [--waypoints N]
+        [--exact-configs N] [--example-iterations N]
 """
 from __future__ import annotations
 
@@ -204,7 +206,7 @@ EXAMPLES = [("ur5e_pick_place.script", "ur5e_pick_place.script.toml"), ("peg_in_
             ("pick_and_place.spi", "pick_and_place.toml"), ("peg_in_hole.spi", "peg_in_hole.toml")]
 
 
-def example_checks(iterations: int) -> list[float]:
+def example_checks(iterations: int, examples: list[tuple[str, str]] = EXAMPLES) -> list[float]:
     """ms of each certification in the output check of the shipped examples (each transpiled with
     ``iterations`` optimizer iterations; the check runs each motion of the output through
     ``certify_path``, timed here one call at a time)."""
@@ -220,7 +222,7 @@ def example_checks(iterations: int) -> list[float]:
 
     output_check.certify_path = timed
     try:
-        for program, config in EXAMPLES:
+        for program, config in examples:
             job = load_job(ROOT / "examples" / program, JobOptions(config=str(ROOT / "examples" / config),
                                                                   iterations=iterations, write_program=False))
             job.optimize()
@@ -242,13 +244,13 @@ def _mesh_tool() -> Tool:
     return Tool(shapes, cone, name="mesh tool")
 
 
-def exact_gap(n_configs: int, seed: int) -> dict:
+def exact_gap(n_configs: int, seed: int, cases: list[tuple[str, str, str | None]] = EXACT_CASES) -> dict:
     """Clearance against the FCL reference per (part, obstacle) on random configurations (half
     of them with the tool pointing down at the obstacles): the largest FCL - ours where FCL finds
     them apart, and the counts of pairs above FCL (beyond 1e-9 m) and of collisions missed."""
     rng = np.random.default_rng(seed)
     worst, above, missed, pairs = 0.0, 0, 0, 0
-    for model, tool_kind, held_kind in EXACT_CASES:
+    for model, tool_kind, held_kind in cases:
         tcp = torch.eye(4, dtype=torch.float64)
         tcp[2, 3] = 0.15
         tool = {"gripper": lambda: Tool.preset("parallel_gripper"), "mesh": _mesh_tool,
@@ -264,7 +266,7 @@ def exact_gap(n_configs: int, seed: int) -> dict:
                               mesh=load_scene(ROOT / "examples" / "scenes" / "engine_block.toml").obstacle("engine_block").mesh),
                      Obstacle("floor", "plane", make_pose((0.0, 0.0, -0.02)))]
         q = []
-        while len(q) < n_configs // len(EXACT_CASES):
+        while len(q) < n_configs // len(cases):
             if len(q) % 2:
                 q.append(rng.uniform(-math.pi, math.pi, 6) * [1, 0.5, 0.8, 1, 1, 1] + [0, -1.2, 0, 0, 0, 0])
                 continue
@@ -302,13 +304,19 @@ def _stats(ms: list[float]) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="2 problems per kind")
+    ap.add_argument("--smoke", action="store_true",
+                    help="1 problem per kind, one example at 1 iteration, 2 arms x 2 exact configurations (seconds)")
     ap.add_argument("--per-kind", type=int, default=12, help="problems per kind (5 kinds)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--waypoints", type=int, default=32, help="planner waypoints (the default is 32)")
     ap.add_argument("--exact-configs", type=int, default=240, help="random configurations for the exact-body check")
     ap.add_argument("--example-iterations", type=int, default=2, help="optimizer iterations per shipped example")
     args = ap.parse_args()
-    per_kind = 2 if args.quick else args.per_kind
+    per_kind = 1 if args.smoke else 2 if args.quick else args.per_kind
+    examples = [e for e in EXAMPLES if e[0] == "peg_in_hole.script"] if args.smoke else EXAMPLES
+    cases = EXACT_CASES[:2] if args.smoke else EXACT_CASES
+    exact_configs = 4 if args.smoke else 60 if args.quick else args.exact_configs
+    example_iterations = 1 if args.smoke else args.example_iterations
     torch.set_num_threads(1)
     config = PlannerConfig()
     with tempfile.TemporaryDirectory(prefix="spidp-safety-sdf-") as tmp, cpu_threads(1):
@@ -324,9 +332,9 @@ def main() -> None:
     if failures:
         print("not certified free or goal missed:", "; ".join(failures))
     plan_ms = _stats([r["certify_ms"] for r in rows])
-    examples_ms = example_checks(args.example_iterations)
+    examples_ms = example_checks(example_iterations, examples)
     example_stats = _stats(examples_ms)
-    exact = exact_gap(60 if args.quick else args.exact_configs, args.seed)
+    exact = exact_gap(exact_configs, args.seed, cases)
     print(f"certification per motion: plans median {plan_ms[0]} ms, p90 {plan_ms[1]} ms ({len(rows)}); "
           f"shipped examples' output checks median {example_stats[0]} ms, p90 {example_stats[1]} ms ({len(examples_ms)})")
     print(f"exact bodies vs FCL ({exact['pairs']} pairs): at most {exact['exact_gap_mm_max']} mm below, "
