@@ -11,7 +11,8 @@ time, and measured alone too). Before either, every scene's SDF is built into th
 (``spidp.app.scale.prebuild_scenes``), so both read it the same way. ``--repeats R`` alternates
 the two R times and reports medians. The results of the two runs are compared (same objective
 for every program). It takes minutes; there is no quick mode (tests/test_scale.py checks the
-same machinery on tiny programs).
+same machinery on tiny programs). ``--smoke`` is the test suite's run (seconds, Ray included):
+the two one-move programs of bench/data/scale/ (no scene) at two iterations.
 
 Peak memory: the serial run's is this process's peak resident set (``ru_maxrss``) after it; a
 Ray worker's is its own peak, from each outcome. This process's CPU seconds per wall second are
@@ -22,7 +23,7 @@ After each Ray run the same batch runs in ``--workers`` plain Python processes a
 (``plain_processes``): the speed-up this machine gives two busy processes at all, so the Ray
 figure can be read against it.
 
-    .venv/bin/python bench/scale.py [--iterations N] [--repeats R] [--workers N]
+    .venv/bin/python bench/scale.py [--iterations N] [--repeats R] [--workers N] [--smoke]
 """
 from __future__ import annotations
 
@@ -35,9 +36,12 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "bench" / "data" / "scale"   # the smoke batch: two one-move programs, no scene
 
 
-def batch_programs() -> list[Path]:
+def batch_programs(smoke: bool = False) -> list[Path]:
+    if smoke:
+        return sorted(SMOKE.glob("*.script"))
     sys.path.insert(0, str(ROOT / "bench"))
     import tuning   # bench/tuning.py: the shipped programs and the held-out variants
 
@@ -83,13 +87,13 @@ def run(paths: list[Path], jobs: int, iterations: int | None) -> dict:
             "load_before": load, "load_after": os.getloadavg()[0]}
 
 
-def plain_processes(paths: list[Path], workers: int, iterations: int | None) -> float:
+def plain_processes(paths: list[Path], workers: int, iterations: int | None, smoke: bool = False) -> float:
     """Wall time of ``workers`` independent Python processes (no Ray), process i running every
     workers-th program serially: what this machine gives two busy processes, the ceiling for
     any scheduler (their start, imports included, is in the time as Ray's is)."""
     import subprocess
 
-    extra = [] if iterations is None else ["--iterations", str(iterations)]
+    extra = ([] if iterations is None else ["--iterations", str(iterations)]) + (["--smoke"] if smoke else [])
     t0 = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, __file__, "--part", f"{i}/{workers}", *extra]) for i in range(workers)]
     if any(p.wait() for p in procs):
@@ -97,14 +101,14 @@ def plain_processes(paths: list[Path], workers: int, iterations: int | None) -> 
     return time.perf_counter() - t0
 
 
-def run_part(part: str, iterations: int | None) -> None:
+def run_part(part: str, iterations: int | None, smoke: bool = False) -> None:
     """``--part I/N``: programs I, I+N, ... in this process (``plain_processes``)."""
     from spidp.app import batch
     from spidp.app.job import JobOptions
 
     i, n = (int(x) for x in part.split("/"))
     base = JobOptions(iterations=iterations, write_program=False)
-    batch.run_serial(batch_programs()[i::n], lambda p: batch.options_for(p, base, several=True), False,
+    batch.run_serial(batch_programs(smoke)[i::n], lambda p: batch.options_for(p, base, several=True), False,
                      lambda o: None)
 
 
@@ -122,11 +126,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--iterations", type=int, default=None, help="SPI-DP iterations per program (default: each program's config)")
     ap.add_argument("--repeats", type=int, default=1, help="alternate serial and Ray runs R times (medians)")
     ap.add_argument("--workers", type=int, default=2, help="Ray workers of the parallel run (default 2)")
+    ap.add_argument("--smoke", action="store_true", help="two one-move programs at two iterations (seconds)")
     ap.add_argument("--part", default=None, help=argparse.SUPPRESS)   # one plain process's share
     args = ap.parse_args(argv)
-    iterations = args.iterations
+    iterations = args.iterations if args.iterations is not None or not args.smoke else 2
     if args.part:
-        run_part(args.part, iterations)
+        run_part(args.part, iterations, args.smoke)
         return {}
 
     import torch  # noqa: F401  (imported before timing, as both runs need it)
@@ -135,7 +140,7 @@ def main(argv=None) -> dict:
     from spidp.app.job import JobOptions
     from spidp.app.scale import prebuild_scenes
 
-    paths = batch_programs()
+    paths = batch_programs(args.smoke)
     prebuild_scenes(paths, lambda p: batch.options_for(p, JobOptions(), several=True))
     overhead = ray_start_stop(args.workers)
     runs: dict[int, list[dict]] = {1: [], args.workers: []}
@@ -145,7 +150,7 @@ def main(argv=None) -> dict:
             r = run(paths, jobs, iterations)
             runs[jobs].append(r)
             if jobs == args.workers:
-                plain.append(plain_processes(paths, args.workers, iterations))
+                plain.append(plain_processes(paths, args.workers, iterations, args.smoke))
                 print(f"{args.workers} plain processes (no Ray): {plain[-1]:.1f} s")
             print(f"--jobs {jobs}: {len(paths)} programs in {r['wall_s']:.1f} s = "
                   f"{r['programs_per_minute']:.2f} programs/min, peak {r['peak_rss_mb_per_worker']:.0f} MB "
