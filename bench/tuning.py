@@ -13,10 +13,11 @@
    the held-out variants (which the search never saw).
 
 Every job is ``spidp.app.batch.transpile_one`` through ``spidp.app.tune.evaluate`` (Ray tasks
-with ``--jobs N``). Writes docs/tuning.md (unless --no-doc or --quick) and ends with one JSON
-line.
+with ``--jobs N``). Writes docs/tuning.md (unless --no-doc, --quick or --smoke) and ends with one
+JSON line. ``--smoke`` is the test suite's run (seconds, no Ray): examples/peg_in_hole.script, the
+defaults and one lr, one trial, one iteration, its shifted variant held out.
 
-    .venv/bin/python bench/tuning.py [--quick] [--jobs N] [--iterations N] [--trials K] [--seed S]
+    .venv/bin/python bench/tuning.py [--quick] [--smoke] [--jobs N] [--iterations N] [--trials K] [--seed S]
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ import json
 import os
 import shlex
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -92,15 +94,15 @@ def _write_if_changed(path: Path, text: str) -> None:
         path.write_text(text, encoding="utf-8")
 
 
-def variants() -> list[tuple[Path, str]]:
-    """Write the held-out variants (idempotent) and return them with how each was made."""
+def variants(folder: Path = VARIANTS) -> list[tuple[Path, str]]:
+    """Write the held-out variants into ``folder`` (idempotent) and return them with how each was made."""
     from spidp.app.batch import config_for
     from spidp.app.api import load_job
     from spidp.app.job import JobOptions
     from spidp.app.result import rounded
     from spidp.emit.writer import render
 
-    VARIANTS.mkdir(parents=True, exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     out: list[tuple[Path, str]] = []
     import numpy as np
     job = load_job(ENGINE, JobOptions(config=config_for(ENGINE), iterations=0, write_program=False))
@@ -110,7 +112,7 @@ def variants() -> list[tuple[Path, str]]:
         for p in job.free:
             lo, hi = p.bounds
             values[p.name] = rounded([a + (b - a) * rng.random() if b > a else a for a, b in zip(lo, hi)], p.bounds)
-        target = VARIANTS / f"engine_block_s{seed}.spi"
+        target = folder / f"engine_block_s{seed}.spi"
         _write_if_changed(target, render(job.program, job.params, values))
         _config_copy(ENGINE, target)
         out.append((target, f"engine block, initial values uniform in the bounds, default_rng({seed})"))
@@ -128,8 +130,8 @@ def variants() -> list[tuple[Path, str]]:
             text = text.replace(*MOVED_TEXT[name])
         demo = "pick_and_place_demo.csv"
         if f'"{demo}"' in text:   # the demonstration is found next to the program: point back to it
-            text = text.replace(f'"{demo}"', f'"{os.path.relpath(EXAMPLES / demo, VARIANTS)}"')
-        target = VARIANTS / variant
+            text = text.replace(f'"{demo}"', f'"{os.path.relpath(EXAMPLES / demo, folder)}"')
+        target = folder / variant
         _write_if_changed(target, text)
         _config_copy(program, target)
         out.append((target, f"{name}, {what}"))
@@ -327,30 +329,50 @@ def code_revision() -> str:
     return head + (" with uncommitted changes" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
+def shown(path: Path) -> str:
+    """``path`` relative to the repository root, or as it is outside it (the smoke run's variants)."""
+    path = path.resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
                     help="2 programs, the lr sweep only, 2 trials, 3 iterations, 1 held-out variant; no doc")
-    ap.add_argument("--jobs", type=int, default=2, help="Ray workers (default 2; 1: in this process)")
-    ap.add_argument("--iterations", type=int, default=None, help="SPI-DP iterations (default 30, --quick 3)")
-    ap.add_argument("--trials", type=int, default=None, help="spidp-tune trials (default 8, --quick 2)")
+    ap.add_argument("--smoke", action="store_true",
+                    help="1 program, the defaults and one lr, 1 trial, 1 iteration, 1 held-out variant, no Ray; no doc")
+    ap.add_argument("--jobs", type=int, default=None, help="Ray workers (default 2, --smoke 1; 1: in this process)")
+    ap.add_argument("--iterations", type=int, default=None, help="SPI-DP iterations (default 30, --quick 3, --smoke 1)")
+    ap.add_argument("--trials", type=int, default=None, help="spidp-tune trials (default 8, --quick 2, --smoke 1)")
     ap.add_argument("--seed", type=int, default=0, help="spidp-tune seed (default 0)")
     ap.add_argument("--no-doc", action="store_true", help="do not write docs/tuning.md")
     ap.add_argument("--code-rev", default=None,
                     help="the code revision measured, for the doc (default: the checkout's git HEAD)")
     args = ap.parse_args(argv)
-    args.iterations = args.iterations or (3 if args.quick else 30)
-    args.trials = args.trials or (2 if args.quick else 8)
+    args.iterations = args.iterations or (1 if args.smoke else 3 if args.quick else 30)
+    args.trials = args.trials or (1 if args.smoke else 2 if args.quick else 8)
+    args.jobs = args.jobs or (1 if args.smoke else 2)
+    if not args.smoke:
+        return run(args, argv, VARIANTS)
+    with tempfile.TemporaryDirectory(prefix="spidp-tuning-") as tmp:   # the tree's variants stay as they are
+        return run(args, argv, Path(tmp))
 
+
+def run(args: argparse.Namespace, argv, folder: Path) -> dict:
+    """The sweeps, the tuner and the held-out comparison, with the variants written into ``folder``."""
     from spidp.app.tune import evaluate, program_scores, tune
 
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
-    made = dict(variants())
+    made = dict(variants(folder))
     programs = shipped_programs()
     settings = sweep_settings()
     holdout = list(made)
     if args.quick:
         programs, holdout = programs[:2], holdout[:1]
+    if args.smoke:
+        programs = [EXAMPLES / "peg_in_hole.script"]
+        holdout = [folder / SHIFTS["peg_in_hole.script"][0]]
+    if args.quick or args.smoke:
         settings = [s for s in settings if s.label == "defaults" or s.label.startswith("lr=")][:2]
     say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
     say(f"sweeps: {len(settings)} settings x {len(programs)} programs, {args.iterations} iterations")
@@ -365,7 +387,7 @@ def main(argv=None) -> dict:
     print(holdout_table(result, made))
     wall = time.perf_counter() - t0
     loads = (load0, os.getloadavg()[0])
-    if not args.quick and not args.no_doc:
+    if not args.quick and not args.smoke and not args.no_doc:
         command = shlex.join([".venv/bin/python", "bench/tuning.py", *(argv if argv is not None else sys.argv[1:])])
         write_doc(command, args, programs, made, sweep_rows, result, wall, loads,
                   args.code_rev or code_revision())
@@ -376,7 +398,7 @@ def main(argv=None) -> dict:
     for r in summary["tune"]["rungs"] + ([summary["tune"]["holdout"]] if "holdout" in summary["tune"] else []):
         for s in r["settings"]:
             for p in s["programs"]:
-                p["program"] = str(Path(p["program"]).resolve().relative_to(ROOT))
+                p["program"] = shown(Path(p["program"]))
     print(json.dumps(summary))
     return summary
 
