@@ -8,9 +8,11 @@ tree runs its own ``bench/planner.py`` (both print the same JSON keys); the SPI-
 is timed by this tree's ``bench/spidp_iteration.py --iteration-only`` against each tree's
 ``spidp`` (the base commit's own script may not run: issue 16), so only the package differs.
 Prints each figure per round, the medians, head / base, the load average around the runs, and a
-final JSON line.
+final JSON line. ``--smoke`` is the test suite's run (seconds, also in a shallow clone): this tree
+against its own HEAD, one round, the planner on 3 problems of one scene and a batch of 2 (no
+batch-16 figures), one timed iteration without warm-up.
 
-    .venv/bin/python bench/compare_commits.py [--base 2ad86fe] [--rounds 2] [--quick]
+    .venv/bin/python bench/compare_commits.py [--base 2ad86fe] [--rounds 2] [--quick] [--smoke]
                                               [--no-planner] [--no-iteration] [--keep]
 """
 from __future__ import annotations
@@ -38,6 +40,7 @@ PLANNER_FIGURES = {
     "success_rate": ("success_rate",),
     "median_iterations": ("median_iterations",),
 }
+SMOKE_PLANNER_ARGS = ["--quick", "--scenes", "table_cupboard", "--unrolled-per-scene", "1", "--batch", "2"]
 ITERATION_FIGURES = {
     "outer_iteration_s": ("outer_iteration_s",),
     "iteration_forward_s": ("forward_s",),
@@ -47,6 +50,15 @@ ITERATION_FIGURES = {
 
 def git(*args: str, cwd: Path = ROOT) -> str:
     return subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True, text=True).stdout.strip()
+
+
+def revision(commit: str) -> str:
+    """``commit``'s short hash, or a clear stop where this clone does not hold it."""
+    try:
+        return git("rev-parse", "--short", "--verify", f"{commit}^{{commit}}")
+    except subprocess.CalledProcessError:
+        raise SystemExit(f"commit {commit} is not in this clone (not a git checkout, or a shallow clone: "
+                         "git fetch --unshallow; --smoke compares against HEAD)") from None
 
 
 def checkout(commit: str, where: Path) -> Path:
@@ -89,25 +101,30 @@ def pick(data: dict, path: tuple[str, ...]):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--base", default="2ad86fe", help="commit to compare against (default 2ad86fe)")
+    ap.add_argument("--base", default=None, help="commit to compare against (default 2ad86fe, --smoke HEAD)")
     ap.add_argument("--rounds", type=int, default=2, help="runs per side and bench (default 2)")
     ap.add_argument("--quick", action="store_true",
-                    help="smoke settings: bench/planner.py --quick, spidp_iteration --repeats 1, one round")
+                    help="short settings: bench/planner.py --quick, spidp_iteration --repeats 1, one round")
+    ap.add_argument("--smoke", action="store_true",
+                    help="seconds: HEAD against this tree, one round, 3 planner problems, one timed iteration")
     ap.add_argument("--no-planner", action="store_true")
     ap.add_argument("--no-iteration", action="store_true")
     ap.add_argument("--keep", action="store_true", help="keep the base worktree (its path is printed)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per bench process")
     args = ap.parse_args()
-    rounds = 1 if args.quick else args.rounds
-    planner_args = ["--quick"] if args.quick else []
-    iteration_args = ["--iteration-only", "--repeats", "1" if args.quick else "7"]
+    base_commit = args.base or ("HEAD" if args.smoke else "2ad86fe")
+    rounds = 1 if args.quick or args.smoke else args.rounds
+    planner_args = SMOKE_PLANNER_ARGS if args.smoke else ["--quick"] if args.quick else []
+    iteration_args = ["--iteration-only", "--repeats", "1" if args.quick or args.smoke else "7"] + \
+        (["--warmup", "0"] if args.smoke else [])
+    planner_figures = {k: v for k, v in PLANNER_FIGURES.items() if not (args.smoke and k.startswith("batch16"))}
+    base_rev = revision(base_commit)
     head_rev = git("rev-parse", "--short", "HEAD") + ("+dirty" if git("status", "--porcelain", "-uno") else "")
-    base_rev = git("rev-parse", "--short", args.base)
     tmp = Path(tempfile.mkdtemp(prefix="spidp-base-"))
-    base = checkout(args.base, tmp / "tree")
+    base = checkout(base_commit, tmp / "tree")
     results: dict[str, dict[str, list]] = {"base": {}, "head": {}}
     loads: list[float] = [os.getloadavg()[0]]
-    benches = ([] if args.no_planner else [("planner", "bench/planner.py", planner_args, PLANNER_FIGURES, False)]) + \
+    benches = ([] if args.no_planner else [("planner", "bench/planner.py", planner_args, planner_figures, False)]) + \
               ([] if args.no_iteration else [("iteration", "bench/spidp_iteration.py", iteration_args,
                                              ITERATION_FIGURES, True)])
     try:
@@ -140,7 +157,7 @@ def main() -> None:
                         "base_runs": b, "head_runs": h}
         fmt = lambda xs: " ".join(f"{x:.4g}" for x in xs)  # noqa: E731
         print(f"{fig:22s} {fmt(b):>22s} {fmt(h):>22s} {mb:9.4g} {mh:9.4g} {ratio:9.3f}")
-    print(json.dumps({"base": base_rev, "head": head_rev, "rounds": rounds, "quick": args.quick,
+    print(json.dumps({"base": base_rev, "head": head_rev, "rounds": rounds, "quick": args.quick, "smoke": args.smoke,
                       "load_min": round(min(loads), 2), "load_max": round(max(loads), 2), "figures": summary}))
 
 
