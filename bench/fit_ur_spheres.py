@@ -1,7 +1,7 @@
 """Write spidp's UR arm models from UR's description data: a URDF (DH kinematics, limits) and
 collision spheres fitted to the link meshes, per model; then measure them.
 
-Usage: python bench/fit_ur_spheres.py [--data DIR] [--models ur3,ur5e,...] [--out DIR]
+Usage: python bench/fit_ur_spheres.py [--data DIR] [--models ur3,ur5e,...] [--out DIR] [--smoke]
 
 For each model (default: all nine; DIR as in bench/sphere_coverage.py):
 1. the DH parameters that default_kinematics.yaml implies must equal spidp's ``UR_DH`` (UR's
@@ -16,6 +16,9 @@ For each model (default: all nine; DIR as in bench/sphere_coverage.py):
    of sphere_coverage.placement_shifts) and rounded outward; the UR20/UR30 stand-in shapes get
    STAND_IN_MARGIN more on every radius; written to ``<model>_spheres.toml``;
 5. the coverage figures of bench/sphere_coverage.py are printed, then a JSON line.
+
+``--smoke`` (the test suite's run, seconds): the UR5e only (unless --models), a tenth of the
+interior candidates and of the measuring points, written into a temporary folder (unless --out).
 """
 from __future__ import annotations
 
@@ -23,15 +26,16 @@ import argparse
 import json
 import math
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 import trimesh
 
-from sphere_coverage import (CHUNK, LINKS, JOINTS, PLACEMENT_TOLERANCE, ROOT, STAND_IN, Description, coverage,
-                             default_data_dir, frame_error, link_meshes, print_rows, read_description, shifted,
-                             stand_in_scales, surface_cover)
+from sphere_coverage import (CHUNK, LINKS, JOINTS, MEASURE_POINTS, PLACEMENT_TOLERANCE, ROOT, SMOKE_MODEL,
+                             SMOKE_POINTS, STAND_IN, Description, coverage, default_data_dir, frame_error,
+                             link_meshes, print_rows, read_description, shifted, stand_in_scales, surface_cover)
 from spidp.planner.robot import UR_DH, UR_MODELS, Robot, _dh
 from spidp.planner.spheres import SphereSet, dump_sphere_toml, fit_cover, inside_mesh
 
@@ -112,14 +116,14 @@ def _fit_slabs(pts: np.ndarray, cover: np.ndarray, n: int) -> tuple[np.ndarray, 
 
 
 def fit_link(mesh: trimesh.Trimesh, link: str, n: int, margin: float,
-             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+             rng: np.random.Generator, samples: int = SAMPLES) -> tuple[np.ndarray, np.ndarray]:
     """``n`` balls whose union provably holds the mesh surface at every placement shift
     (``spheres.fit_cover`` on ``surface_cover``, with interior samples so that the balls sit
     inside the link), each radius + ``margin``, then rounded outward to the 0.1 mm of the
     sphere file so that the written spheres still hold it."""
     pts, cover = surface_cover(mesh, link)
     lo, hi = mesh.bounds
-    cand = rng.uniform(lo, hi, size=(SAMPLES, 3))
+    cand = rng.uniform(lo, hi, size=(samples, 3))
     inner = shifted(cand[inside_mesh(mesh, cand, chunk=CHUNK)], mesh, link)
     pts, cover = np.concatenate([pts, inner]), np.concatenate([cover, np.zeros(len(inner))])
     c, r = _fit_slabs(pts, cover, n) if link in LONG_LINKS else fit_cover(pts, cover, n)
@@ -127,12 +131,12 @@ def fit_link(mesh: trimesh.Trimesh, link: str, n: int, margin: float,
     return c_round, np.ceil((r + margin + np.linalg.norm(c_round - c, axis=1)) * 1e4) / 1e4
 
 
-def fit_model(meshes: dict[str, trimesh.Trimesh], margin: float, seed: int = 0) -> SphereSet:
+def fit_model(meshes: dict[str, trimesh.Trimesh], margin: float, seed: int = 0, samples: int = SAMPLES) -> SphereSet:
     """Spheres per link (``COUNTS``) covering its mesh at every placement shift (``fit_link``)."""
     rng = np.random.default_rng(seed)
     names, cs, rs = [], [], []
     for link in LINKS:
-        c, r = fit_link(meshes[link], link, COUNTS[link], margin, rng)
+        c, r = fit_link(meshes[link], link, COUNTS[link], margin, rng, samples)
         names += [link] * len(r)
         cs.append(c)
         rs.append(r)
@@ -168,31 +172,43 @@ def check_kinematics(desc: Description, robot: Robot) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=default_data_dir())
-    ap.add_argument("--models", default=",".join(UR_MODELS))
-    ap.add_argument("--out", type=Path, default=ROOT / "spidp" / "data" / "robots",
-                    help="where the model folders are written (default: the shipped ones)")
+    ap.add_argument("--models", default=None, help="comma-separated (default all, smoke ur5e)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="where the model folders are written (default: the shipped ones; smoke: a temporary folder)")
+    ap.add_argument("--smoke", action="store_true",
+                    help="the UR5e, a tenth of the samples, into a temporary folder (seconds)")
     args = ap.parse_args(argv)
     if not (args.data / "config").is_dir():
         raise SystemExit(f"UR description data not found at {args.data} (--data or $SPIDP_UR_DESCRIPTION)")
-    models = args.models.split(",")
+    models = (args.models or (SMOKE_MODEL if args.smoke else ",".join(UR_MODELS))).split(",")
     if set(models) - set(UR_MODELS):
         raise SystemExit(f"unknown models {sorted(set(models) - set(UR_MODELS))}; known: {', '.join(UR_MODELS)}")
+    if args.out is not None or not args.smoke:
+        return write_models(args.data, models, args.out or ROOT / "spidp" / "data" / "robots", args.smoke)
+    with tempfile.TemporaryDirectory(prefix="spidp-fit-") as tmp:   # the shipped models stay as they are
+        return write_models(args.data, models, Path(tmp), args.smoke)
+
+
+def write_models(data: Path, models: list[str], root: Path, smoke: bool) -> int:
+    """Steps 1-5 for each model into ``root``/<model>/ (a tenth of the samples when ``smoke``)."""
+    samples, points = (SAMPLES // 10, SMOKE_POINTS) if smoke else (SAMPLES, MEASURE_POINTS)
     out = {}
     for model in models:
-        desc = read_description(args.data, model)
-        folder = args.out / model
+        desc = read_description(data, model)
+        folder = root / model
         folder.mkdir(parents=True, exist_ok=True)
         urdf = folder / f"{model}.urdf"
         urdf.write_text(urdf_text(desc))
         kin = check_kinematics(desc, Robot.from_urdf(urdf, "tool0", fit_spheres=False))
-        meshes = link_meshes(args.data, model)
-        spheres = fit_model(meshes, STAND_IN_MARGIN if model in STAND_IN else 0.0)
-        urdf.with_name(f"{model}_spheres.toml").write_text(dump_sphere_toml(spheres, sphere_header(desc, args.data)))
-        fig = coverage(args.data, model, urdf, meshes)
+        meshes = link_meshes(data, model)
+        spheres = fit_model(meshes, STAND_IN_MARGIN if model in STAND_IN else 0.0, samples=samples)
+        urdf.with_name(f"{model}_spheres.toml").write_text(dump_sphere_toml(spheres, sphere_header(desc, data)))
+        fig = coverage(data, model, urdf, meshes, points)
         print_rows(fig)
         print(f"  FK vs DH product {kin['fk_vs_dh_m']:.1e} m")
         out[model] = {**kin, **{k: v for k, v in fig.items() if k != "model"}}
-    print(json.dumps({"bench": "fit_ur_spheres", "placement_tolerance_mm": 1000 * PLACEMENT_TOLERANCE, "models": out}))
+    print(json.dumps({"bench": "fit_ur_spheres", "placement_tolerance_mm": 1000 * PLACEMENT_TOLERANCE,
+                      "samples": samples, "measure_points": points, "models": out}))
     return 0
 
 

@@ -1,6 +1,6 @@
 """Place UR's collision meshes in spidp's link frames and measure how the shipped spheres cover them.
 
-Usage: python bench/sphere_coverage.py [--data DIR] [--models ur5,ur5e,...]
+Usage: python bench/sphere_coverage.py [--data DIR] [--models ur5,ur5e,...] [--smoke]
 
 DIR holds UR's description data (config/<model>/*.yaml, meshes/<model>/collision/*.stl, see its
 README); default ``$SPIDP_UR_DESCRIPTION`` or ``../shared/data/ur_description`` beside the
@@ -20,7 +20,8 @@ is the UR10e's meshes scaled to their kinematics (``stand_in_meshes``).
 
 Prints, per model and link: spheres, max distance of mesh surface points outside the spheres
 (over the placement shifts), uncovered fraction of the mesh volume, max bloat of the sphere union
-outside the mesh; then a JSON line.
+outside the mesh; then a JSON line. ``--smoke`` (the test suite's run, seconds): the UR5e only
+(unless --models), with a tenth of the measuring points (SMOKE_POINTS).
 """
 from __future__ import annotations
 
@@ -56,6 +57,9 @@ SHIFT_STEP = 0.001               # m between the checked (and fitted) placement 
 STAND_IN = {"ur20": "ur10e", "ur30": "ur10e"}   # models without meshes: scaled from this one
 COVER_H = 0.002                  # m, cover radius of the proven surface samples (bloat grows with it)
 CHUNK = 512                      # points per winding-number batch (memory: ~ CHUNK x faces x 100 B)
+MEASURE_POINTS = 20000           # surface samples and volume candidates per link mesh (``measure``)
+SMOKE_POINTS = 2000              # the same in the smoke runs of this script and bench/fit_ur_spheres.py
+SMOKE_MODEL = "ur5e"
 
 
 def default_data_dir() -> Path:
@@ -249,15 +253,15 @@ def outside_distance(points: np.ndarray, centers: np.ndarray, radii: np.ndarray)
 
 
 def measure(mesh: trimesh.Trimesh, link: str, centers: np.ndarray, radii: np.ndarray,
-            rng: np.random.Generator) -> dict[str, float]:
+            rng: np.random.Generator, points: int = MEASURE_POINTS) -> dict[str, float]:
     """Max distance of surface samples outside the spheres (over the placement shifts), whether
     some single sphere holds each cell of ``surface_cover`` (then the union holds the whole
     surface at every shift: a proof), uncovered volume fraction, and bloat: the largest distance
     of the sphere union's boundary outside the mesh."""
-    surf, _ = trimesh.sample.sample_surface(mesh, 20000, seed=1)
+    surf, _ = trimesh.sample.sample_surface(mesh, points, seed=1)
     surf = shifted(np.concatenate([surf, mesh.vertices]), mesh, link)
     lo, hi = mesh.bounds
-    cand = rng.uniform(lo, hi, size=(20000, 3))
+    cand = rng.uniform(lo, hi, size=(points, 3))
     inside = cand[inside_mesh(mesh, cand, chunk=CHUNK)]
     uncovered = float((outside_distance(shifted(inside, mesh, link), centers, radii) > 0).mean()) if len(inside) else 0.0
     dirs = rng.normal(size=(200, 3))
@@ -265,7 +269,7 @@ def measure(mesh: trimesh.Trimesh, link: str, centers: np.ndarray, radii: np.nda
     shell = (centers[:, None] + radii[:, None, None] * dirs[None]).reshape(-1, 3)
     shell = shell[outside_distance(shell, centers, radii * (1 - 1e-9)) <= 0]  # only the union's boundary
     shell = shell[~inside_mesh(mesh, shell, chunk=CHUNK)]
-    dense, _ = trimesh.sample.sample_surface(mesh, 100000, seed=2)  # distance to mesh ~ to dense samples
+    dense, _ = trimesh.sample.sample_surface(mesh, 5 * points, seed=2)  # distance to mesh ~ to dense samples
     bloat = float(cKDTree(dense).query(shell)[0].max()) if len(shell) else 0.0
     pts, cover = surface_cover(mesh, link)
     proof = np.linalg.norm(pts[:, None, :] - centers[None], axis=-1) - radii[None] + cover[:, None]
@@ -300,7 +304,7 @@ def model_robot(model: str, urdf: Path | None = None) -> tuple[Robot, SphereSet]
 
 
 def coverage(data: Path, model: str, urdf: Path | None = None,
-             meshes: dict[str, trimesh.Trimesh] | None = None) -> dict:
+             meshes: dict[str, trimesh.Trimesh] | None = None, points: int = MEASURE_POINTS) -> dict:
     """Figures of the spheres of ``model`` (shipped, or beside ``urdf``) against its (stand-in) meshes."""
     meshes = meshes if meshes is not None else link_meshes(data, model)
     robot, spheres = model_robot(model, urdf)
@@ -309,7 +313,7 @@ def coverage(data: Path, model: str, urdf: Path | None = None,
     for link, mesh in meshes.items():
         sel = [i for i, n in enumerate(spheres.link_names) if n == link]
         c, r = spheres.centers[sel].numpy(), spheres.radii[sel].numpy()
-        rows[link] = {"spheres": len(sel), **measure(mesh, link, c, r, rng)}
+        rows[link] = {"spheres": len(sel), **measure(mesh, link, c, r, rng, points)}
     return {"model": model, "stand_in": STAND_IN.get(model), "robot_spheres": robot.n_spheres,
             "total_spheres": len(spheres.link_names),
             "frame_error": frame_error(read_description(data, model), robot),
@@ -335,16 +339,19 @@ def print_rows(fig: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=default_data_dir())
-    ap.add_argument("--models", default=",".join(UR_MODELS))
+    ap.add_argument("--models", default=None, help="comma-separated (default all, smoke ur5e)")
+    ap.add_argument("--smoke", action="store_true", help="the UR5e, a tenth of the measuring points (seconds)")
     args = ap.parse_args(argv)
     if not (args.data / "config").is_dir():
         raise SystemExit(f"UR description data not found at {args.data} (--data or $SPIDP_UR_DESCRIPTION)")
+    models = args.models or (SMOKE_MODEL if args.smoke else ",".join(UR_MODELS))
     figures = []
-    for model in args.models.split(","):
-        fig = coverage(args.data, model)
+    for model in models.split(","):
+        fig = coverage(args.data, model, points=SMOKE_POINTS if args.smoke else MEASURE_POINTS)
         print_rows(fig)
         figures.append(fig)
     print(json.dumps({"bench": "sphere_coverage", "placement_tolerance_mm": 1000 * PLACEMENT_TOLERANCE,
+                      "measure_points": SMOKE_POINTS if args.smoke else MEASURE_POINTS,
                       "models": {f["model"]: {k: v for k, v in f.items() if k != "model"} for f in figures}}))
     return 0
 
