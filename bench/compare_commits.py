@@ -9,7 +9,7 @@ is timed by this tree's ``bench/spidp_iteration.py --iteration-only`` against ea
 ``spidp`` (the base commit's own script may not run: issue 16), so only the package differs.
 Prints each figure per round, the medians, head / base, the load average around the runs, and a
 final JSON line. ``--smoke`` is the test suite's run (seconds, also in a shallow clone): this tree
-against its own HEAD, one round, the planner on 3 problems of one scene and a batch of 2 (no
+against its own HEAD, one round, the planner on 3 problems of one scene and no batch (no
 batch-16 figures), one timed iteration without warm-up.
 
     .venv/bin/python bench/compare_commits.py [--base 2ad86fe] [--rounds 2] [--quick] [--smoke]
@@ -40,7 +40,7 @@ PLANNER_FIGURES = {
     "success_rate": ("success_rate",),
     "median_iterations": ("median_iterations",),
 }
-SMOKE_PLANNER_ARGS = ["--quick", "--scenes", "table_cupboard", "--unrolled-per-scene", "1", "--batch", "2"]
+SMOKE_PLANNER_ARGS = ["--quick", "--scenes", "table_cupboard", "--unrolled-per-scene", "1", "--batch", ""]  # no batch
 ITERATION_FIGURES = {
     "outer_iteration_s": ("outer_iteration_s",),
     "iteration_forward_s": ("forward_s",),

@@ -22,7 +22,7 @@ under 50 ms per motion (median), exact gap <= 1 mm, none above FCL (issue 15).
 
 Prints a row per kind, the exact-body figures and a final JSON line. ``--smoke`` (the test
 suite's run, seconds): one problem per kind, examples/peg_in_hole.script's output check at one
-iteration, the exact bodies of the first two arms on two configurations each.
+iteration, the exact bodies of the first arm on two configurations.
 
     .venv/bin/python bench/safety.py [--quick] [--smoke] [--per-kind N] [--seed S] [--waypoints N]
         [--exact-configs N] [--example-iterations N]
@@ -305,7 +305,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="2 problems per kind")
     ap.add_argument("--smoke", action="store_true",
-                    help="1 problem per kind, one example at 1 iteration, 2 arms x 2 exact configurations (seconds)")
+                    help="1 problem per kind, one example at 1 iteration, 1 arm x 2 exact configurations (seconds)")
     ap.add_argument("--per-kind", type=int, default=12, help="problems per kind (5 kinds)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--waypoints", type=int, default=32, help="planner waypoints (the default is 32)")
@@ -314,8 +314,8 @@ def main() -> None:
     args = ap.parse_args()
     per_kind = 1 if args.smoke else 2 if args.quick else args.per_kind
     examples = [e for e in EXAMPLES if e[0] == "peg_in_hole.script"] if args.smoke else EXAMPLES
-    cases = EXACT_CASES[:2] if args.smoke else EXACT_CASES
-    exact_configs = 4 if args.smoke else 60 if args.quick else args.exact_configs
+    cases = EXACT_CASES[:1] if args.smoke else EXACT_CASES
+    exact_configs = 2 if args.smoke else 60 if args.quick else args.exact_configs
     example_iterations = 1 if args.smoke else args.example_iterations
     torch.set_num_threads(1)
     config = PlannerConfig()

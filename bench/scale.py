@@ -10,9 +10,9 @@ spidp starts and stops (``spidp.app.scale.run_on_ray``; its start and stop are p
 time, and measured alone too). Before either, every scene's SDF is built into the on-disk cache
 (``spidp.app.scale.prebuild_scenes``), so both read it the same way. ``--repeats R`` alternates
 the two R times and reports medians. The results of the two runs are compared (same objective
-for every program). It takes minutes; there is no quick mode (tests/test_scale.py checks the
-same machinery on tiny programs). ``--smoke`` is the test suite's run (seconds, Ray included):
-the two one-move programs of bench/data/scale/ (no scene) at two iterations.
+for every program). It takes minutes. ``--smoke`` is the test suite's run (seconds, Ray's start
+included): the same steps on the two one-move programs of bench/data/scale/ (no scene) at two
+iterations (tests/test_scale.py checks the Ray machinery itself on tiny programs).
 
 Peak memory: the serial run's is this process's peak resident set (``ru_maxrss``) after it; a
 Ray worker's is its own peak, from each outcome. This process's CPU seconds per wall second are
