@@ -176,6 +176,7 @@ def test_tuning_smoke_sweeps_tunes_and_holds_out() -> None:
     assert held[0]["programs"][0]["program"].endswith("peg_in_hole_shifted.script")
 
 
+@pytest.mark.skipif(not (ROOT / ".git").exists(), reason="not a git checkout: no commit to compare against")
 def test_compare_commits_smoke_compares_head_with_this_tree() -> None:
     out = smoke("bench/compare_commits.py")
     assert out["smoke"] and out["rounds"] == 1 and out["head"].split("+")[0] == out["base"]
