@@ -196,6 +196,7 @@ def table_one(trials: list[dict], executor: str) -> dict:
         out[f"program_success_{when}"] = sum(r["success"] for r in runs)
         out[f"collision_free_{when}"] = sum(r["collision_free"] for r in runs)
         out[f"cycle_time_{when}"] = statistics.median(r["cycle_time"] for r in runs)
+        out[f"mean_cycle_time_{when}"] = statistics.fmean(r["cycle_time"] for r in runs)
     out["duration_change"] = out["mean_duration_after"] / out["mean_duration_before"] - 1.0
     return out
 
@@ -415,6 +416,26 @@ def table_text(tables: dict[str, dict]) -> str:
     return "\n".join(rows)
 
 
+def prediction_text(trials: list[dict], tables: dict[str, dict]) -> str:
+    """What the shadow program predicted for each output beside what each judge executed: the mean
+    cycle time (error in % of the executed) and the mean predicted success probability beside the
+    share of whole programs that succeeded."""
+    n = len(trials)
+    head = "| output | shadow: mean cycle s | " + " | ".join(
+        f"{e}: mean cycle s (shadow error) | {e}: programs successful" for e in tables) + " | shadow: mean success |"
+    rows = [head, "|---" * (3 + 2 * len(tables)) + "|"]
+    for i, when in enumerate(("before", "after")):
+        predicted = statistics.fmean(t["predicted_cycle_time"][i] for t in trials)
+        cells = []
+        for t in tables.values():
+            executed = t[f"mean_cycle_time_{when}"]
+            cells += [f"{executed:.2f} ({100 * (predicted / executed - 1):+.1f} %)",
+                      f"{t[f'program_success_{when}']}/{n}"]
+        rows.append(f"| {when} | {predicted:.2f} | " + " | ".join(cells)
+                    + f" | {statistics.fmean(t['predicted_success'][i] for t in trials):.2f} |")
+    return "\n".join(rows)
+
+
 def goals_text(tables: dict[str, dict]) -> str:
     """The goals of the issue (every hole >= 19/20 found after optimization on 20 trials, mean search
     duration -62 % or better), met or not on each judge."""
@@ -490,8 +511,8 @@ def wall_text(walls: dict) -> str:
                      for e, w in walls.items() if e != "speed_check")
 
 
-def write_doc(command: str, args, tables: dict, baselines: list[dict], walls: dict, wall: float,
-              load: tuple[float, float]) -> None:
+def write_doc(command: str, args, trials: list[dict], tables: dict, baselines: list[dict], walls: dict,
+              wall: float, load: tuple[float, float]) -> None:
     reduced = args.trials < 20
     lr = args.lr if args.lr is not None else spidp.load_job(PROGRAM, spidp.JobOptions(config=CONFIG, iterations=0)).optimizer["lr"]
     budget = (f"{args.baseline_candidates} candidates each" if args.baseline_candidates else
@@ -530,6 +551,14 @@ What was tuned, on which seeds: only the tuning streams, init seed {TUNE_INIT_SE
 pattern ends, at most 120 s); "found only" averages the trials where the hole was found.
 
 {table_text(tables)}
+
+## Predicted and executed
+
+The shadow program's prediction for each output (mean over the trials of the optimizer's predicted cycle time
+and success probability, before = the program as drawn with its transfers planned) beside what each judge
+executed (mean cycle time, in parentheses the shadow's error relative to it; whole programs successful).
+
+{prediction_text(trials, tables)}
 
 ## Goals
 
@@ -637,6 +666,7 @@ def main(argv=None) -> dict:
     baselines = [r for (kind, _), r in zip(work, results) if kind == "baselines"]
     tables = {e: table_one(trials, e) for e in executors}
     print(table_text(tables))
+    print(prediction_text(trials, tables))
     walls = wall_figures(trials, baselines, executors)
     walls["speed_check"] = speed_check(Experiment(args.iterations, args.lr), executors)
     print(wall_text(walls))
@@ -646,13 +676,14 @@ def main(argv=None) -> dict:
     wall = time.perf_counter() - t0
     if not args.no_doc and not args.tune:
         command = ".venv/bin/python bench/experiments/engine_block.py " + " ".join(argv if argv is not None else sys.argv[1:])
-        write_doc(command.strip(), args, tables, baselines, walls, wall, (load0, os.getloadavg()[0]))
+        write_doc(command.strip(), args, trials, tables, baselines, walls, wall, (load0, os.getloadavg()[0]))
     summary = {"experiment": "engine_block", "trials": args.trials, "iterations": args.iterations,
                "tables": tables, "executor_wall_s": walls,
                "baselines": [{"trial": b["trial"], "budget_s": b["budget_s"], "candidates": b["candidates"],
                               **{name: {k: v for k, v in m.items() if k != "trace"} for name, m in b["methods"].items()}}
                              for b in baselines],
-               "per_trial": [{k: t[k] for k in ("init_seed", "eval_seed", "objective", *executors)} for t in trials],
+               "per_trial": [{k: t[k] for k in ("init_seed", "eval_seed", "objective", "predicted_cycle_time",
+                                                 "predicted_success", *executors)} for t in trials],
                "wall_s": wall}
     print(json.dumps(summary))
     return summary
