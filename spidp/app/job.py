@@ -114,6 +114,37 @@ class Outputs:
     viz: Path | None = None
 
 
+@dataclass(frozen=True)
+class SceneFile:
+    """The job's scene file, read and parsed once: the job takes the arm and the tool from its
+    ``[robot]`` table, the world builds the scene and locates its errors from the same document
+    (``spidp.app.world``), so no part of a job reads the file again. A file that cannot be read
+    or is not TOML keeps its error, raised when the world is built (the record needs no scene)."""
+
+    path: Path
+    toml: TomlFile | None
+    error: ConfigError | None = None
+
+    @classmethod
+    def read(cls, path: Path) -> "SceneFile":
+        try:
+            return cls(path, TomlFile.read(path, "scene file"))
+        except ConfigError as err:
+            return cls(path, None, err)
+
+    def document(self) -> TomlFile:
+        """The parsed file, or its reading error raised."""
+        if self.toml is None:
+            raise self.error
+        return self.toml
+
+    @property
+    def robot(self) -> dict:
+        """The scene's ``[robot]`` table (model, tool); empty when there is none or the file is bad."""
+        robot = self.toml.data.get("robot", {}) if self.toml is not None else {}
+        return robot if isinstance(robot, dict) else {}
+
+
 @dataclass
 class Job:
     """One program with everything it needs (see the module docstring)."""
@@ -138,7 +169,7 @@ class Job:
     tcp: list[float] | None             # [x, y, z, rx, ry, rz] flange -> TCP, or None
     tool_table: dict | None             # [robot.tool] of the config (or the scene)
     tool_base: Path | None              # folder that relative tool mesh paths start from
-    scene_path: Path | None
+    scene_file: SceneFile | None        # the scene TOML, read once for the whole job
     accept: frozenset[str]
     tolerance: float
     outputs: Outputs
@@ -147,6 +178,10 @@ class Job:
     @property
     def free(self) -> list[Parameter]:
         return [p for p in self.params if p.free]
+
+    @property
+    def scene_path(self) -> Path | None:
+        return self.scene_file.path if self.scene_file is not None else None
 
     @property
     def iterations(self) -> int:
@@ -212,7 +247,8 @@ def _load(prog: Path, options: JobOptions, text: str | None) -> Job:
     outputs = problems.attempt(_outputs, prog, options) or Outputs()
     robot_cfg = config.section("robot") if config is not None else {}
     scene_path = problems.attempt(_scene_path, config, options.scene)
-    scene_robot = _scene_robot(scene_path)
+    scene_file = SceneFile.read(scene_path) if scene_path is not None else None
+    scene_robot = scene_file.robot if scene_file is not None else {}
     named = bool(options.robot or robot_cfg.get("model") or scene_robot.get("model"))
     model = problems.attempt(_check_model, options.robot or robot_cfg.get("model") or scene_robot.get("model")
                              or DEFAULT_ROBOT, config, options) or DEFAULT_ROBOT
@@ -240,7 +276,7 @@ def _load(prog: Path, options: JobOptions, text: str | None) -> Job:
                robot_model=model, robot_named=named,
                start=tuple(float(v) for v in robot_cfg["start"]) if "start" in robot_cfg else None,
                tcp=tool_offset_vector(program, config), tool_table=tool_table, tool_base=tool_base,
-               scene_path=scene_path, accept=accept,
+               scene_file=scene_file, accept=accept,
                tolerance=float(config.section("check").get("tolerance", DEFAULT_TOLERANCE)) if config else DEFAULT_TOLERANCE,
                outputs=outputs, notes=notes)
 
@@ -637,18 +673,6 @@ def _nearest_file(path: Path) -> str | None:
         return None
     close = difflib.get_close_matches(path.name, names, n=1, cutoff=0.6)
     return f"did you mean {path.parent / close[0]}?" if close else None
-
-
-def _scene_robot(scene_path: Path | None) -> dict:
-    """The scene's ``[robot]`` table (model, tool), read without loading the scene's meshes."""
-    if scene_path is None:
-        return {}
-    try:
-        data = TomlFile.read(scene_path, "scene file").data
-    except ConfigError:
-        return {}   # the scene loader reports it with its location when the world is built
-    robot = data.get("robot", {})
-    return robot if isinstance(robot, dict) else {}
 
 
 def tool_offset_vector(program: ir.Program, config: Config | None) -> list[float] | None:

@@ -15,7 +15,6 @@ import torch
 
 from spidp.app.job import Job
 from spidp.lang.diagnostics import ConfigError, InfeasibleError, Problems
-from spidp.lang.tomlpos import TomlFile
 from spidp.params.defaults import HOME_Q
 from spidp.params.schema import nearest
 from spidp.params.task import held_at_start, known_task_keys, object_name, unknown_task_keys
@@ -123,14 +122,13 @@ def _with_residuals(job: Job) -> dict[str, Any]:
 
 
 def _scene(job: Job):
-    if job.scene_path is None:
+    if job.scene_file is None:
         return None, None
-    scene = load_scene(job.scene_path)
+    doc = job.scene_file.document()
+    scene = load_scene(job.scene_file.path, doc)
     extra = {k for s in job.skills.values() for k in getattr(s, "task_keys", {})}
     problems = Problems()
-    unknown = unknown_task_keys(scene.meta.get("task", {}), extra)
-    doc = TomlFile.read(job.scene_path, "scene file") if unknown else None
-    for key in unknown:
+    for key in unknown_task_keys(scene.meta.get("task", {}), extra):
         problems.add(doc.error(f"[task] of the scene has no key {key!r}: no skill or executor reads it",
                                ("task", key), [nearest(key, known_task_keys(extra))]))
     problems.raise_any()
@@ -156,7 +154,7 @@ def _tool(job: Job, tcp: torch.Tensor | None):
     a TCP offset stands for a tool of unknown shape, modelled as a capsule (and said so)."""
     if job.tool_table is not None:
         in_config = job.config is not None and "tool" in job.config.section("robot")
-        scene = None if in_config else TomlFile.read(job.scene_path, "scene file")
+        scene = None if in_config else job.scene_file.document()
 
         def error(message: str, key: str | None = None) -> ConfigError:
             path = ("robot", "tool") + tool_key_path(key)

@@ -290,10 +290,11 @@ def load_mesh(path: Path, name: str, scale: float = 1.0, error=None) -> trimesh.
 SCENE_TABLES = ("task", "robot")
 
 
-def load_scene(path: str | Path) -> Scene:
-    """Parse and validate a scene TOML; every mistake is a ConfigError naming file and line."""
+def load_scene(path: str | Path, doc: TomlFile | None = None) -> Scene:
+    """Parse and validate a scene TOML (``doc``: the file already read, as a job reads it once);
+    every mistake is a ConfigError naming file and line."""
     path = Path(path)
-    doc = TomlFile.read(path, "scene file")
+    doc = doc if doc is not None else TomlFile.read(path, "scene file")
     loader = _Loader(path, doc)
     data = dict(doc.data)
     name = data.pop("name", path.stem)
