@@ -27,7 +27,7 @@ from spidp.planner.lie import rotation_error, so3_exp, so3_log, vec_to_pose  # n
 from spidp.shadow.blends import DT, cycles, joint_chain, line_blend_time, tcp_positions  # noqa: F401
 from spidp.shadow.clearance import path_clearance, sample_count  # noqa: F401
 from spidp.shadow.planned import plan_motion  # noqa: F401
-from spidp.shadow.profile import synchronized_speed, trapezoid_duration, trapezoid_fraction  # noqa: F401
+from spidp.shadow.trapezoid import synchronized_speed, trapezoid_duration, trapezoid_fraction  # noqa: F401
 
 __all__ = ["DT", "cycles", "joint_chain", "line_blend_time", "path_clearance", "plan_motion", "rotation_error",
            "sample_count", "so3_exp", "so3_log", "synchronized_speed", "tcp_positions", "trapezoid_duration",

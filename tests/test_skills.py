@@ -16,7 +16,7 @@ from spidp.planner.robot import Robot
 from spidp.planner.scene import load_scene
 from spidp.planner.sdf import SDF
 from spidp.shadow.blends import DT
-from spidp.shadow.profile import synchronized_speed, trapezoid_duration
+from spidp.shadow.trapezoid import synchronized_speed, trapezoid_duration
 from spidp.shadow.skill import RobotState, SkillContext, Statement
 from spidp.skills.contact import TASK_DEFAULTS, Insert, Place, SpiralSearch
 from spidp.skills.gripper import Grasp, Release

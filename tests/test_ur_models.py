@@ -178,7 +178,7 @@ def test_spheres_cover_the_link_meshes(name):
 
 # ----------------------------------------------------------------------------- motion time laws
 def test_movej_never_assumes_a_joint_faster_than_the_model_allows():
-    from spidp.shadow.profile import synchronized_speed, trapezoid_duration
+    from spidp.shadow.trapezoid import synchronized_speed, trapezoid_duration
     from spidp.shadow.skill import RobotState, SkillContext, Statement
     from spidp.skills.motion import MoveJ
 

@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Callable
 import torch
 from torch import Tensor
 
-from spidp.shadow.profile import synchronized_speed, trapezoid_duration, trapezoid_position, trapezoid_time_at
+from spidp.shadow.trapezoid import synchronized_speed, trapezoid_duration, trapezoid_position, trapezoid_time_at
 
 if TYPE_CHECKING:
     from spidp.planner.robot import Robot

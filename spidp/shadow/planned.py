@@ -33,7 +33,7 @@ from spidp.planner.problem import PlannerConfig, PlanProblem
 from spidp.planner.demonstrations import as_poses, load_demo_csv, resample_poses
 from spidp.shadow.blends import DT, Chain, joint_chain, tcp_positions
 from spidp.shadow.clearance import path_clearance
-from spidp.shadow.profile import synchronized_speed, trapezoid_duration
+from spidp.shadow.trapezoid import synchronized_speed, trapezoid_duration
 from spidp.shadow.skill import RobotState, SkillContext, SkillOutput, Statement
 from spidp.shadow.viachain import STRIDE, TOLERANCE, PlanPath, ViaChain, choose, deviation
 
