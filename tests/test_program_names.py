@@ -11,9 +11,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from spidp.executor.core import default_robot
+from spidp.executor import interpreter
+from spidp.executor.core import default_robot, execute
 from spidp.frontends import urscript
 from spidp.params.find import scan_parameters
+from spidp.params.signatures import SKILL_NAMES, foreign_skills
 from spidp.testing import emit_with_values, run_cli
 
 A = (0.0, -1.2, 1.2, -1.5708, -1.5708, 0.0)
@@ -132,3 +134,16 @@ def test_a_skill_pseudocode_sub_named_like_a_skill_runs_through_the_cli_and_the_
     assert [(r["label"], r["context"]) for r in rows] == [("MoveArm[2]", None), ("MoveArm[1]", "Place() (call at line 7)")]
     assert all(r["not_certified"] is None for r in rows)
     assert out.read_bytes().count(b"\r\n") == path.read_bytes().count(b"\r\n")
+
+
+def test_the_executor_asks_the_one_rule_of_skill_names(monkeypatch):
+    """The executor has no rule of its own for which skills a language knows: it asks
+    ``foreign_skills``. An unmapped ``Grasp(0.04)`` in URScript is no motion and no gripper
+    action; told that URScript knows Grasp, the same program closes the gripper."""
+    program = urscript.parse(f"def prog():\n  movej({list(A)})\n  Grasp(0.04)\nend\n", "prog.script")
+    assert foreign_skills(program) == SKILL_NAMES
+    grasp = execute(program, start_q=A).statements[-1]
+    assert grasp.name == "Grasp" and grasp.events == [
+        "Grasp is not a URScript function (the skill pseudocode's): no motion; [skills.map] maps a function to a skill"]
+    monkeypatch.setattr(interpreter, "foreign_skills", lambda program: frozenset())
+    assert execute(program, start_q=A).statements[-1].events != grasp.events

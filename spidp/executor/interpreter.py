@@ -33,7 +33,7 @@ import torch
 from spidp.lang import ir
 from spidp.params.defaults import MOVEJ_A, MOVEJ_V
 from spidp.params.find import call_labels
-from spidp.params.signatures import REQUIRED, bind, default_table
+from spidp.params.signatures import REQUIRED, SKILL_NAMES, bind, default_table, foreign_skills
 from spidp.params.task import held_at_start, object_name
 from spidp.shadow.ikgrad import IK_MARGIN, ik_solutions
 from ..planner.lie import so3_exp
@@ -57,7 +57,7 @@ UNMODELLED = {"freedrive_mode": "the arm is moved by hand (freedrive)",
               "track_conveyor_circular": "the TCP follows a conveyor",
               "path_offset_enable": "a path offset is added at run time"}
 MOVING = MOTIONS | SPEED_MOVES | {"servoj", "SpiralSearch", "Insert", "Place"} | set(UNMODELLED)
-SKILLS = ["SpiralSearch", "Insert", "Place", "Grasp", "Release", "MoveArm", "Approach", "Transfer", "Depart"]
+SKILLS = SKILL_NAMES   # the skill pseudocode's skills (their home: spidp.params.signatures)
 VIA_DEFAULT_V, VIA_DEFAULT_A = MOVEJ_V, MOVEJ_A   # movej's defaults: skill-pseudocode vias before a tool-space statement
 CONSTANTS = {"pi": math.pi}
 
@@ -156,7 +156,7 @@ class Interpreter:
             if isinstance(node, ir.Assign) and isinstance(node.target, ir.Name):
                 self.assigns.setdefault(node.target.id, []).append(node.value)
         self.mapping = mapping if mapping is not None else CallMap.build(self.task)
-        self.skill_language = program.language != "urscript"   # URScript knows the skills only through a mapping
+        self.foreign_skills = foreign_skills(program)   # URScript knows the skills only through a mapping
         self.records: list[StatementRecord] = []
         self.motions: list[CommandedMotion] = []
         self.blender = Blender()
@@ -361,7 +361,7 @@ class Interpreter:
         """How many other solutions the controller may take for this statement's pose target
         (0 for a joint target, a mapped call or a start that is not known)."""
         if call.name not in JOINT_MOVES or call.name in self.mapping or self.unknown is not None \
-                or (call.name in SKILLS and not self.skill_language):
+                or call.name in self.foreign_skills:
             return 0
         self.ik_options, self.forced_ik = 1, None
         try:
@@ -525,7 +525,7 @@ class Interpreter:
     def dispatch(self, call: ir.Call, ri: int, block: int | None) -> bool:
         if call.name in self.mapping:
             return self.mapped_call(self.mapping[call.name], call, ri)
-        if call.name in SKILLS and not self.skill_language:
+        if call.name in self.foreign_skills:
             self.records[ri].events.append(f"{call.name} is not a URScript function (the skill pseudocode's): "
                                            "no motion; [skills.map] maps a function to a skill")
             return True

@@ -262,14 +262,22 @@ def default_table() -> SignatureTable:
     return SignatureTable(URSCRIPT_SIGNATURES + SKILL_SIGNATURES)
 
 
+#: the skill pseudocode's own skills (Place, Grasp, MoveArm, ...)
+SKILL_NAMES: frozenset[str] = frozenset(s.name for s in SKILL_SIGNATURES)
+
+
+def foreign_skills(program: ir.Program) -> frozenset[str]:
+    """The skill pseudocode's skills that ``program``'s language does not know: in URScript all
+    of them (only ``[skills.map]`` makes a URScript function a skill), none in the others. The
+    one home of that rule: the signature table (``program_names``) and the executor ask it."""
+    return SKILL_NAMES if program.language == "urscript" else frozenset()
+
+
 def program_names(program: ir.Program) -> set[str]:
     """Names no skill of that name may take in ``program``: the functions it defines (they
-    shadow a skill, as in any language) and, in URScript, the skill pseudocode's own skills
-    (Place, Grasp, MoveArm, ...): only ``[skills.map]`` makes a URScript function a skill."""
-    names = {n.name for n in program.walk() if isinstance(n, ir.FuncDef)}
-    if program.language == "urscript":
-        names |= {s.name for s in SKILL_SIGNATURES}
-    return names
+    shadow a skill, as in any language) and the skills its language does not know
+    (``foreign_skills``)."""
+    return {n.name for n in program.walk() if isinstance(n, ir.FuncDef)} | foreign_skills(program)
 
 
 def program_table(program: ir.Program, table: SignatureTable | None = None,
