@@ -7,11 +7,16 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
+import numpy as np
 import pytest
 import torch
 
+from spidp.executor.core import default_robot
+from spidp.planner.bodies import Shape
+from spidp.planner.scene import Obstacle, make_pose
+from spidp.planner.tool import Tool
 from spidp.testing import assert_golden, expected_name
 
 _UPDATED_KEY = pytest.StashKey[list[str]]()
@@ -88,3 +93,28 @@ def tiny_script() -> Callable[[str], str]:
     """A tiny URScript program with one free speed, its movel's x filled in (``tiny_script(".30")``):
     a batch of quick, distinct programs for the batch, Ray and tuning tests."""
     return lambda x: _TINY_SCRIPT.format(x=x)
+
+
+class BallTool(NamedTuple):
+    """The UR5 with a 15 cm tool of three 2 cm balls from the flange to the TCP (the lower two
+    reach into its tip, the 5 cm about the TCP), its grasp with the tool pointing down at ``q``,
+    and a table whose top is 19.5 mm below the TCP there: the lowest ball rests 0.5 mm deep on it."""
+
+    q: tuple[float, ...]
+    robot: object
+    grasp: np.ndarray          # the TCP pose (4x4) at q
+    table: Obstacle
+
+
+@pytest.fixture(scope="module")
+def ball_tool() -> BallTool:
+    """The intended-contact cell (``BallTool``) that the judges' and the intended-contact tests share."""
+    q = (0.5, -1.2, 1.2, -1.5708, -1.5708, 0.0)
+    tcp = torch.eye(4, dtype=torch.float64)
+    tcp[2, 3] = 0.15
+    tool = Tool([Shape("sphere", (0.02,), make_pose((0.0, 0.0, z)).numpy()) for z in (0.05, 0.10, 0.15)])
+    robot = default_robot().with_tcp(tcp).with_tool(tool)
+    grasp = robot.tcp_pose(torch.as_tensor(q, dtype=torch.float64)).numpy()
+    top = grasp[2, 3] - 0.0195
+    table = Obstacle("table", "box", make_pose((grasp[0, 3], grasp[1, 3], top - 0.05)), size=(0.5, 0.5, 0.1))
+    return BallTool(q, robot, grasp, table)

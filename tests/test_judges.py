@@ -12,7 +12,6 @@ import torch
 
 from spidp.executor import ExecutorConfig, execute
 from spidp.executor.contact import World
-from spidp.executor.core import default_robot
 from spidp.executor.intended_contact import (CONTACT_DEPTH, COVER, Neighbour, RunRules, held_body, phase_exemptions,
                                              tool_part)
 from spidp.executor.motions import check_motions
@@ -20,46 +19,36 @@ from spidp.executor.mujoco import MujocoWorld, execute_mujoco
 from spidp.executor.paths import CheckSettings
 from spidp.frontends import urscript
 from spidp.params.find import call_labels
-from spidp.planner.bodies import Shape
 from spidp.planner.lie import pose_to_vec
 from spidp.planner.scene import Obstacle, Scene, make_pose
-from spidp.planner.tool import Tool
 
-Q1 = (0.5, -1.2, 1.2, -1.5708, -1.5708, 0.0)      # tool pointing down
 TASK = {"object": "none"}                          # the gripper holds nothing with a shape of its own
 JUDGES = {"kinematic": execute, "mujoco": execute_mujoco}
 
 
 @pytest.fixture(scope="module")
-def robot():
-    """The UR5 with a 15 cm tool of three 2 cm balls (the lower two reach into its tip)."""
-    tcp = torch.eye(4, dtype=torch.float64)
-    tcp[2, 3] = 0.15
-    tool = Tool([Shape("sphere", (0.02,), make_pose((0.0, 0.0, z)).numpy()) for z in (0.05, 0.10, 0.15)])
-    return default_robot().with_tcp(tcp).with_tool(tool)
+def robot(ball_tool):
+    return ball_tool.robot
 
 
 @pytest.fixture(scope="module")
-def grasp(robot):
-    return robot.tcp_pose(torch.as_tensor(Q1, dtype=torch.float64)).numpy()
+def grasp(ball_tool):
+    return ball_tool.grasp
 
 
 @pytest.fixture(scope="module")
-def up(robot, grasp) -> tuple[float, ...]:
+def up(ball_tool, robot, grasp) -> tuple[float, ...]:
     """The joints 5 cm above the grasp, where the programs start."""
     pose = grasp.copy()
     pose[2, 3] += 0.05
-    q, ok = robot.inverse_kinematics(torch.as_tensor(pose), torch.tensor(Q1, dtype=torch.float64))
+    q, ok = robot.inverse_kinematics(torch.as_tensor(pose), torch.tensor(ball_tool.q, dtype=torch.float64))
     assert bool(ok)
     return tuple(float(x) for x in q)
 
 
 @pytest.fixture(scope="module")
-def scene(grasp):
-    """A table whose top is 19.5 mm below the TCP at the grasp: the lowest ball rests 0.5 mm deep on it."""
-    top = grasp[2, 3] - 0.0195
-    table = Obstacle("table", "box", make_pose((grasp[0, 3], grasp[1, 3], top - 0.05)), size=(0.5, 0.5, 0.1))
-    return Scene("t", [table])
+def scene(ball_tool):
+    return Scene("t", [ball_tool.table])
 
 
 def p(m: np.ndarray, dx=0.0, dy=0.0, dz=0.0) -> str:
@@ -112,8 +101,8 @@ def test_a_touch_at_the_end_of_the_program_is_a_collision_of_its_last_motion(rob
     assert verdicts(robot, scene, up, text) == {"check": "movel[2]", "kinematic": "movel[2]", "mujoco": "movel[2]"}
 
 
-def test_run_rules_out_of_a_phase_for_sure_into_one_provisionally(robot, grasp, scene):
-    lift = np.stack([np.asarray(Q1), np.asarray(Q1)])      # at the grasp, the tip resting on the table
+def test_run_rules_out_of_a_phase_for_sure_into_one_provisionally(ball_tool, robot, scene):
+    lift = np.stack([np.asarray(ball_tool.q), np.asarray(ball_tool.q)])      # at the grasp, the tip resting on the table
     rules = RunRules(scene)
     into = rules.motion(robot, lift, None)                   # after no phase: only "into" ones, provisional
     assert not into.exempt and [e.allowance.obstacle for e in into.provisional] == ["table"]
@@ -141,7 +130,7 @@ def test_the_held_object_is_the_checks_where_the_gripper_holds_it():
     assert np.allclose(off.body.shapes[0].pose[:3, 3], cup.body.shapes[0].pose[:3, 3] + [0.001, -0.002, 0.0])
 
 
-def test_both_judges_have_the_part_where_the_run_put_it(robot):
+def test_both_judges_have_the_part_where_the_run_put_it(ball_tool, robot):
     block = Obstacle("block", "box", make_pose((0.45, 0.0, 0.05)), size=(0.2, 0.2, 0.1))
     post = Obstacle("post", "box", make_pose((0.0, 0.6, 0.2)), size=(0.05, 0.05, 0.4))
     scene = Scene("b", [block, post])
@@ -150,7 +139,7 @@ def test_both_judges_have_the_part_where_the_run_put_it(robot):
     world = World.sample(task, np.random.default_rng(0))
     poses = world.part_poses(scene)
     assert list(poses) == ["block"] and np.allclose(poses["block"][:3, 3], [0.45, 0.03, 0.05])
-    mj = MujocoWorld(robot, Q1, scene, task)
+    mj = MujocoWorld(robot, ball_tool.q, scene, task)
     assert mj.world.parts == ["block"]
     assert np.allclose(mj.d.xpos[mj.m.body("block").id], [0.45, 0.03, 0.05])
     # the tool tip 1 cm beside the block's declared edge (+y) and 5 mm below its top: inside the moved part
@@ -161,7 +150,7 @@ def test_both_judges_have_the_part_where_the_run_put_it(robot):
             "end\n")
     prog = urscript.parse(text, "beside.script")
     start = tuple(robot.inverse_kinematics(torch.as_tensor(make_pose((0.45, 0.11, 0.35), (0.0, np.pi, 0.0))),
-                                           torch.tensor(Q1, dtype=torch.float64))[0].tolist())
+                                           torch.tensor(ball_tool.q, dtype=torch.float64))[0].tolist())
     nominal = check_motions(prog, robot, scene, dict(task, part_offset=[0.0, 0.0, 0.0]), start_q=start,
                             settings=CheckSettings(restart=False))
     assert all(c.ok for c in nominal)                          # clear of the block where it is declared
