@@ -47,6 +47,9 @@ def test_a_file_that_is_not_utf8_is_an_error_naming_the_byte(tmp_path, load):
     ('[[base_link]]\ncenter = [0, 0, 0]\nradius = 0.1\n[[elbow]]\ncenter = [0, 0, 0]\nradius = 0.1\n',
      "4:1", "sphere file names link 'elbow', which is not on the chain"),
     ('base_link = 3\n', "1:1", "'base_link' must be an array of tables [[base_link]]"),
+    ('base_link = [1, 2]\n', "1:14", "base_link[0] must be a table with center and radius ([[base_link]]), got 1"),
+    ('base_link = [{ center = [0, 0, 0], radius = 0.1 }, "ball"]\n', "1:52",
+     "base_link[1] must be a table with center and radius ([[base_link]]), got 'ball'"),
 ])
 def test_sphere_file_mistakes_are_located(tmp_path, text, where, words):
     path = tmp_path / "arm_spheres.toml"

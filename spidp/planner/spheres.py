@@ -62,6 +62,9 @@ def load_sphere_toml(path: Path, known_links: list[str]) -> SphereSet:
         if not isinstance(entries, list):
             raise doc.error(f"'{link}' must be an array of tables [[{link}]]", (link,))
         for i, entry in enumerate(entries):
+            if not isinstance(entry, dict):
+                raise doc.error(f"{link}[{i}] must be a table with center and radius ([[{link}]]), got {entry!r}",
+                                (link, i), value=True)
             c, r = entry.get("center"), entry.get("radius")
             if not (isinstance(c, list) and len(c) == 3 and all(isinstance(x, (int, float)) for x in c)):
                 raise doc.error(f"{link}[{i}].center must be a list of 3 numbers", (link, i, "center"))
