@@ -256,7 +256,7 @@ class MujocoWorld:
 
     def _detach(self) -> None:
         """Release: the free body takes over where the copy is, at rest."""
-        md, m = self.model, self.m
+        md = self.model
         pose = self.object_pose()
         self._collides(md.held_geoms, (0, 0))
         self._tool_inertia(None)
