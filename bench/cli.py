@@ -1,18 +1,27 @@
-"""Wall time of the commands that have nothing to optimize, each as a fresh subprocess.
+"""Wall and CPU time of the commands that have nothing to optimize, each as a fresh subprocess.
 
 ``--version``, ``--help``, ``--list-plugins``, ``--list-params`` and ``--iterations 0`` must not
 import torch or trimesh (issue 9, target <= 0.3 s each). Each command runs ``--repeats`` times
-in a new process (after one warm-up run that fills the Lark parser cache); the median is
-printed, and a final JSON line holds every median plus whether torch or trimesh was imported
-(checked in a separate process that runs the same command in-process).
+in a new process (after one warm-up run that fills the Lark parser cache and the bytecode
+cache); the median and the minimum of the wall time and of the CPU time (user + system, which a
+busy machine inflates less) are printed with the load average, and a final JSON line holds them
+plus whether torch or trimesh was imported (checked in a separate process that runs the same
+command in-process).
 
-Run: .venv/bin/python bench/cli.py [--repeats R]
+The commands run with compiled bytecode, as an installed spidp has it (pip compiles it at
+install; an editable install writes it on the first run): a bytecode cache of their own in a
+temporary folder (``PYTHONPYCACHEPREFIX``), whatever ``PYTHONDONTWRITEBYTECODE`` says. With
+``--no-bytecode`` they run with ``PYTHONDONTWRITEBYTECODE=1`` and no cache, compiling every spidp
+module from source on every start (about 0.1 s more, measured).
+
+Run: .venv/bin/python bench/cli.py [--repeats R] [--no-bytecode]
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -45,11 +54,25 @@ def commands(out_dir: Path) -> dict[str, list[str]]:
     }
 
 
-def _time(args: list[str]) -> float:
+def _time(args: list[str], env: dict[str, str]) -> tuple[float, float]:
+    """(wall s, CPU s) of one run; the CPU time is the child's user + system time."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "spidp.app.cli", *args], check=True, stdout=subprocess.DEVNULL,
-                   stderr=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+                   stderr=subprocess.DEVNULL, env=env)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def _env(tmp: Path, bytecode: bool) -> dict[str, str]:
+    """The children's environment: their own bytecode cache under ``tmp``, or none at all."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONDONTWRITEBYTECODE", "PYTHONPYCACHEPREFIX")}
+    if bytecode:
+        env["PYTHONPYCACHEPREFIX"] = str(tmp / "pycache")
+    else:
+        env["PYTHONDONTWRITEBYTECODE"] = "1"
+    return env
 
 
 def _heavy(args: list[str]) -> list[str]:
@@ -61,21 +84,30 @@ def _heavy(args: list[str]) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-bytecode", action="store_true",
+                    help="run the commands without a bytecode cache (every module compiled on every start)")
     args = ap.parse_args()
-    env_note = f"python {sys.version.split()[0]}, {os.cpu_count()} cpus"
+    bytecode = not args.no_bytecode
     results: dict[str, dict] = {}
+    load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
+        env = _env(Path(tmp), bytecode)
         for name, argv in commands(Path(tmp)).items():
-            _time(argv)                                   # warm-up: Lark cache, file system cache
-            times = [_time(argv) for _ in range(args.repeats)]
+            _time(argv, env)                              # warm-up: Lark cache, bytecode cache, file system cache
+            wall, cpu = zip(*(_time(argv, env) for _ in range(args.repeats)))
             heavy = _heavy(argv)
-            results[name] = {"median_s": round(statistics.median(times), 3), "min_s": round(min(times), 3),
+            results[name] = {"median_s": round(statistics.median(wall), 3), "min_s": round(min(wall), 3),
+                             "cpu_median_s": round(statistics.median(cpu), 3), "cpu_min_s": round(min(cpu), 3),
                              "imports": heavy}
-            print(f"{name:14s} median {statistics.median(times):.3f} s  min {min(times):.3f} s  "
+            print(f"{name:14s} wall median {statistics.median(wall):.3f} s  min {min(wall):.3f} s   "
+                  f"cpu median {statistics.median(cpu):.3f} s  min {min(cpu):.3f} s   "
                   f"heavy imports: {', '.join(heavy) or 'none'}")
-    print(f"({env_note}; target <= 0.3 s each)")
-    print(json.dumps({"commands": results,
+    load = max(load, os.getloadavg()[0])
+    print(f"(python {sys.version.split()[0]}, {os.cpu_count()} cpus, load average up to {load:.1f}, "
+          f"{'with' if bytecode else 'without'} bytecode; target <= 0.3 s each)")
+    print(json.dumps({"commands": results, "bytecode": bytecode, "load_average": round(load, 2),
                       "max_median_s": max(r["median_s"] for r in results.values()),
+                      "max_cpu_median_s": max(r["cpu_median_s"] for r in results.values()),
                       "heavy_imports": sorted({m for r in results.values() for m in r["imports"]})}))
 
 
