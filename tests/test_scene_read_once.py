@@ -4,6 +4,7 @@ lowest seam, every open of the scene file, over a real ``spidp-transpile`` job w
 the arm and holds the tool (each was a read of its own before)."""
 from __future__ import annotations
 
+import builtins
 import io
 import json
 from pathlib import Path
@@ -29,7 +30,7 @@ position = [-0.8, 0.0, 0.5]
 
 
 def opens_of(path: Path, monkeypatch) -> list[str]:
-    """Every mode the file at ``path`` is opened in from now on (``io.open`` is what ``open``,
+    """Every mode the file at ``path`` is opened in from now on (``open`` and ``io.open``, which
     ``Path.read_bytes`` and ``Path.read_text`` call)."""
     seen: list[str] = []
     real = io.open
@@ -41,6 +42,7 @@ def opens_of(path: Path, monkeypatch) -> list[str]:
         return real(file, mode, *args, **kwargs)
 
     monkeypatch.setattr(io, "open", counting)
+    monkeypatch.setattr(builtins, "open", counting)
     return seen
 
 
