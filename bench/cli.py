@@ -12,7 +12,8 @@ The commands run with compiled bytecode, as an installed spidp has it (pip compi
 install; an editable install writes it on the first run): a bytecode cache of their own in a
 temporary folder (``PYTHONPYCACHEPREFIX``), whatever ``PYTHONDONTWRITEBYTECODE`` says. With
 ``--no-bytecode`` they run with ``PYTHONDONTWRITEBYTECODE=1`` and no cache, compiling every spidp
-module from source on every start (about 0.1 s more, measured).
+module from source on every start (measured at load average 10: 0.09 s more CPU time for
+``--list-params``, 0.02 s for ``--version``).
 
 Run: .venv/bin/python bench/cli.py [--repeats R] [--no-bytecode]
 """
