@@ -111,7 +111,7 @@ def test_parse_smoke_re_emits_every_line() -> None:
 def test_cli_smoke_times_every_command_without_heavy_imports() -> None:
     out = smoke("bench/cli.py")
     assert set(out["commands"]) == {"version", "help", "list_plugins", "list_params", "iterations_0"}
-    assert all(c["median_s"] > 0 for c in out["commands"].values())
+    assert all(c["median_s"] > 0 and c["cpu_median_s"] > 0 for c in out["commands"].values()) and out["bytecode"]
     assert out["heavy_imports"] == []          # issue 9: no torch or trimesh for these commands
 
 
