@@ -21,9 +21,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = {"spidp": ROOT / "spidp", "spidp.frontends": ROOT / "frontends", "spidp.skills": ROOT / "skills"}
 MAX_FLOORS = 8
-# issue 17's limit; three are used: the gates that keep the job machinery off --version/--help
-# (app/cli.py) and torch off listing parameters (app/batch.py) and off the job's [skills.map]
-# reading (shadow/mapping.py)
+# issue 17's limit; four are used: the gates that keep the job machinery off --version/--help and
+# the batch, the writer and Ray off --list-params/--list-plugins (two in app/cli.py), and torch off
+# listing parameters (app/batch.py) and off the job's [skills.map] reading (shadow/mapping.py)
 MAX_LOCAL_OWN_IMPORTS = 5
 
 # cycles and floors of the import graph, by grimp (annotation-only imports left out, as the contracts do)

@@ -1,28 +1,29 @@
 """Many programs in one command: each an independent job, in this process or as Ray tasks.
 
-``expand`` turns the command line's programs, folders and globs into program files (a folder
-gives the programs directly in it that a frontend reads, never spidp's own ``*.optimized.*``
-outputs). Each program gets its config the usual way (``config_for``: ``prog.script.toml``, else
-``prog.toml`` next to it) unless one ``--config`` is given for all. ``transpile_one`` runs one job
+Which files the command line names and each program's options are ``spidp.app.programs``'
+(``expand``, ``config_for``, ``options_for``). ``transpile_one`` runs one job
 to an ``Outcome``: its rendered error and exit code, or its summary and the bytes of every output
 file. Outputs are committed by the caller (``commit_outcome``), so a task that dies leaves
 nothing behind, and a failed program does not stop the others.
 """
 from __future__ import annotations
 
-import glob
 import os
 import resource
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable
 
 from spidp.app.job import SILENT, Job, JobOptions, Progress, read_job
 from spidp.app.outputs import commit
+from spidp.app.programs import config_for, expand, options_for
 from spidp.app.result import JobResult, unchanged
 from spidp.lang.diagnostics import SpidpError
-from spidp.plugins.manager import frontends
+
+# config_for, expand and options_for are spidp.app.programs'; named here for bench/scale.py and bench/tuning.py
+__all__ = ["EXIT_OK", "Outcome", "commit_outcome", "config_for", "expand", "heavy", "optimized", "options_for",
+           "run_serial", "summary_table", "transpile_one"]
 
 EXIT_OK = 0
 
@@ -46,62 +47,6 @@ class Outcome:
     @property
     def ok(self) -> bool:
         return self.exit_code == EXIT_OK
-
-
-def _frontend_extensions() -> set[str]:
-    return {ext for fe in frontends().values() for ext in fe.extensions}
-
-
-def expand(specs: Iterable[str]) -> list[Path]:
-    """Program files named by ``specs`` (files, folders, globs), each once, in the given order."""
-    extensions = _frontend_extensions()
-    out: list[Path] = []
-
-    def add(path: Path) -> None:
-        if path not in out:
-            out.append(path)
-
-    for spec in specs:
-        path = Path(spec)
-        if path.is_dir():
-            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix in extensions
-                           and ".optimized" not in p.suffixes)
-            if not found:
-                raise SpidpError(f"no programs in the folder (extensions: {', '.join(sorted(extensions))})",
-                                 path=str(path))
-            for p in found:
-                add(p)
-        elif path.exists() or not glob.has_magic(spec):
-            add(path)                    # a missing file is reported by its own job
-        else:
-            matches = sorted(Path(m) for m in glob.glob(spec, recursive=True) if Path(m).is_file())
-            if not matches:
-                raise SpidpError(f"no file matches {spec!r}")
-            for p in matches:
-                add(p)
-    return out
-
-
-def config_for(program: Path) -> Path | None:
-    """The config a program uses when none is given: ``prog.script.toml``, else ``prog.toml``
-    next to it; None when neither exists."""
-    for candidate in (program.with_name(program.name + ".toml"), program.with_suffix(".toml")):
-        if candidate.is_file():
-            return candidate
-    return None
-
-
-def options_for(program: Path, base: JobOptions, several: bool, use_found_config: bool = True) -> JobOptions:
-    """``base`` for one program: its own config (when none was given for all), and with several
-    programs the report, plots and 3D view named after it inside the folders given."""
-    config = base.config if base.config is not None or not use_found_config else config_for(program)
-    if not several:
-        return replace(base, config=config)
-    stem = program.name
-    return replace(base, config=config,
-                   report=Path(base.report) / f"{stem}.report.json" if base.report else None,
-                   plot=Path(base.plot) / stem if base.plot else None,
-                   viz=Path(base.viz) / f"{stem}.html" if base.viz else None)
 
 
 def transpile_one(path: Path, options: JobOptions, want_diff: bool = False) -> Outcome:

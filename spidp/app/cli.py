@@ -165,6 +165,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--config and --no-config exclude each other")
     if args.progress and args.no_progress:
         parser.error("--progress and --no-progress exclude each other")
+    if args.list_plugins or args.list_params:
+        from spidp.app import listing   # the job record and the plugins only: listing loads no writer, batch or Ray (start-up)
+        return run_command(PROG, lambda: listing.run(args, PROG))
     from spidp.app import commands   # the job machinery (lark, the plugins, the config): --version and --help answer without it
     return run_command(PROG, lambda: commands.run(args, PROG))
 

@@ -37,10 +37,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from spidp.app.batch import Outcome, config_for, expand, transpile_one
+from spidp.app.batch import Outcome, transpile_one
 from spidp.app.cli import Parser, int_at_least, run_command
 from spidp.app.job import JobOptions, read_job
 from spidp.app.outputs import commit
+from spidp.app.programs import config_for, expand
 from spidp.app.scale import run_on_ray
 from spidp.lang.diagnostics import EXIT_INTERRUPTED, ConfigError, InfeasibleError
 
