@@ -1,8 +1,6 @@
-"""spidp's version, from the installed distribution (its one home: ``spidp.__version__``, the
-CLI's ``--version`` and ``--list-plugins`` read it here)."""
-from importlib.metadata import PackageNotFoundError, version as _version
+"""spidp's version: its one home (``pyproject.toml`` reads it here at build time, as
+``[tool.setuptools.dynamic]``; ``spidp.__version__``, the CLI's ``--version`` and
+``--list-plugins`` read it here). A literal, not ``importlib.metadata``, so that ``--version``
+and ``--help`` start without importing the metadata machinery (~45 ms, issue 17)."""
 
-try:
-    __version__ = _version("spidp")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0+local"
+__version__ = "0.1.0"

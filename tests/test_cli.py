@@ -1,6 +1,7 @@
 """spidp-transpile end to end (in process), and the frontend registry it picks frontends from."""
 from __future__ import annotations
 
+import importlib.metadata
 import json
 from pathlib import Path
 
@@ -42,6 +43,12 @@ def files(directory: Path) -> set[str]:
 def test_version() -> None:
     result = run_cli(["--version"])
     assert (result.exit_code, result.stdout.strip()) == (0, f"spidp-transpile {spidp.__version__}")
+
+
+def test_the_version_is_the_installed_distribution_s() -> None:
+    """spidp.version is the version's one home (pyproject reads it at build time); an install
+    made before a change of it shows here (reinstall: pip install -e .)."""
+    assert spidp.__version__ == importlib.metadata.version("spidp")
 
 
 def test_default_output_is_next_to_the_input_and_byte_identical(prog: Path) -> None:
