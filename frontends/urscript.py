@@ -1,6 +1,6 @@
 """The URScript frontend: text in, ``spidp.ir.Program`` out, with exact character spans.
 
-Lark's LALR(1) parser with the contextual lexer reads ``grammars/urscript.lark`` and builds
+Lark's LALR(1) parser reads ``grammars/urscript.lark`` (see ``parse`` for its two lexers) and builds
 the IR while it parses (an inline transformer: no parse tree is built). Spans come from the
 tokens, so every node covers exactly its source text, parentheses included.
 
@@ -339,31 +339,50 @@ class _Builder:
 
 
 _builder = _Builder()
-_parser: Lark | None = None
+_parsers: dict[str, Lark] = {}
 _names: dict[str, str] = {}
 _lock = threading.Lock()
 
 
-def _get_parser() -> Lark:
-    """Build the Lark parser on first use and keep it for the life of the process."""
-    global _parser, _names
-    if _parser is None:
+def _get_parser(lexer: str) -> Lark:
+    """The Lark parser with the ``"basic"`` or the ``"contextual"`` lexer, built on first use
+    and kept for the life of the process (the grammar and its LALR tables are the same)."""
+    global _names
+    parser = _parsers.get(lexer)
+    if parser is None:
         with _lock:
-            if _parser is None:
-                lark = Lark(load_grammar("urscript.lark"), parser="lalr", lexer="contextual",
-                            keep_all_tokens=True, maybe_placeholders=True, cache=parser_cache("urscript.lark"),
-                            transformer=_builder,
-                            lexer_callbacks={"COMMENT": _builder.on_comment})
-                _names = terminal_names(lark, _FRIENDLY)
-                _parser = lark
-    return _parser
+            parser = _parsers.get(lexer)
+            if parser is None:
+                cache = parser_cache("urscript.lark" if lexer == "contextual" else f"urscript.lark.{lexer}")
+                parser = Lark(load_grammar("urscript.lark"), parser="lalr", lexer=lexer,
+                              keep_all_tokens=True, maybe_placeholders=True, cache=cache, transformer=_builder,
+                              lexer_callbacks={"COMMENT": _builder.on_comment})
+                _names = terminal_names(parser, _FRIENDLY)
+                _parsers[lexer] = parser
+    return parser
 
 
 def parse(text: str, name: str = "<string>") -> ir.Program:
     """Parse URScript ``text`` (reported as ``name``) into a ``Program``.
 
+    The basic lexer reads it first: one scanner of every terminal, where the contextual lexer
+    compiles one per parser state (~25 ms of a short run's start, issue 17). Where the basic
+    lexer's tokens parse, they are the contextual lexer's: each token it takes is the first
+    terminal in Lark's one order that matches there, and the parser accepting it means the
+    contextual lexer of that state, which tries the state's terminals in the same order, takes
+    it too (the grammar has no keyword that a regex terminal also matches, which would make
+    Lark's lexers differ; tests/test_urscript_parse.py checks both). Anything the basic lexer's
+    parse refuses is parsed again with the contextual lexer, whose result (a program, or an
+    error that says what the place expects) is the one returned.
+
     Raises ``ParseError`` with the span of the offending text on bad input."""
-    parser = _get_parser()
+    try:
+        return _parse_with(_get_parser("basic"), text, name)
+    except ParseError:
+        return _parse_with(_get_parser("contextual"), text, name)
+
+
+def _parse_with(parser: Lark, text: str, name: str) -> ir.Program:
     _builder.begin(text)
     try:
         body = parser.parse(text)

@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, Phase, find, given, settings, strategies as 
 
 from spidp.lang import ir
 from spidp.lang.diagnostics import ParseError
-from spidp.frontends.urscript import parse
+from spidp.frontends.urscript import _get_parser, _parse_with, parse
 from spidp.lang.source import SourceText
 
 pytestmark = pytest.mark.slow     # hundreds of generated and mutated programs
@@ -190,3 +190,21 @@ def test_mutated_fixtures_parse_or_raise_parse_error(source: str, ops):
         assert str(err).startswith("mutated.script:")
     else:
         assert all(0 <= n.span.start <= n.span.end <= len(text) for n in prog.walk())
+
+
+def _read(reader, text: str) -> tuple:
+    try:
+        prog = reader(text, "mutated.script")
+    except ParseError as err:
+        return ("error", str(err))
+    return ("program", prog.body, prog.comments)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.one_of(st.tuples(st.sampled_from(SOURCES), MUTATIONS).map(lambda t: mutate(*t)),
+                 PROGRAMS.map(lambda p: p[0])))
+def test_parse_reads_as_the_contextual_lexer_alone(text: str):
+    """``parse`` lexes with Lark's basic lexer first (faster to start); programs and errors
+    must be what the contextual lexer alone gives."""
+    contextual = lambda t, name: _parse_with(_get_parser("contextual"), t, name)  # noqa: E731
+    assert _read(parse, text) == _read(contextual, text)

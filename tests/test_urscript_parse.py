@@ -1,12 +1,14 @@
 """URScript frontend: fixtures round-trip through their spans, structures, precedence, errors."""
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
 
 from spidp.lang import ir
 from spidp.lang.diagnostics import ParseError
+from spidp.frontends import urscript
 from spidp.frontends.urscript import EXTENSIONS, parse
 from spidp.lang.source import SourceText, Span
 
@@ -305,3 +307,44 @@ def test_utf8_crlf_and_final_newline_fixtures():
     assert not (FIXTURES[0].parent / "no_final_newline.script").read_bytes().endswith(b"\n")
     assert load("no_final_newline.script").body[0].span.end == len(
         load("no_final_newline.script").source.text)
+
+
+# ---------------------------------------------------------------- the two lexers of parse
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = sorted(p for folder in ("examples", "tests/fixtures/urscript", "tests/golden", "bench/data")
+                 for p in (ROOT / folder).rglob("*.script"))
+
+
+def contextual(text: str, name: str = "cell.script") -> ir.Program:
+    """What the contextual lexer alone reads: what ``parse`` must return."""
+    return urscript._parse_with(urscript._get_parser("contextual"), text, name)
+
+
+def test_no_string_terminal_is_a_regex_terminal_s_whole_match():
+    """The basic lexer reads as the contextual one only while no keyword or symbol is matched
+    whole by a regex terminal of its priority (Lark would then lex it differently per state)."""
+    terminals = urscript._get_parser("basic").terminals
+    regexes = [t for t in terminals if t.pattern.type == "re"]
+    strings = [t for t in terminals if t.pattern.type == "str"]
+    assert len(regexes) >= 10 and len(strings) >= 30
+    whole = [(s.name, r.name) for r in regexes for s in strings if s.priority == r.priority
+             and (m := re.match(r.pattern.to_regexp(), s.pattern.value)) and m.group(0) == s.pattern.value]
+    assert whole == []
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: str(p.relative_to(ROOT)))
+def test_both_lexers_read_every_shipped_program_alike(path: Path):
+    src = SourceText.read(path)
+    fast, reference = parse(src.text, src.name), contextual(src.text, src.name)
+    assert (fast.body, fast.comments) == (reference.body, reference.comments)
+
+
+def test_an_error_says_what_the_contextual_lexer_expects():
+    """The basic lexer would say "expected a statement or 'end'" at the '$'."""
+    text = "def pick($):\n  sync()\nend\n"
+    with pytest.raises(ParseError) as fast:
+        parse(text, "cell.script")
+    with pytest.raises(ParseError) as reference:
+        contextual(text)
+    assert str(fast.value) == str(reference.value)
+    assert "cell.script:1:10: note: expected one of: a name, ')'" in str(fast.value)
