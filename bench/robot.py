@@ -14,7 +14,7 @@ import time
 import torch
 
 from spidp.planner.attachments import Attachment
-from spidp.planner.robot import IKRetry, Robot
+from spidp.planner.robot import IKRetry, Robot, _ur_analytic_ik
 
 
 def solve(robot: Robot, target: torch.Tensor, seed: torch.Tensor, extra: int) -> torch.Tensor:
@@ -63,6 +63,13 @@ def main() -> None:
               f"{out[f'pk_fk_ms_b{batch}']:.3f} ms), tcp_jacobian {out[f'tcp_jacobian_ms_b{batch}']:.3f} ms, "
               f"sphere_jacobian ({robot.n_spheres}+{cup.radii.numel()} spheres) "
               f"{out[f'sphere_jacobian_ms_b{batch}']:.3f} ms")
+    if robot.analytic_dh is not None:   # the closed form alone (all 8 branches), as the controller model calls it
+        for batch in (1, 512):
+            q = ((torch.rand(batch, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
+            flange = robot.tcp_pose(q) @ torch.linalg.inv(robot.tcp_offset.to(q))
+            out[f"closed_form_ik_ms_b{batch}"] = per_call_ms(lambda: _ur_analytic_ik(flange, robot.analytic_dh), reps=200)
+        print(f"closed-form IK, 8 branches: {out['closed_form_ik_ms_b1']:.3f} ms for 1 pose, "
+              f"{out['closed_form_ik_ms_b512']:.3f} ms for 512")
     n = 200
     q_true = ((torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
     target = robot.tcp_pose(q_true)

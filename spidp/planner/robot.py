@@ -257,49 +257,48 @@ def _ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
     Standard DH with alpha = (pi/2, 0, 0, pi/2, -pi/2, 0) and a1 = a4 = a5 = a6 = 0, d2 = d3 = 0.
     Branches (shoulder, wrist, elbow) = bits of the leading index. Unreachable branches and the
     singular wrist (sin q5 = 0, q6 then free: set to 0) come out NaN or approximate; callers
-    refine every branch by Levenberg-Marquardt and keep only the converged ones.
+    refine every branch by Levenberg-Marquardt and keep only the converged ones. The branches are
+    leading dimensions (shoulder 2 x wrist 2 x elbow 2) of every operation: one pass of ~60 ops
+    instead of a Python loop of ~500 (the arithmetic per branch is the loop's, value for value).
     """
     d1, a2, a3, d4, d5, d6 = dh
+    sign = torch.tensor([1.0, -1.0], dtype=flange.dtype, device=flange.device)
     r, p = flange[:, :3, :3], flange[:, :3, 3]
     p05 = p - d6 * r[:, :, 2]
     rho = torch.sqrt(p05[:, 0] ** 2 + p05[:, 1] ** 2)
     psi = torch.atan2(p05[:, 1], p05[:, 0])
     phi = torch.acos((d4 / rho).clamp(-1.0, 1.0))
     phi = torch.where(rho < abs(d4), torch.nan, phi)
-    out = []
-    for s1 in (1.0, -1.0):
-        q1 = psi + s1 * phi + math.pi / 2
-        c1, n1 = torch.cos(q1), torch.sin(q1)
-        arg5 = (p[:, 0] * n1 - p[:, 1] * c1 - d4) / d6
-        bad5 = arg5.abs() > 1.0 + 1e-9
-        a5 = torch.acos(arg5.clamp(-1.0, 1.0))
-        for s5 in (1.0, -1.0):
-            q5 = s5 * a5
-            sn5 = torch.sin(q5)
-            small = sn5.abs() < 1e-9
-            safe = torch.where(small, torch.ones_like(sn5), sn5)
-            q6 = torch.atan2((-r[:, 0, 1] * n1 + r[:, 1, 1] * c1) / safe, (r[:, 0, 0] * n1 - r[:, 1, 0] * c1) / safe)
-            q6 = torch.where(small, torch.zeros_like(q6), q6)
-            # T14 = T01^-1 T06 T56^-1 T45^-1
-            t01 = _dh(q1, d1, 0.0, math.pi / 2)
-            t45 = _dh(q5, d5, 0.0, -math.pi / 2)
-            t56 = _dh(q6, d6, 0.0, 0.0)
-            t14 = torch.linalg.solve(t01, flange) @ torch.linalg.inv(t45 @ t56)
-            # frames 1..4 form a planar 2-link arm in the x-y plane of frame 1 (d4 along its z)
-            x, y = t14[:, 0, 3], t14[:, 1, 3]
-            arg3 = (x * x + y * y - a2 * a2 - a3 * a3) / (2 * a2 * a3)
-            bad3 = arg3.abs() > 1.0 + 1e-9
-            a3c = torch.acos(arg3.clamp(-1.0, 1.0))
-            for s3 in (1.0, -1.0):
-                q3 = s3 * a3c
-                q2 = torch.atan2(y, x) - torch.atan2(a3 * torch.sin(q3), a2 + a3 * torch.cos(q3))
-                t12 = _dh(q2, 0.0, a2, 0.0)
-                t23 = _dh(q3, 0.0, a3, 0.0)
-                t34 = torch.linalg.solve(t12 @ t23, t14)
-                q4 = torch.atan2(t34[:, 1, 0], t34[:, 0, 0])
-                q = torch.stack((q1, q2, q3, q4, q5, q6), -1)
-                out.append(torch.where((bad5 | bad3)[:, None], torch.nan, q))
-    return torch.stack(out)
+    q1 = psi + sign[:, None] * phi + math.pi / 2                                     # (2, B): shoulder
+    c1, n1 = torch.cos(q1), torch.sin(q1)
+    arg5 = (p[:, 0] * n1 - p[:, 1] * c1 - d4) / d6
+    bad5 = arg5.abs() > 1.0 + 1e-9
+    q5 = sign[:, None] * torch.acos(arg5.clamp(-1.0, 1.0))[:, None]                 # (2, 2, B): wrist
+    c1, n1 = c1[:, None], n1[:, None]
+    sn5 = torch.sin(q5)
+    small = sn5.abs() < 1e-9
+    safe = torch.where(small, torch.ones_like(sn5), sn5)
+    q6 = torch.atan2((-r[:, 0, 1] * n1 + r[:, 1, 1] * c1) / safe, (r[:, 0, 0] * n1 - r[:, 1, 0] * c1) / safe)
+    q6 = torch.where(small, torch.zeros_like(q6), q6)
+    # T14 = T01^-1 T06 T56^-1 T45^-1
+    t01 = _dh(q1, d1, 0.0, math.pi / 2)[:, None]
+    t45 = _dh(q5, d5, 0.0, -math.pi / 2)
+    t56 = _dh(q6, d6, 0.0, 0.0)
+    t14 = torch.linalg.solve(t01, flange) @ torch.linalg.inv(t45 @ t56)
+    # frames 1..4 form a planar 2-link arm in the x-y plane of frame 1 (d4 along its z)
+    x, y = t14[..., 0, 3], t14[..., 1, 3]
+    arg3 = (x * x + y * y - a2 * a2 - a3 * a3) / (2 * a2 * a3)
+    bad3 = arg3.abs() > 1.0 + 1e-9
+    q3 = sign[:, None] * torch.acos(arg3.clamp(-1.0, 1.0))[..., None, :]           # (2, 2, 2, B): elbow
+    q2 = torch.atan2(y, x)[..., None, :] - torch.atan2(a3 * torch.sin(q3), a2 + a3 * torch.cos(q3))
+    t12 = _dh(q2, 0.0, a2, 0.0)
+    t23 = _dh(q3, 0.0, a3, 0.0)
+    t34 = torch.linalg.solve(t12 @ t23, t14[:, :, None])
+    q4 = torch.atan2(t34[..., 1, 0], t34[..., 0, 0])
+    shape = q3.shape
+    q = torch.stack([v.expand(shape) for v in (q1[:, None, None], q2, q3, q4, q5[:, :, None], q6[:, :, None])], -1)
+    bad = bad5[:, None, None] | bad3[:, :, None]
+    return torch.where(bad[..., None], torch.nan, q).reshape(8, *flange.shape[:1], 6)
 
 
 def _dh(theta: Tensor, d: float, a: float, alpha: float) -> Tensor:
@@ -307,11 +306,8 @@ def _dh(theta: Tensor, d: float, a: float, alpha: float) -> Tensor:
     ct, st = torch.cos(theta), torch.sin(theta)
     ca, sa = math.cos(alpha), math.sin(alpha)
     z, o = torch.zeros_like(ct), torch.ones_like(ct)
-    return torch.stack([
-        torch.stack([ct, -st * ca, st * sa, a * ct], -1),
-        torch.stack([st, ct * ca, -ct * sa, a * st], -1),
-        torch.stack([z, z + sa, z + ca, z + d], -1),
-        torch.stack([z, z, z, o], -1)], -2)
+    return torch.stack([ct, -st * ca, st * sa, a * ct, st, ct * ca, -ct * sa, a * st,
+                        z, z + sa, z + ca, z + d, z, z, z, o], -1).unflatten(-1, (4, 4))
 
 
 def _cross(a: Tensor, b: Tensor) -> Tensor:
