@@ -87,8 +87,9 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
             th, it, why, step, cost = _iterate(robot, sub, theta[rows], cfg, phase)
             theta, iters, reason, last_step = (theta.index_put((rows,), th), iters.index_add(0, rows, it),
                                                reason.index_copy(0, rows, why), last_step.index_copy(0, rows, step))
+            th = th.detach()   # theta holds the graph; a restart below can then drop it
             interp_on = interp_on.index_fill(0, rows, phase > 0)
-            end = _evaluate(robot, sub, th.detach(), cfg)   # the waypoints and the interpolated states
+            end = _evaluate(robot, sub, th, cfg)   # the waypoints and the interpolated states
             for name, c in end.costs.items():
                 costs[name] = costs.get(name, c.new_zeros(b)).index_copy(0, rows, c)
             clearance, spacing = clearance.index_copy(0, rows, end.clearance), spacing.index_copy(0, rows, end.spacing)
@@ -98,7 +99,11 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
                 go = (end.between <= 0) | (end.costs["collision_interp"] > cfg.rel_tol * cost)
             else:   # left in contact (at the waypoints or between): phase 2 from the initialization
                 go = end.clearance <= 0
-                theta = theta.index_copy(0, rows[go], batch.init[rows[go]])
+                restart = rows[go]
+                if restart.numel() == b:   # every problem starts over: drop the graph of phases 0 and 1
+                    theta = batch.init.clone()   # (its gradient would be zeros; unrolled, it held their iterations)
+                else:
+                    theta = theta.index_copy(0, restart, batch.init[restart])
             runs.append((torch.zeros_like(which).index_fill(0, rows[go], True), phase + 1))
     if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():
         theta = _attach_implicit(robot, batch, theta.detach(), cfg, interp_on)
