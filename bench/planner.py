@@ -16,7 +16,7 @@ batch sizes of the batched fwd+bwd timing (the first scene's problems, cycled). 
 prints where the forward plans spend their time (cProfile of one more pass). Drawn problems are
 cached in bench/data/planner_problems.pt (per robot, scene and size; seeded per scene), so only the
 first run pays for drawing with the exact checker. Each scene's distance field is released once
-its plans are done (the first scene's is kept for the batches).
+its plans are done (the batches load the first scene's again: one field in memory at a time).
 """
 from __future__ import annotations
 
@@ -193,9 +193,9 @@ def main() -> None:
     prof = cProfile.Profile() if args.profile else None
     t_start = time.perf_counter()
     rows, all_fwd, all_fb = [], [], {"implicit": [], "unrolled": []}
-    iters_all, success_all, first_scene = [], [], []
+    iters_all, success_all, first_scene = [], [], None
     chosen = [n for n in args.scenes.split(",") if n]
-    if not set(chosen) <= set(SCENES):
+    if not chosen or not set(chosen) <= set(SCENES):
         raise SystemExit(f"--scenes: known scenes are {', '.join(SCENES)}")
     for k_scene, name in enumerate(chosen):
         gen = torch.Generator().manual_seed(1234 + SCENES.index(name))
@@ -209,7 +209,7 @@ def main() -> None:
         field = sdf.to(device=device)
         probs = [PlanProblem(a.to(device), goal_q=b.to(device), sdf=field, n_waypoints=32) for a, b in pairs]
         if k_scene == 0:
-            first_scene = probs
+            first_scene = (scene, pairs)
         succ, iters, fwd = [], [], []
         for p in probs:
             with torch.no_grad():
@@ -235,9 +235,13 @@ def main() -> None:
         all_fwd += fwd
         iters_all += iters
         success_all += succ
-        sdf = field = probs = p = res = None   # the field is released (the first scene's stays for the batches)
+        sdf = field = probs = p = res = scene = None   # the scene's field is released
         gc.collect()
     timed_batches = {}
+    # the batches cycle the first scene's problems, with its field mapped again (from the SDF cache)
+    scene, pairs = first_scene
+    field = SDF.build(scene).to(device=device)
+    first_scene = [PlanProblem(a.to(device), goal_q=b.to(device), sdf=field, n_waypoints=32) for a, b in pairs]
     for size in batches:
         batch = [first_scene[k % len(first_scene)] for k in range(size)]
         timed_batches[size] = {}
