@@ -258,8 +258,8 @@ def _ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
     Branches (shoulder, wrist, elbow) = bits of the leading index. Unreachable branches and the
     singular wrist (sin q5 = 0, q6 then free: set to 0) come out NaN or approximate; callers
     refine every branch by Levenberg-Marquardt and keep only the converged ones. The branches are
-    leading dimensions (shoulder 2 x wrist 2 x elbow 2) of every operation: one pass of ~60 ops
-    instead of a Python loop of ~500 (the arithmetic per branch is the loop's, value for value).
+    leading dimensions (shoulder 2 x wrist 2 x elbow 2) of every operation: one pass of ~200
+    torch calls instead of a loop over the branches of ~900 (the same arithmetic per branch).
     """
     d1, a2, a3, d4, d5, d6 = dh
     sign = torch.tensor([1.0, -1.0], dtype=flange.dtype, device=flange.device)
