@@ -45,6 +45,7 @@ R_MIN = 0.001         # m: a smaller blend is not worth writing; the robot stops
 JOINT_STEP = 0.01     # rad between samples of the plan's polyline
 CHORD_SAMPLES = 16    # samples of a straight joint move tested by thinning
 FRACTIONS = (2.0, 1.0, 0.5)
+DAMPING = 1e-12       # m^2 added to J J^T in refine's step: a singular Jacobian gives a finite step
 REFINE_ROUNDS = 4     # Gauss-Newton rounds that put the rounded corners on the planned waypoints
 MAX_ROUNDS = 14
 STRIDE = 2            # every STRIDE-th control cycle of the executed path is compared with the plan
@@ -256,9 +257,18 @@ def refine(positions: Positions, q: Tensor, kept: list[int], v, a, vmax: Tensor,
             err = goal - nearest
             if float(err.norm(dim=-1).max()) < 1e-5:
                 break
-            jac = _jacobian(positions, points[1:-1])
-            offsets[1:-1] += torch.linalg.lstsq(jac, err.unsqueeze(-1)).solution.squeeze(-1)
+            offsets[1:-1] += _least_norm_step(_jacobian(positions, points[1:-1]), err)
         return offsets
+
+
+def _least_norm_step(jac: Tensor, err: Tensor) -> Tensor:
+    """The joint step (m, dof) of least norm that moves the TCP by ``err`` (m, 3) to first order:
+    J^T (J J^T + DAMPING I)^-1 err (the damping only matters at a singular J). Not
+    ``torch.linalg.lstsq``: its CPU default (MKL's gelsy) gave solutions that differ in the last
+    bit for the same input depending on where its buffers lie in memory, and the rounds above
+    amplify that into different via-points run to run; this solve gives the same bits."""
+    jjt = jac @ jac.mT + DAMPING * torch.eye(jac.shape[-2], dtype=jac.dtype, device=jac.device)
+    return (jac.mT @ torch.linalg.solve(jjt, err.unsqueeze(-1))).squeeze(-1)
 
 
 def choose(positions: Positions, q: Tensor, v, a, vmax: Tensor, tolerance: float = TOLERANCE,
