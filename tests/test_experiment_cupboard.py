@@ -119,22 +119,15 @@ def _leaves(row: dict, prefix: str = ""):
 
 
 def test_trials_as_ray_tasks_give_the_serial_rows(cb, exp1_specs, exp1_rows):
-    """The same rows: every verdict, count and name exactly, every measured number within 1 % or
-    10 ms. Not bit for bit: two serial runs of the same trials already differ by that much (a
-    via move one 8 ms control cycle longer, 0.1 mm of adherence: run-to-run noise of the
-    optimization that is not found yet; the closing note of 2026-12-23 says so)."""
+    """The same rows, every number exactly (a trial depends on its spec and nothing else: see
+    tests/test_determinism.py for what once made two serial runs differ)."""
     pytest.importorskip("ray")
     parallel = cb.run_all(exp1_specs, jobs=2, log=lambda *_: None)
     assert len(parallel) == len(exp1_rows)
     for got, want in zip(parallel, exp1_rows):
         a, b = dict(_leaves(got)), dict(_leaves(want))
         a.pop("optimize_s"), b.pop("optimize_s")                  # wall time
-        assert a.keys() == b.keys()
-        for key, value in b.items():
-            if isinstance(value, float) and not isinstance(value, bool):
-                assert a[key] == pytest.approx(value, rel=1e-2, abs=0.01), key
-            else:
-                assert a[key] == value, key
+        assert a == b
 
 
 def test_experiment2_reduced(cb):
