@@ -35,7 +35,7 @@ from spidp.shadow.blends import DT, Chain, joint_chain, tcp_positions
 from spidp.shadow.clearance import path_clearance
 from spidp.shadow.profile import synchronized_speed, trapezoid_duration
 from spidp.shadow.skill import RobotState, SkillContext, SkillOutput, Statement
-from spidp.shadow.viachain import STRIDE, TOLERANCE, PlanPath, ViaChain, choose, deviation
+from spidp.shadow.viachain import STRIDE, TIE, TOLERANCE, PlanPath, ViaChain, choose, deviation
 
 DEFAULT_WAYPOINTS = 32
 RECHOOSE = 1.25     # while optimizing, a via-chain is chosen afresh once the plan moves it this far past the tolerance
@@ -120,9 +120,9 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
         # objective the optimizer kept for the same values.
         fresh = plan(robot, [problem(i, straight(i)) for i in range(k)], config)
         for i in range(k):
-            pair = [(results[i], choose(positions, results[i].q, v[i], a[i], vmax, tolerance, final_r)),
-                    (fresh[i], choose(positions, fresh[i].q, v[i], a[i], vmax, tolerance, final_r))]
-            results[i], chosen[i] = min(pair, key=lambda rc: (not rc[0].collision_free, rc[1].duration))
+            kept = (results[i], choose(positions, results[i].q, v[i], a[i], vmax, tolerance, final_r))
+            other = (fresh[i], choose(positions, fresh[i].q, v[i], a[i], vmax, tolerance, final_r))
+            results[i], chosen[i] = other if _written_faster(other, kept) else kept
     for i, res in enumerate(results):
         ctx.cache[("plan", stmt.index, i)] = torch.cat((res.q, res.qd), -1).detach()
     q = torch.stack([r.q for r in results])                               # (K, n, dof)
@@ -166,6 +166,15 @@ def _written(stmt: Statement, i: int, q: Tensor, v: Tensor, a: Tensor, tolerance
     chain = chain or choose(positions, q.detach(), v.detach(), a.detach(), vmax, tolerance, final_r)
     ctx.cache[key] = chain
     return chain, joint_chain(positions, q[0], chain.points(q)[1:], chain.radii, v, a, vmax)
+
+
+def _written_faster(a: tuple[Any, ViaChain], b: tuple[Any, ViaChain]) -> bool:
+    """Whether plan ``a`` (with its via-chain) is written better than ``b``: collision-free by the
+    planner's model where ``b`` is not, else faster by more than ``TIE`` (times that differ by float
+    noise are a tie, and a tie keeps ``b``: the choice must not follow the last bits)."""
+    if bool(a[0].collision_free) != bool(b[0].collision_free):
+        return bool(a[0].collision_free)
+    return a[1].duration < b[1].duration - TIE
 
 
 def _detached(run: Chain) -> Chain:

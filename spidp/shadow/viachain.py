@@ -48,6 +48,7 @@ FRACTIONS = (2.0, 1.0, 0.5)
 DAMPING = 1e-12       # m^2 added to J J^T in refine's step: a singular Jacobian gives a finite step
 REFINE_ROUNDS = 4     # Gauss-Newton rounds that put the rounded corners on the planned waypoints
 MAX_ROUNDS = 14
+TIE = 1e-6            # s: chains whose times differ by less are equally fast (float noise, not a control cycle)
 STRIDE = 2            # every STRIDE-th control cycle of the executed path is compared with the plan
 
 
@@ -255,8 +256,8 @@ def refine(positions: Positions, q: Tensor, kept: list[int], v, a, vmax: Tensor,
             tcp = positions(torch.cat((points[:1], sim.path)))
             nearest = tcp[(goal[:, None] - tcp[None]).norm(dim=-1).argmin(-1)]
             err = goal - nearest
-            if float(err.norm(dim=-1).max()) < 1e-5:
-                break
+            if not bool(err.any()):
+                break       # no threshold here: a round skipped must change nothing (a near-converged one can)
             offsets[1:-1] += _least_norm_step(_jacobian(positions, points[1:-1]), err)
         return offsets
 
@@ -294,7 +295,7 @@ def choose(positions: Positions, q: Tensor, v, a, vmax: Tensor, tolerance: float
         if dev > tolerance * (1 + 1e-6):
             continue
         cand = ViaChain(kept, radii, dev, tolerance, float(chain.duration), f, _stops(radii), offsets)
-        if best is None or cand.duration < best.duration - 1e-9:
+        if best is None or cand.duration < best.duration - TIE:
             best = cand
     if best is None:
         kept = list(range(len(q)))
