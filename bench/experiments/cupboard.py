@@ -526,26 +526,30 @@ def goals(s: dict, executors, speed: float, iterations: int) -> list[str]:
               f"0.5 mm would need the standing position known to about 0.18 mm (sigma), or a gripper that centres "
               f"the cup. The kinematic arm places the held cup exactly (its error is the offset alone); in MuJoCo "
               f"the servo's tracking error and the cup settling on the shelf add to it.", ""]
-    if "exp2" in s:
-        e = s["exp2"]
+    conditions = ([(speed, s["exp2"])] if "exp2" in s else []) + sorted(s.get("exp2_extra", {}).items())
+    for place_speed, e in conditions:
         for x in executors:
             q = e[x]
             rest_b = q["cycle_time_before_s"] - q["placing_s_before"]
-            L += [f"- **Wine glass, cycle time -40 %, {LABEL[x]}: {-q['cycle_time_reduction_pct']:+.1f} %.** Placing took "
-                  f"{q['placing_s_before']:.2f} s of a {q['cycle_time_before_s']:.2f} s cycle before and "
+            saved = (q["placing_s_before"] - q["placing_s_after"]) / q["cycle_time_before_s"]
+            L += [f"- **Wine glass, cycle time -40 %, Place at {1000 * place_speed:g} mm/s, {LABEL[x]}: "
+                  f"{-q['cycle_time_reduction_pct']:+.1f} %.** Placing took "
+                  f"{q['placing_s_before']:.2f} s of a {q['cycle_time_before_s']:.2f} s cycle before "
+                  f"({100 * q['placing_s_before'] / q['cycle_time_before_s']:.0f} %) and "
                   f"{q['placing_s_after']:.2f} s after ({100 * q['placing_length_before_m']:.1f} -> "
                   f"{100 * q['placing_length_after_m']:.1f} cm at {1000 * q['placing_speed_mps']:.0f} mm/s on "
-                  f"average); the rest of the cycle ({rest_b:.2f} s before: approach, grasp, lift, carry, release, "
-                  f"retreat) does not shrink (the carry to the deeper pre-place pose takes "
-                  f"{q['carry_s_after'] - q['carry_s_before']:+.2f} s). -40 % would need the placing time saved to be "
-                  f"40 % of the cycle: a placing phase that dominates the cycle, as the paper's slow force-controlled "
-                  f"placing does (2.8 cm shorter gave it 40 %, which puts its placing speed near 7 mm/s for a "
-                  f"10 s cycle)."]
-            if q["placing_speed_mps"] > 1.5 * speed:
+                  f"average): the placing time saved is {100 * saved:.1f} % of the cycle. The rest of the cycle "
+                  f"({rest_b:.2f} s before: approach, grasp, lift, carry, release, retreat) does not shrink (the "
+                  f"carry to the deeper pre-place pose takes {q['carry_s_after'] - q['carry_s_before']:+.2f} s). "
+                  f"-40 % needs the placing time saved to be 40 % of the cycle: the paper's 2.8 cm shorter placing "
+                  f"gave it 40 %, so its placing phase dominated its cycle even more than here."]
+            if q["placing_speed_mps"] > 1.5 * place_speed:
                 L += [f"  {LABEL[x]} placed at {1000 * q['placing_speed_mps']:.0f} mm/s, faster than the Place speed "
-                      f"({1000 * speed:.0f} mm/s): its approach to the pose above the target follows the approach the "
-                      f"shared interpreter commands (0.25 m/s, `spidp/executor/interpreter.py` `PLACE_V`); only its "
-                      f"descent runs at the Place speed."]
+                      f"({1000 * place_speed:g} mm/s): its approach to the pose above the target follows the approach "
+                      f"the shared interpreter commands (0.25 m/s, `spidp/executor/interpreter.py` `PLACE_V`); only "
+                      f"its descent runs at the Place speed."]
+    if "exp2" in s:
+        e = s["exp2"]
         dx, dy, dz = e["pre_place_moved_m"]
         L += [f"- **The freed pre-place pose** moved by ({100 * dx:.1f}, {100 * dy:.1f}, {100 * dz:.1f}) cm on "
               f"average (x into the compartment; its bound allows 12 cm). Adam's step is at most the learning rate "
@@ -553,14 +557,15 @@ def goals(s: dict, executors, speed: float, iterations: int) -> list[str]:
               f"{1.2 * iterations:.1f} cm, so the iteration count, not the bound, ended the shortening, and the "
               f"placing motion kept {100 * e[executors[0]]['placing_length_after_m']:.1f} cm where 11 cm (7 cm to "
               f"the pose above the target, 4 cm down) was allowed."]
-        k = executors[0]
-        L += [f"- **The shadow's carry time** before/after: {e['predicted_carry_before_s']:.2f} / "
-              f"{e['predicted_carry_after_s']:.2f} s predicted, {e[k]['carry_s_before']:.2f} / "
-              f"{e[k]['carry_s_after']:.2f} s executed ({LABEL[k]}). A planned motion's predicted duration is one "
-              f"trapezoid over the planned path (`spidp/shadow/planned.py`); the emitted via-point block runs "
-              f"blended moves through its via-points at the same speed, which takes longer, and the time it costs "
-              f"is not in the objective the optimizer sees. With placing slow over the whole placing motion, the "
-              f"placing time saved outweighs it.", ""]
+        for x in executors:
+            L += [f"- **The shadow's carry time, {LABEL[x]}**, before/after: {e['predicted_carry_before_s']:.2f} / "
+                  f"{e['predicted_carry_after_s']:.2f} s predicted, {e[x]['carry_s_before']:.2f} / "
+                  f"{e[x]['carry_s_after']:.2f} s executed "
+                  f"({100 * (e['predicted_carry_after_s'] / e[x]['carry_s_after'] - 1):+.1f} % after). The shadow "
+                  f"times the via-point block that is written for the carry, with the blends, speeds and "
+                  f"accelerations the controller applies (`spidp/shadow/viachain.py`, `spidp/shadow/blends.py`), "
+                  f"so the optimizer sees what the carry costs on the robot."]
+        L += [""]
     return L
 
 
@@ -575,7 +580,7 @@ def write_doc(path: Path, command: str, s: dict, exp1, exp2, args, wall: float, 
         return f"| {label} | " + " | ".join(values) + f" | {paper} |"
 
     L = ["# Results: cupboard pick-and-place (experiments 1 and 2, simulation)", "",
-         "Generated by `bench/experiments/cupboard.py`; do not edit by hand. Command (under `nice -n 10`):", "",
+         "Generated by `bench/experiments/cupboard.py`; do not edit by hand. Command:", "",
          f"    {command}", "",
          f"{args.iterations} SPI-DP iterations per optimization, {args.waypoints} planner waypoints, seeds "
          f"{args.seed_offset}..{args.seed_offset + max(len(exp1), len(exp2)) - 1} (trial k: seed offset + k, for the "
