@@ -2,7 +2,8 @@
 
 Usage: python bench/robot.py [--robot NAME] [--smoke]  (default ur5; float64, CPU unless --device cuda).
 Prints figures, then a JSON line (naming the robot when --robot is given). ``--smoke``: batch 32
-only, 5 calls per timing, 20 IK targets, 2 single targets (the test suite's run, seconds).
+only, 5 calls per timing (20 for the closed form), 20 IK targets, 2 single targets (the test
+suite's run, seconds).
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import time
 import torch
 
 from spidp.planner.attachments import Attachment
-from spidp.planner.robot import IKRetry, Robot
+from spidp.planner.robot import IKRetry, Robot, _ur_analytic_ik
 
 
 def solve(robot: Robot, target: torch.Tensor, seed: torch.Tensor, extra: int) -> torch.Tensor:
@@ -66,6 +67,13 @@ def main() -> None:
               f"{out[f'pk_fk_ms_b{batch}']:.3f} ms), tcp_jacobian {out[f'tcp_jacobian_ms_b{batch}']:.3f} ms, "
               f"sphere_jacobian ({robot.n_spheres}+{cup.radii.numel()} spheres) "
               f"{out[f'sphere_jacobian_ms_b{batch}']:.3f} ms")
+    if robot.analytic_dh is not None:   # the closed form alone (all 8 branches), as the controller model calls it
+        for batch in (1, 512):
+            q = ((torch.rand(batch, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
+            flange = robot.tcp_pose(q) @ torch.linalg.inv(robot.tcp_offset.to(q))
+            out[f"closed_form_ik_ms_b{batch}"] = per_call_ms(lambda: _ur_analytic_ik(flange, robot.analytic_dh), 4 * reps)
+        print(f"closed-form IK, 8 branches: {out['closed_form_ik_ms_b1']:.3f} ms for 1 pose, "
+              f"{out['closed_form_ik_ms_b512']:.3f} ms for 512")
     q_true = ((torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
     target = robot.tcp_pose(q_true)
     seeds = ((torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)

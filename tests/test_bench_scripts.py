@@ -118,7 +118,7 @@ def test_cli_smoke_times_every_command_without_heavy_imports() -> None:
 def test_robot_smoke_times_kinematics_and_converges_ik() -> None:
     out = smoke("bench/robot.py")
     assert all(out[f"{k}_ms_b32"] > 0 for k in ("fk", "pk_fk", "tcp_jacobian", "sphere_jacobian"))
-    assert "fk_ms_b512" not in out and out["ik_ms_20_targets"] > 0
+    assert "fk_ms_b512" not in out and out["ik_ms_20_targets"] > 0 and out["closed_form_ik_ms_b512"] > 0
     assert out["ik_rate_random_seed_plus4"] >= out["ik_rate_random_seed"] and out["ik_rate_random_seed_plus4"] >= 0.95
 
 
