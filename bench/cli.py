@@ -15,7 +15,9 @@ temporary folder (``PYTHONPYCACHEPREFIX``), whatever ``PYTHONDONTWRITEBYTECODE``
 module from source on every start (measured at load average 10: 0.09 s more CPU time for
 ``--list-params``, 0.02 s for ``--version``).
 
-Run: .venv/bin/python bench/cli.py [--repeats R] [--no-bytecode]
+Run: .venv/bin/python bench/cli.py [--repeats R] [--no-bytecode] [--smoke]
+
+``--smoke``: one timed run per command (the test suite's run, seconds).
 """
 from __future__ import annotations
 
@@ -84,10 +86,12 @@ def _heavy(args: list[str]) -> list[str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=None, help="timed runs per command (default 5, smoke 1)")
     ap.add_argument("--no-bytecode", action="store_true",
                     help="run the commands without a bytecode cache (every module compiled on every start)")
+    ap.add_argument("--smoke", action="store_true", help="one timed run per command (seconds)")
     args = ap.parse_args()
+    repeats = args.repeats or (1 if args.smoke else 5)
     bytecode = not args.no_bytecode
     results: dict[str, dict] = {}
     load = os.getloadavg()[0]
@@ -95,7 +99,7 @@ def main() -> None:
         env = _env(Path(tmp), bytecode)
         for name, argv in commands(Path(tmp)).items():
             _time(argv, env)                              # warm-up: Lark cache, bytecode cache, file system cache
-            wall, cpu = zip(*(_time(argv, env) for _ in range(args.repeats)))
+            wall, cpu = zip(*(_time(argv, env) for _ in range(repeats)))
             heavy = _heavy(argv)
             results[name] = {"median_s": round(statistics.median(wall), 3), "min_s": round(min(wall), 3),
                              "cpu_median_s": round(statistics.median(cpu), 3), "cpu_min_s": round(min(cpu), 3),
