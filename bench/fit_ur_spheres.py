@@ -36,7 +36,7 @@ import trimesh
 from sphere_coverage import (CHUNK, LINKS, JOINTS, MEASURE_POINTS, PLACEMENT_TOLERANCE, ROOT, SMOKE_MODEL,
                              SMOKE_POINTS, STAND_IN, Description, coverage, default_data_dir, frame_error,
                              link_meshes, print_rows, read_description, shifted, stand_in_scales, surface_cover)
-from spidp.planner.robot import UR_DH, UR_MODELS, Robot, _dh
+from spidp.planner.robot import UR_DH, UR_MODELS, Robot, dh_transform
 from spidp.planner.spheres import SphereSet, dump_sphere_toml, fit_cover, inside_mesh
 
 CONTINUOUS_RANGE = 8 * math.pi   # +-4 turns for a joint UR gives no position limit
@@ -54,7 +54,7 @@ def dh_product(dh: tuple[float, ...], q: torch.Tensor) -> torch.Tensor:
     rows = zip((d1, 0, 0, d4, d5, d6), (0, a2, a3, 0, 0, 0), (math.pi / 2, 0, 0, math.pi / 2, -math.pi / 2, 0))
     t = torch.eye(4, dtype=torch.float64).expand(len(q), 4, 4)
     for i, (d, a, alpha) in enumerate(rows):
-        t = t @ _dh(q[:, i], d, a, alpha)
+        t = t @ dh_transform(q[:, i], d, a, alpha)
     return t
 
 

@@ -16,7 +16,7 @@ import time
 import torch
 
 from spidp.planner.attachments import Attachment
-from spidp.planner.robot import IKRetry, Robot, _ur_analytic_ik
+from spidp.planner.robot import IKRetry, Robot, ur_analytic_ik
 
 
 def solve(robot: Robot, target: torch.Tensor, seed: torch.Tensor, extra: int) -> torch.Tensor:
@@ -71,7 +71,7 @@ def main() -> None:
         for batch in (1, 512):
             q = ((torch.rand(batch, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)
             flange = robot.tcp_pose(q) @ torch.linalg.inv(robot.tcp_offset.to(q))
-            out[f"closed_form_ik_ms_b{batch}"] = per_call_ms(lambda: _ur_analytic_ik(flange, robot.analytic_dh), 4 * reps)
+            out[f"closed_form_ik_ms_b{batch}"] = per_call_ms(lambda: ur_analytic_ik(flange, robot.analytic_dh), 4 * reps)
         print(f"closed-form IK, 8 branches: {out['closed_form_ik_ms_b1']:.3f} ms for 1 pose, "
               f"{out['closed_form_ik_ms_b512']:.3f} ms for 512")
     q_true = ((torch.rand(n, 6, generator=g, dtype=torch.float64) * 2 - 1) * math.pi).to(args.device)

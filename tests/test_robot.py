@@ -160,10 +160,10 @@ def test_ik_converges_and_is_accurate(robot):
 
 
 def test_analytic_ur5_ik_gives_the_eight_exact_solutions(robot):
-    from spidp.planner.robot import _ur_analytic_ik
+    from spidp.planner.robot import ur_analytic_ik
     q_true = rand_q(100, seed=8) / 2                         # within +-pi
     target = robot.tcp_pose(q_true)
-    sols = _ur_analytic_ik(target, UR_DH["ur5"])                   # (8, 100, 6)
+    sols = ur_analytic_ik(target, UR_DH["ur5"])                   # (8, 100, 6)
     valid = ~torch.isnan(sols).any(-1)
     assert valid.double().mean().item() > 0.8
     reached = robot.tcp_pose(torch.where(valid[..., None], sols, 0.0))
@@ -173,7 +173,7 @@ def test_analytic_ur5_ik_gives_the_eight_exact_solutions(robot):
 
 
 def test_ik_returns_the_solution_nearest_the_seed(robot):
-    from spidp.planner.robot import _ur_analytic_ik
+    from spidp.planner.robot import ur_analytic_ik
     g = torch.Generator().manual_seed(9)
     q_true = (torch.rand(30, 6, generator=g, dtype=D) * 2 - 1) * math.pi
     target = robot.tcp_pose(q_true)
@@ -187,7 +187,7 @@ def test_ik_returns_the_solution_nearest_the_seed(robot):
     assert bool(ok.all())
     reached = robot.tcp_pose(q)
     assert (reached[:, :3, 3] - target[:, :3, 3]).norm(dim=-1).max().item() < 1e-9
-    sols = _ur_analytic_ik(target, UR_DH["ur5"])
+    sols = ur_analytic_ik(target, UR_DH["ur5"])
     k = torch.round((far - sols) / (2 * math.pi))
     cand = sols + 2 * math.pi * k
     cand = torch.where(cand > robot.upper, cand - 2 * math.pi, cand)

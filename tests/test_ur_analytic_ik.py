@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 import spidp.shadow.ikgrad as ikgrad
-from spidp.planner.robot import UR_DH, UR_MODELS, Robot, _dh, _ur_analytic_ik
+from spidp.planner.robot import UR_DH, UR_MODELS, Robot, dh_transform, ur_analytic_ik
 from spidp.shadow.ikgrad import controller_ik
 
 D = torch.float64
@@ -36,14 +36,14 @@ def reference_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
             safe = torch.where(small, torch.ones_like(sn5), sn5)
             q6 = torch.atan2((-r[:, 0, 1] * n1 + r[:, 1, 1] * c1) / safe, (r[:, 0, 0] * n1 - r[:, 1, 0] * c1) / safe)
             q6 = torch.where(small, torch.zeros_like(q6), q6)
-            t14 = torch.linalg.solve(_dh(q1, d1, 0.0, math.pi / 2), flange) @ torch.linalg.inv(
-                _dh(q5, d5, 0.0, -math.pi / 2) @ _dh(q6, d6, 0.0, 0.0))
+            t14 = torch.linalg.solve(dh_transform(q1, d1, 0.0, math.pi / 2), flange) @ torch.linalg.inv(
+                dh_transform(q5, d5, 0.0, -math.pi / 2) @ dh_transform(q6, d6, 0.0, 0.0))
             x, y = t14[:, 0, 3], t14[:, 1, 3]
             arg3 = (x * x + y * y - a2 * a2 - a3 * a3) / (2 * a2 * a3)
             for s3 in (1.0, -1.0):
                 q3 = s3 * torch.acos(arg3.clamp(-1.0, 1.0))
                 q2 = torch.atan2(y, x) - torch.atan2(a3 * torch.sin(q3), a2 + a3 * torch.cos(q3))
-                t34 = torch.linalg.solve(_dh(q2, 0.0, a2, 0.0) @ _dh(q3, 0.0, a3, 0.0), t14)
+                t34 = torch.linalg.solve(dh_transform(q2, 0.0, a2, 0.0) @ dh_transform(q3, 0.0, a3, 0.0), t14)
                 q4 = torch.atan2(t34[:, 1, 0], t34[:, 0, 0])
                 q = torch.stack((q1, q2, q3, q4, q5, q6), -1)
                 bad = (arg5.abs() > 1.0 + 1e-9) | (arg3.abs() > 1.0 + 1e-9)
@@ -68,7 +68,7 @@ def poses(robot: Robot, n: int, seed: int) -> tuple[Tensor, Tensor]:
 def test_the_branches_are_the_loops_solutions(name):
     robot = Robot.ur(name)
     flange, _ = poses(robot, 60, seed=UR_MODELS.index(name))
-    new, ref = _ur_analytic_ik(flange, UR_DH[name]), reference_ik(flange, UR_DH[name])
+    new, ref = ur_analytic_ik(flange, UR_DH[name]), reference_ik(flange, UR_DH[name])
     assert new.shape == ref.shape == (8, flange.shape[0], 6)
     assert torch.equal(torch.isnan(new), torch.isnan(ref))
     valid = ~torch.isnan(ref).any(-1)
@@ -94,7 +94,7 @@ def test_the_controller_picks_the_same_solution(name, monkeypatch):
     g = torch.Generator().manual_seed(8)
     qnear = q + 0.3 * torch.randn(q.shape, generator=g, dtype=D)
     q_new, ok_new = controller_ik(robot, pose, qnear)
-    monkeypatch.setattr(ikgrad, "_ur_analytic_ik", reference_ik)
+    monkeypatch.setattr(ikgrad, "ur_analytic_ik", reference_ik)
     q_ref, ok_ref = controller_ik(robot, pose, qnear)
     assert torch.equal(ok_new, ok_ref) and bool(ok_new[:40].all() and ok_new[80:160].all()) and not ok_new[160:].any()
     assert (q_new - q_ref)[ok_new].abs().max().item() < 1e-9

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from spidp.lang.diagnostics import ConfigError
-from spidp.planner.robot import UR_DH, UR_MODELS, Robot, _ur_analytic_ik
+from spidp.planner.robot import UR_DH, UR_MODELS, Robot, ur_analytic_ik
 from spidp.shadow.blends import DT
 
 D = torch.float64
@@ -76,7 +76,7 @@ def test_ik_round_trips_on_reachable_poses(model):
     g = torch.Generator().manual_seed(2)
     q_true = rand_q(40, seed=3, scale=math.pi)
     target = robot.tcp_pose(q_true)
-    sols = _ur_analytic_ik(target, UR_DH[name])                          # (8, 40, 6)
+    sols = ur_analytic_ik(target, UR_DH[name])                          # (8, 40, 6)
     valid = ~torch.isnan(sols).any(-1)
     reached = robot.tcp_pose(torch.where(valid[..., None], sols, 0.0))
     assert (reached - target).abs().amax((-1, -2))[valid].max().item() < 1e-9

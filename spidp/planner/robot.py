@@ -251,7 +251,7 @@ class IKRetry:
 IK_RETRY = IKRetry()
 
 
-def _ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
+def ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
     """The 8 closed-form UR solutions (Hawkins 2013) for flange poses (B, 4, 4) -> (8, B, 6).
 
     Standard DH with alpha = (pi/2, 0, 0, pi/2, -pi/2, 0) and a1 = a4 = a5 = a6 = 0, d2 = d3 = 0.
@@ -281,9 +281,9 @@ def _ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
     q6 = torch.atan2((-r[:, 0, 1] * n1 + r[:, 1, 1] * c1) / safe, (r[:, 0, 0] * n1 - r[:, 1, 0] * c1) / safe)
     q6 = torch.where(small, torch.zeros_like(q6), q6)
     # T14 = T01^-1 T06 T56^-1 T45^-1
-    t01 = _dh(q1, d1, 0.0, math.pi / 2)[:, None]
-    t45 = _dh(q5, d5, 0.0, -math.pi / 2)
-    t56 = _dh(q6, d6, 0.0, 0.0)
+    t01 = dh_transform(q1, d1, 0.0, math.pi / 2)[:, None]
+    t45 = dh_transform(q5, d5, 0.0, -math.pi / 2)
+    t56 = dh_transform(q6, d6, 0.0, 0.0)
     t14 = torch.linalg.solve(t01, flange) @ torch.linalg.inv(t45 @ t56)
     # frames 1..4 form a planar 2-link arm in the x-y plane of frame 1 (d4 along its z)
     x, y = t14[..., 0, 3], t14[..., 1, 3]
@@ -291,8 +291,8 @@ def _ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
     bad3 = arg3.abs() > 1.0 + 1e-9
     q3 = sign[:, None] * torch.acos(arg3.clamp(-1.0, 1.0))[..., None, :]           # (2, 2, 2, B): elbow
     q2 = torch.atan2(y, x)[..., None, :] - torch.atan2(a3 * torch.sin(q3), a2 + a3 * torch.cos(q3))
-    t12 = _dh(q2, 0.0, a2, 0.0)
-    t23 = _dh(q3, 0.0, a3, 0.0)
+    t12 = dh_transform(q2, 0.0, a2, 0.0)
+    t23 = dh_transform(q3, 0.0, a3, 0.0)
     t34 = torch.linalg.solve(t12 @ t23, t14[:, :, None])
     q4 = torch.atan2(t34[..., 1, 0], t34[..., 0, 0])
     shape = q3.shape
@@ -301,7 +301,7 @@ def _ur_analytic_ik(flange: Tensor, dh: tuple[float, ...]) -> Tensor:
     return torch.where(bad[..., None], torch.nan, q).reshape(8, *flange.shape[:1], 6)
 
 
-def _dh(theta: Tensor, d: float, a: float, alpha: float) -> Tensor:
+def dh_transform(theta: Tensor, d: float, a: float, alpha: float) -> Tensor:
     """Standard DH transforms Rz(theta) Tz(d) Tx(a) Rx(alpha), (B,) -> (B, 4, 4)."""
     ct, st = torch.cos(theta), torch.sin(theta)
     ca, sa = math.cos(alpha), math.sin(alpha)
@@ -619,7 +619,7 @@ class Robot:
         Returns candidates (9, B, dof) and squared errors (9, B) (inf where not tried)."""
         lo, hi = self.lower.to(q0), self.upper.to(q0)
         flange = pose @ torch.linalg.inv(self.tcp_offset.to(pose))
-        sols = _ur_analytic_ik(flange, self.analytic_dh)                      # (8, B, 6)
+        sols = ur_analytic_ik(flange, self.analytic_dh)                      # (8, B, 6)
         two_pi = 2 * math.pi
         sols = sols + two_pi * torch.round((q0 - sols) / two_pi)
         sols = torch.where(sols > hi, sols - two_pi, sols)

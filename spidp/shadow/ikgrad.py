@@ -27,7 +27,7 @@ from torch import Tensor
 
 from spidp.lang.diagnostics import InfeasibleError
 from spidp.planner.lie import rotation_error
-from spidp.planner.robot import IK_RETRY, UR_DH, Attachment, Robot, _ur_analytic_ik
+from spidp.planner.robot import IK_RETRY, UR_DH, Attachment, Robot, ur_analytic_ik
 from spidp.shadow.skill import SkillContext
 
 IK_MARGIN = 0.1   # rad of joint distance: a solution this close to the nearest one's distance may be the controller's choice too
@@ -61,7 +61,7 @@ def ik_solutions(robot, pose: Tensor, qnear: Tensor, tol: float = 1e-10) -> tupl
             dist = torch.where(ok, (q - qnear).norm(dim=-1), math.inf)
             return q[:, None], dist[:, None]
         flange = pose @ torch.linalg.inv(robot.tcp_offset.to(pose))
-        branches = _ur_analytic_ik(flange, robot.analytic_dh)                     # (8, B, dof)
+        branches = ur_analytic_ik(flange, robot.analytic_dh)                     # (8, B, dof)
         reach = ~torch.isnan(branches).any(-1)
         q = torch.where(reach[..., None], branches, qnear[None])
         target = pose.expand(8, b, 4, 4)
