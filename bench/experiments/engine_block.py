@@ -560,6 +560,10 @@ executed (mean cycle time, in parentheses the shadow's error relative to it; who
 
 {prediction_text(trials, tables)}
 
+Before optimization the shadow expects more failed searches than the judges run, and a failed search costs
+its whole pattern: its priors assume more hole noise and a smaller capture than either judge (see the notes
+below). After optimization nearly every search succeeds in the shadow and on both judges.
+
 ## Goals
 
 {goals_text(tables)}
@@ -675,7 +679,7 @@ def main(argv=None) -> dict:
         write_traces(baselines, DATA / "engine_block_baselines")
     wall = time.perf_counter() - t0
     if not args.no_doc and not args.tune:
-        command = ".venv/bin/python bench/experiments/engine_block.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        command = ".venv-test/bin/python bench/experiments/engine_block.py " + " ".join(argv if argv is not None else sys.argv[1:])
         write_doc(command.strip(), args, trials, tables, baselines, walls, wall, (load0, os.getloadavg()[0]))
     summary = {"experiment": "engine_block", "trials": args.trials, "iterations": args.iterations,
                "tables": tables, "executor_wall_s": walls,
