@@ -36,8 +36,9 @@ import spidp
 from spidp.params.defaults import HOME_Q
 from spidp.planner.checker import check_trajectory
 from spidp.planner.lie import so3_exp
-from spidp.planner.attachments import Attachment
-from spidp.planner.robot import Robot
+# Attachment through spidp.planner.robot: bench/compare_commits.py runs this script on 2ad86fe's
+# package too, which defines it there (spidp.planner.attachments came later)
+from spidp.planner.robot import Attachment, Robot
 from spidp.planner.scene import load_scene
 from spidp.shadow.objectives import evaluate
 
