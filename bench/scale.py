@@ -50,12 +50,13 @@ def batch_programs(smoke: bool = False) -> list[Path]:
 
 def run(paths: list[Path], jobs: int, iterations: int | None) -> dict:
     from spidp.app import batch
+    from spidp.app.programs import options_for
     from spidp.app.job import JobOptions
 
     base = JobOptions(iterations=iterations, write_program=False)
 
     def options(path: Path) -> JobOptions:
-        return batch.options_for(path, base, several=True)
+        return options_for(path, base, several=True)
 
     def done(o) -> None:
         print(f"  --jobs {jobs}: {o.path.name}: exit {o.exit_code}, {o.seconds:.1f} s, {o.worker}", file=sys.stderr)
@@ -104,11 +105,12 @@ def plain_processes(paths: list[Path], workers: int, iterations: int | None, smo
 def run_part(part: str, iterations: int | None, smoke: bool = False) -> None:
     """``--part I/N``: programs I, I+N, ... in this process (``plain_processes``)."""
     from spidp.app import batch
+    from spidp.app.programs import options_for
     from spidp.app.job import JobOptions
 
     i, n = (int(x) for x in part.split("/"))
     base = JobOptions(iterations=iterations, write_program=False)
-    batch.run_serial(batch_programs(smoke)[i::n], lambda p: batch.options_for(p, base, several=True), False,
+    batch.run_serial(batch_programs(smoke)[i::n], lambda p: options_for(p, base, several=True), False,
                      lambda o: None)
 
 
@@ -136,12 +138,12 @@ def main(argv=None) -> dict:
 
     import torch  # noqa: F401  (imported before timing, as both runs need it)
 
-    from spidp.app import batch
     from spidp.app.job import JobOptions
+    from spidp.app.programs import options_for
     from spidp.app.scale import prebuild_scenes
 
     paths = batch_programs(args.smoke)
-    prebuild_scenes(paths, lambda p: batch.options_for(p, JobOptions(), several=True))
+    prebuild_scenes(paths, lambda p: options_for(p, JobOptions(), several=True))
     overhead = ray_start_stop(args.workers)
     runs: dict[int, list[dict]] = {1: [], args.workers: []}
     plain: list[float] = []

@@ -73,7 +73,7 @@ def _config_copy(program: Path, target: Path, text: str | None = None) -> None:
     """``program``'s config next to ``target``, its [scene] file made relative to the new folder."""
     import tomllib
 
-    from spidp.app.batch import config_for
+    from spidp.app.programs import config_for
 
     config = config_for(program)
     if config is None:
@@ -96,7 +96,7 @@ def _write_if_changed(path: Path, text: str) -> None:
 
 def variants(folder: Path = VARIANTS) -> list[tuple[Path, str]]:
     """Write the held-out variants into ``folder`` (idempotent) and return them with how each was made."""
-    from spidp.app.batch import config_for
+    from spidp.app.programs import config_for
     from spidp.app.api import load_job
     from spidp.app.job import JobOptions
     from spidp.app.result import rounded

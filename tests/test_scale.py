@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import os
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from spidp.app import batch
 from spidp.app.job import JobOptions
+from spidp.app.programs import options_for
 from spidp.testing import run_cli
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'spidp[ray]')")
@@ -29,7 +29,7 @@ def programs(tmp_path: Path, tiny_script) -> list[Path]:
 
 
 def _options(path: Path) -> JobOptions:
-    return batch.options_for(path, JobOptions(iterations=4), several=True)
+    return options_for(path, JobOptions(iterations=4), several=True)
 
 
 def test_ray_gives_the_serial_results_and_a_syntax_error_fails_alone(programs, tmp_path):

@@ -17,13 +17,10 @@ from typing import Callable
 
 from spidp.app.job import SILENT, Job, JobOptions, Progress, read_job
 from spidp.app.outputs import commit
-from spidp.app.programs import config_for, expand, options_for
 from spidp.app.result import JobResult, unchanged
 from spidp.lang.diagnostics import SpidpError
 
-# config_for, expand and options_for are spidp.app.programs'; named here for bench/scale.py and bench/tuning.py
-__all__ = ["EXIT_OK", "Outcome", "commit_outcome", "config_for", "expand", "heavy", "optimized", "options_for",
-           "run_serial", "summary_table", "transpile_one"]
+__all__ = ["EXIT_OK", "Outcome", "commit_outcome", "heavy", "optimized", "run_serial", "summary_table", "transpile_one"]
 
 EXIT_OK = 0
 

@@ -17,6 +17,7 @@ from typing import Iterator
 from spidp.app import batch
 from spidp.app.job import JobOptions
 from spidp.app.listing import job_options, prints_only, programs
+from spidp.app.programs import options_for
 from spidp.app.scale import run_on_ray
 
 
@@ -28,7 +29,7 @@ def run(args: argparse.Namespace, prog: str) -> int:
     base = job_options(args, several, StderrProgress(prog) if progress else None)
 
     def options(path: Path) -> JobOptions:
-        return batch.options_for(path, base, several, use_found_config=not args.no_config)
+        return options_for(path, base, several, use_found_config=not args.no_config)
 
     if not several:
         outcome = batch.commit_outcome(batch.transpile_one(paths[0], options(paths[0]), args.diff), base.progress)
