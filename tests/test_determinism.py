@@ -12,6 +12,7 @@ import math
 import subprocess
 import sys
 
+import pytest
 import torch
 
 from spidp.planner.robot import Robot
@@ -47,6 +48,7 @@ def digest(chain: viachain.ViaChain) -> str:
     return f"{h.hexdigest()} {chain.duration.hex()}"
 
 
+@pytest.mark.slow      # two fresh processes (12 s of the fast part)
 def test_via_chain_of_a_plan_is_bit_identical_across_processes_and_repeats() -> None:
     runs = [subprocess.Popen([sys.executable, __file__], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             for _ in range(2)]
