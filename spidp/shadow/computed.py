@@ -23,7 +23,13 @@ ACTUAL_TCP = "get_actual_tcp_pose"      # an operand: the TCP where the robot st
 @dataclass
 class ComputedPose:
     function: str                       # "pose_trans" or "pose_add"
-    operands: tuple                     # each a Parameter, a literal pose [x, y, z, rx, ry, rz] or a ComputedPose
+    operands: tuple                     # each a Parameter, a literal pose [x, y, z, rx, ry, rz], ACTUAL_TCP or a ComputedPose
+
+    @property
+    def reads_tcp(self) -> bool:
+        """Whether the pose depends on where the robot stands (``get_actual_tcp_pose()``)."""
+        return any(op == ACTUAL_TCP if isinstance(op, str) else isinstance(op, ComputedPose) and op.reads_tcp
+                   for op in self.operands)
 
 
 def computed_pose(expr: ir.Node, calls_index: dict[int, int], by_use: dict) -> ComputedPose | None:

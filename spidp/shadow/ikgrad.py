@@ -101,7 +101,6 @@ def controller_ik(robot, pose: Tensor, qnear: Tensor, tol: float = 1e-10) -> tup
     return q[:, 0], torch.isfinite(dist[:, 0])
 
 
-
 def solve_ik(robot: Robot, pose: Tensor, seed: Tensor, what: str = "target pose", tol: float = 1e-12,
              cache: MutableMapping[Any, Tensor] | None = None, key: Any = None,
              valid: Callable[[Tensor], Tensor] | None = None, strict: bool = True) -> Tensor:

@@ -281,7 +281,8 @@ class ShadowProgram:
                 args[slot] = p.value  # a fixed non-numeric or nested value (string, bool, demonstration)
             else:
                 args[slot] = None
-        tcp = None if state is None or not b.computed else self.ctx.robot.tcp_pose(state.q)
+        reads_tcp = state is not None and any(spec.reads_tcp for spec in b.computed.values())
+        tcp = self.ctx.robot.tcp_pose(state.q) if reads_tcp else None
         for slot, spec in b.computed.items():
             args[slot] = evaluate(spec, lambda p: self._pose_value(p, values), self.ctx.tensor, tcp)
         for slot, value in list(args.items()):
