@@ -117,3 +117,20 @@ def test_band_solve_is_differentiable_in_the_right_hand_side():
     x = solve(factor(d, l, method="band"), r)
     (g,) = torch.autograd.grad((w * x).sum(), r)
     assert torch.allclose(g, solve(factor(d, l, method="blocks"), w), atol=1e-10)
+
+
+@pytest.mark.parametrize("indefinite", [False, True])
+def test_band_batch_solves_each_problem_as_alone(indefinite):
+    # the band method factors the batch as one block-diagonal band (falling back to one problem
+    # at a time when a problem needs more damping): each problem's solution is its own
+    d, l, rhs = random_system(6)
+    d = d.clone()
+    if indefinite:
+        d[2, 1] = -torch.eye(N, dtype=torch.float64) * 50.0
+    fac = factor(d, l, 1e-3, method="band")
+    x = solve(fac, rhs)
+    for k in range(B):
+        alone = factor(d[k:k + 1], l[k:k + 1], 1e-3, method="band")
+        assert alone.damping[0] == fac.damping[k]
+        torch.testing.assert_close(x[k:k + 1], solve(alone, rhs[k:k + 1]), rtol=1e-12, atol=1e-14)
+    assert (fac.damping[2] > 1e-3) == indefinite

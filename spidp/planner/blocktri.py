@@ -40,7 +40,8 @@ class BlockTriFactor:
 
     Block recursion (``cinv`` set): block-bidiagonal ``C`` with ``m_fwd[:, t] = C_{t}^-1 G_{t-1}``
     (t >= 1) and ``m_bwd[:, t] = C_t^-T G_t^T`` (t < T-1), where ``G_t = L_t C_t^-T`` is the
-    sub-diagonal block of ``C``. Band (``band`` set): LAPACK's lower band factor per problem.
+    sub-diagonal block of ``C``. Band (``band`` set): LAPACK's lower band factor of the problems
+    as one block-diagonal band matrix.
     ``damping`` is the per-problem LM damping that was finally needed for a positive definite
     factorization.
     """
@@ -50,7 +51,7 @@ class BlockTriFactor:
     cinv: Tensor | None = None    # (B, T, n, n)  lower-triangular inverses of the diagonal Cholesky blocks
     m_fwd: Tensor | None = None   # (B, T-1, n, n)
     m_bwd: Tensor | None = None   # (B, T-1, n, n)
-    band: list[np.ndarray] | None = None   # B arrays (2n, T n), Fortran order: LAPACK's factor
+    band: np.ndarray | None = None   # (2n, B T n), Fortran order: LAPACK's factor, problems side by side
 
 
 def damp(d: Tensor, lam: Tensor, mode: str = "identity") -> Tensor:
@@ -109,17 +110,28 @@ _LAPACK: dict = {}
 
 
 def _band_factor(d: Tensor, l: Tensor, lam: list[float], mode: str, max_retries: int, growth: float,
-                 min_damping: float) -> tuple[list[np.ndarray], Tensor]:
-    """LAPACK's banded Cholesky per problem, raising that problem's damping until it is PD."""
+                 min_damping: float) -> tuple[np.ndarray, Tensor]:
+    """LAPACK's banded Cholesky of every problem, raising a problem's damping until it is PD.
+
+    The problems' bands side by side are the band of one block-diagonal matrix (each problem's
+    entries past its end are zero), so one ``pbtrf`` call factors them all. Where a problem needs
+    more damping (or gives a non-finite factor), the problems are factored one by one."""
     pbtrf = _lapack("pbtrf", d.dtype)
-    band_t = _lower_band(d, l)
-    finite = bool(band_t.isfinite().all())     # then a factor without error is finite too
-    band = band_t.numpy()
+    band = _lower_band(d, l).numpy()                 # (B, N, 2n)
+    b, size, width = band.shape
+    ab = band.reshape(b * size, width).T.copy(order="F")     # (2n, B N); row 0 is the diagonal
+    if any(lam):
+        per = np.repeat(np.asarray(lam, dtype=ab.dtype), size)
+        ab[0] += per if mode == "identity" else per * ab[0]
+    c, info = pbtrf(ab, lower=1, overwrite_ab=1)
+    if info == 0 and np.isfinite(c.sum()):
+        return c, torch.tensor(lam, dtype=d.dtype)
+    finite = bool(np.isfinite(band).all())     # then a factor without error is finite too
     out: list[np.ndarray] = []
     bad: list[int] = []
-    for k in range(band.shape[0]):
+    for k in range(b):
         for _ in range(max_retries + 1):
-            ab = band[k].T.copy(order="F")          # (2n, N); row 0 is the diagonal
+            ab = band[k].T.copy(order="F")          # (2n, N)
             if lam[k]:
                 ab[0] += lam[k] if mode == "identity" else lam[k] * ab[0]
             c, info = pbtrf(ab, lower=1, overwrite_ab=1)
@@ -134,7 +146,7 @@ def _band_factor(d: Tensor, l: Tensor, lam: list[float], mode: str, max_retries:
     lams = torch.tensor(lam, dtype=d.dtype)
     if bad:
         _not_pd(bad, lams)
-    return out, lams
+    return np.asfortranarray(np.concatenate(out, 1)), lams
 
 
 def _not_pd(bad: list[int], lam: Tensor):
@@ -189,15 +201,10 @@ def factor(d: Tensor, l: Tensor, damping: Tensor | float = 0.0, mode: str = "ide
 
 
 def _band_solve(f: BlockTriFactor, r: Tensor) -> Tensor:
-    """pbtrs per problem on r (B, T, n, k)."""
-    b, t, n = f.shape
+    """One pbtrs call on r (B, T, n, k), every problem at once."""
     pbtrs = _lapack("pbtrs", r.dtype)
-    rhs = r.detach().reshape(b, t * n, -1).numpy()
-    out = np.empty((b, rhs.shape[2], t * n), dtype=rhs.dtype)     # per problem (N, k) in Fortran order
-    for k in range(b):
-        x, _ = pbtrs(f.band[k], rhs[k], lower=1)
-        out[k] = x.T
-    return torch.from_numpy(out).mT.reshape(r.shape)
+    x, _ = pbtrs(f.band, r.detach().reshape(-1, r.shape[-1]).numpy(), lower=1)
+    return torch.from_numpy(x).reshape(r.shape)
 
 
 def solve(f: BlockTriFactor, rhs: Tensor) -> Tensor:

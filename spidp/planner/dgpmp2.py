@@ -77,6 +77,10 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
     two_phase = cfg.interpolate and not cfg.interp_from_start and bool(batch.sdf_groups)
     everyone = torch.ones(b, dtype=torch.bool, device=dev)
     runs = [(~batch.warm, 0), (batch.warm, 2)] if two_phase else [(everyone, 2 if cfg.interpolate else 0)]
+    # each problem's waypoints where its last phase ended (``_evaluate``, exact): phase 1 and the
+    # implicit gradient linearize there again, and with it as their prior they look up only the
+    # spheres it does not prove out of the hinge's band (the same rows and clearances)
+    ends: Support | None = None
     with torch.set_grad_enabled(cfg.grad_mode == "unrolled" and torch.is_grad_enabled()):
         while runs:
             which, phase = runs.pop(0)
@@ -84,7 +88,8 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
             if rows.numel() == 0:
                 continue
             sub = batch if rows.numel() == b else subset(batch, rows.tolist())
-            th, it, why, step, cost = _iterate(robot, sub, theta[rows], cfg, phase)
+            start = Support(*(x[rows] for x in ends)) if phase == 1 and ends is not None else None
+            th, it, why, step, cost = _iterate(robot, sub, theta[rows], cfg, phase, start)
             theta, iters, reason, last_step = (theta.index_put((rows,), th), iters.index_add(0, rows, it),
                                                reason.index_copy(0, rows, why), last_step.index_copy(0, rows, step))
             th = th.detach()   # theta holds the graph; a restart below can then drop it
@@ -93,6 +98,7 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
             for name, c in end.costs.items():
                 costs[name] = costs.get(name, c.new_zeros(b)).index_copy(0, rows, c)
             clearance, spacing = clearance.index_copy(0, rows, end.clearance), spacing.index_copy(0, rows, end.spacing)
+            ends = _merge(ends, rows, end.support, b)
             if not two_phase or phase == 2 or not sub.sdf_groups:
                 continue
             if phase == 0:
@@ -106,19 +112,30 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
                     theta = theta.index_copy(0, restart, batch.init[restart])
             runs.append((torch.zeros_like(which).index_fill(0, rows[go], True), phase + 1))
     if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():
-        theta = _attach_implicit(robot, batch, theta.detach(), cfg, interp_on)
+        theta = _attach_implicit(robot, batch, theta.detach(), cfg, interp_on, ends)
     return _results(robot, batch, theta, cfg, iters, reason, last_step, costs, clearance, spacing)
 
 
 class _End(NamedTuple):
     """Where a phase ends: every factor's cost (B,), the interpolated states' as
     ``collision_interp``; the smallest clearance over the waypoints (all spheres looked up) and
-    the interpolated pairs, over the pairs alone (+inf: none), and the spacing (B,)."""
+    the interpolated pairs, over the pairs alone (+inf: none), the spacing (B,) and the
+    waypoints' ``Support`` (None without an SDF)."""
 
     costs: dict[str, Tensor]
     clearance: Tensor
     between: Tensor
     spacing: Tensor
+    support: Support | None
+
+
+def _merge(acc: Support | None, rows: Tensor, sup: Support | None, b: int) -> Support | None:
+    """``acc`` (B problems) with its rows ``rows`` replaced by ``sup``'s."""
+    if sup is None:
+        return acc
+    if acc is None:
+        acc = Support(*(x.new_zeros((b,) + x.shape[1:]) for x in sup))
+    return Support(*(a.index_copy(0, rows, x) for a, x in zip(acc, sup)))
 
 
 @torch.no_grad()
@@ -130,16 +147,16 @@ def _evaluate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig) -> _End:
     costs, between = dict(ne.costs), torch.full_like(clearance, math.inf)
     if support is not None:
         costs["collision_interp"], between, spacing = interp_check(robot, batch, theta, support, cfg)
-    return _End(costs, torch.minimum(clearance, between), between, spacing)
+    return _End(costs, torch.minimum(clearance, between), between, spacing, support)
 
 
-def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig,
-             phase: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, phase: int,
+             prior: Support | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """One phase (``_solve``) of Gauss-Newton iterations from ``theta`` for every problem of
     ``batch``: the interpolated collision states off in phase 0, on otherwise; in phase 1 (going
     on from a stopped plan) the cost after the first step stands for the ``free_window`` past
     (``stopping``). Returns theta, the iterations, stop reasons, last full steps and the last
-    linearization's total costs."""
+    linearization's total costs. ``prior``: the waypoints' ``Support`` at ``theta``, where known."""
     b = theta.shape[0]
     dev = theta.device
     stop = stopping(cfg, theta, phase)
@@ -149,7 +166,7 @@ def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig,
     out = None     # [theta, iters, reason, last_step, last_cost] of the full batch, once some problem stopped
     live = torch.arange(b, device=dev)
     sub = batch
-    prior = None   # the previous linearization's waypoints: interpolated states in the same FK pass
+    # ``prior``, then the previous linearization's waypoints: interpolated states in the same FK pass
     off = None if phase > 0 else torch.zeros(b, dtype=torch.bool, device=dev)
     for j in range(cfg.j_max):
         ne, coll, clear, _, prior = linearize(robot, sub, theta, cfg, prior=prior, interp_on=off)
@@ -189,7 +206,8 @@ def _scatter(out: list, live: Tensor, vals: tuple) -> list:
     return [o.index_put((live,), v) for o, v in zip(out, vals)]
 
 
-def _attach_implicit(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, interp_on: Tensor) -> Tensor:
+def _attach_implicit(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, interp_on: Tensor,
+                     at: Support | None) -> Tensor:
     """theta* with the implicit-function gradient ``d theta*/dx = -A^-1 dg/dx`` attached.
 
     ``g(theta*, x) = K^-1(theta* - mu) + H^T W h`` is the optimality residual; its Jacobian in theta
@@ -197,8 +215,9 @@ def _attach_implicit(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, int
     pass is one solve with the same block factorization. The value returned is exactly theta*.
     The residual is that of the objective each problem was last optimized on: with the
     interpolated factors where they were on (``interp_on``), without where it stopped before.
+    ``at``: the waypoints' ``Support`` at theta* (``_evaluate``), the linearization's prior.
     """
-    ne = linearize(robot, batch, theta, cfg, interp_on=interp_on).ne
+    ne = linearize(robot, batch, theta, cfg, prior=at, interp_on=interp_on).ne
     dd, ll, g = ne.assemble()
     fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
     s = -_BlockTriSolve.apply(damp(dd.detach(), fac.damping, cfg.damping_mode), ll.detach(), g, fac)
