@@ -117,15 +117,15 @@ def _band_factor(d: Tensor, l: Tensor, lam: list[float], mode: str, max_retries:
     entries past its end are zero), so one ``pbtrf`` call factors them all. Where a problem needs
     more damping (or gives a non-finite factor), the problems are factored one by one."""
     pbtrf = _lapack("pbtrf", d.dtype)
-    band = _lower_band(d, l).numpy()                 # (B, N, 2n)
-    b, size, width = band.shape
-    ab = band.reshape(b * size, width).T.copy(order="F")     # (2n, B N); row 0 is the diagonal
+    b, size = d.shape[0], d.shape[1] * d.shape[2]
+    ab = _lower_band(d, l).numpy().reshape(b * size, -1).T   # (2n, B N), Fortran order (a new array)
     if any(lam):
         per = np.repeat(np.asarray(lam, dtype=ab.dtype), size)
         ab[0] += per if mode == "identity" else per * ab[0]
     c, info = pbtrf(ab, lower=1, overwrite_ab=1)
     if info == 0 and np.isfinite(c.sum()):
         return c, torch.tensor(lam, dtype=d.dtype)
+    band = _lower_band(d, l).numpy()                 # (B, N, 2n)
     finite = bool(np.isfinite(band).all())     # then a factor without error is finite too
     out: list[np.ndarray] = []
     bad: list[int] = []
