@@ -169,6 +169,27 @@ def test_skipped_lookups_change_nothing(robot, held, thin_wall):
     assert 0 < looked_up < 0.2, looked_up
 
 
+def test_evaluated_waypoints_as_prior_change_nothing(robot, held, thin_wall):
+    """Phase 1 and the implicit gradient linearize where a phase-end evaluation left a plan, with
+    that evaluation's waypoints as prior (a zero step): the normal equations, hinge sum, clearance
+    and spacing are those of a linearization that looks every sphere up itself."""
+    _, sdf = thin_wall
+    cfg = PlannerConfig()
+    batch = prepare(robot, [PlanProblem(_tool_down(robot, -1.15), goal_q=_tool_down(robot, 1.15), sdf=sdf,
+                                         attachment=held)], [0], cfg)
+    theta = batch.init + 0.02 * torch.randn(batch.init.shape, generator=torch.Generator().manual_seed(3))
+    none = torch.zeros(1, dtype=torch.bool)
+    evaluated = linearize(robot, batch, theta, cfg, interp_on=none, normal=False).support
+    own = linearize(robot, batch, theta, cfg)
+    reused = linearize(robot, batch, theta, cfg, prior=evaluated)
+    for a, b in zip(reused.ne.assemble(), own.ne.assemble()):
+        assert torch.equal(a, b)
+    for a, b in ((reused.coll, own.coll), (reused.clearance, own.clearance), (reused.spacing, own.spacing)):
+        assert torch.equal(a, b)
+    assert own.ne.costs["collision_interp"] > 0
+    assert (evaluated.gap < cfg.epsilon).float().mean().item() < 0.2     # most spheres are not looked up
+
+
 def _straddles(robot, held, q):
     """Intervals where the held bar is below the wall top and on opposite sides at the two ends."""
     centers, _ = robot.spheres(q, held)
