@@ -11,6 +11,9 @@ Prints each figure per round, the medians, head / base, the load average around 
 final JSON line. ``--smoke`` is the test suite's run (seconds, also in a shallow clone): this tree
 against its own HEAD, one round, the planner on 3 problems of one scene and no batch (no
 batch-16 figures), one timed iteration without warm-up.
+The suite also runs ``--smoke --base 2ad86fe --no-planner`` where the clone holds that commit, so
+that this tree's iteration bench keeps running on the issue's base (the base's own planner bench
+knows none of the smoke options).
 
     .venv/bin/python bench/compare_commits.py [--base 2ad86fe] [--rounds 2] [--quick] [--smoke]
                                               [--no-planner] [--no-iteration] [--keep]

@@ -188,6 +188,24 @@ def test_compare_commits_smoke_compares_head_with_this_tree() -> None:
     assert out["figures"]["success_rate"]["base"] == out["figures"]["success_rate"]["head"] == 1.0
 
 
+
+def _in_clone(commit: str) -> bool:
+    return subprocess.run(["git", "cat-file", "-e", f"{commit}^{{commit}}"], cwd=ROOT, capture_output=True).returncode == 0
+
+
+@pytest.mark.skipif(not _in_clone("2ad86fe"), reason="2ad86fe is not in this clone (shallow): nothing to run against")
+def test_this_trees_iteration_bench_runs_on_the_issue_base() -> None:
+    # compare_commits times this tree's bench/spidp_iteration.py against the base's package: it
+    # must keep running there (it once imported a module the base does not have)
+    done = subprocess.run([sys.executable, "bench/compare_commits.py", "--smoke", "--base", "2ad86fe", "--no-planner"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["base"].startswith("2ad86fe") and set(out["figures"]) == {"outer_iteration_s", "iteration_forward_s",
+                                                                         "iteration_backward_s"}
+    assert all(fig["base"] > 0 and fig["head"] > 0 for fig in out["figures"].values())
+
+
 # UR's description data: development data, not in the repository (bench/sphere_coverage.py default_data_dir)
 UR_DATA = Path(os.environ.get("SPIDP_UR_DESCRIPTION") or ROOT.parent / "shared" / "data" / "ur_description")
 needs_ur_data = pytest.mark.skipif(not (UR_DATA / "config").is_dir() or not (UR_DATA / "meshes").is_dir(),
