@@ -351,45 +351,50 @@ def _interpolate(t: dict, p: torch.Tensor, method: str) -> tuple[torch.Tensor, t
 def _interpolate_np(t: dict, p: np.ndarray, method: str, gradient: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """``_interpolate`` in numpy, for lookups without autograd on the CPU: a numpy call costs a
     fraction of a torch call, and a lookup is ~40 small calls. The same operations in the same
-    order (tests/test_sdf.py compares the two). Without ``gradient`` the distances only."""
+    order (tests/test_sdf.py compares the two), on the points transposed (3, N) and the corners
+    gathered as (8, N): every operation then runs along contiguous rows of N points (a third
+    faster than along the columns of (N, 8) and (N, 3) arrays). Without ``gradient`` the
+    distances only."""
     n = t["np"]
-    c = np.minimum(np.maximum(p, n["lo"]), n["hi"])
+    pt = p.T
+    c = np.minimum(np.maximum(pt, n["lo"][:, None]), n["hi"][:, None])
     h = t["h"]
-    f = (c - n["lo"]) / h
-    i0 = np.minimum(np.floor(f), n["cells"])
+    f = (c - n["lo"][:, None]) / h
+    i0 = np.minimum(np.floor(f), n["cells"][:, None])
     w = f - i0
-    base = ((i0 if t["index64"] else i0.astype(np.float64)) @ n["strides"]).astype(np.int64)
-    corner = n["values"][base[:, None] + n["offsets"]].astype(p.dtype)
-    wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
-    lo_z, hi_z = corner[:, 0::2], corner[:, 1::2]
+    base = (n["strides"] @ (i0 if t["index64"] else i0.astype(np.float64))).astype(np.int64)
+    corner = np.take(n["values"], n["offsets"][:, None] + base).astype(p.dtype)     # (8, N), bits (x, y, z)
+    wx, wy, wz = w
+    lo_z, hi_z = corner[0::2], corner[1::2]
     dz = hi_z - lo_z
-    cz = lo_z + wz[:, None] * dz
-    dy = cz[:, 1::2] - cz[:, 0::2]
+    cz = lo_z + wz * dz
+    dy = cz[1::2] - cz[0::2]
+    inside = not (pt != c).any()
     if not gradient:
-        cy = cz[:, 0::2] + wy[:, None] * dy
-        value = cy[:, 0] + wx * (cy[:, 1] - cy[:, 0])
-        out2 = None if not (p != c).any() else ((p - c) * (p - c)) @ np.ones(3, dtype=p.dtype)
-        if out2 is None or not t["closed"]:
+        cy = cz[0::2] + wy * dy
+        value = cy[0] + wx * (cy[1] - cy[0])
+        if inside or not t["closed"]:
             return value, None
+        out2 = ((p - c.T) * (p - c.T)) @ np.ones(3, dtype=p.dtype)
         far = np.sqrt(np.maximum(out2 + value * value, np.finfo(p.dtype).tiny))
         return np.where((out2 > 0) & (value >= 0), far, value), None
     if method == "trilinear":
-        dzy = dz[:, 0::2] + wy[:, None] * (dz[:, 1::2] - dz[:, 0::2])
-        rows = np.stack((cz[:, 0::2] + wy[:, None] * dy, dy, dzy), 1)
-        x0 = rows[..., 0]
-        dx = rows[..., 1] - x0
-        along = x0 + wx[:, None] * dx
-        value = along[:, 0]
-        grad = np.concatenate((dx[:, :1], along[:, 1:]), 1) / h
+        dzy = dz[0::2] + wy * (dz[1::2] - dz[0::2])
+        rows = np.stack((cz[0::2] + wy * dy, dy, dzy))         # (3, 2, N): value, d/dy, d/dz over x
+        x0 = rows[:, 0]
+        dx = rows[:, 1] - x0
+        along = x0 + wx * dx
+        value = along[0]
+        grad = (np.concatenate((dx[:1], along[1:])) / h).T
     else:
-        cy = cz[:, 0::2] + wy[:, None] * dy
-        value = cy[:, 0] + wx * (cy[:, 1] - cy[:, 0])
-        nearest = np.minimum(np.round(f), n["top"])
-        index = ((nearest if t["index64"] else nearest.astype(np.float64)) @ n["strides"]).astype(np.int64)
+        cy = cz[0::2] + wy * dy
+        value = cy[0] + wx * (cy[1] - cy[0])
+        nearest = np.minimum(np.round(f), n["top"][:, None])
+        index = (n["strides"] @ (nearest if t["index64"] else nearest.astype(np.float64))).astype(np.int64)
         grad = n["grad26"][index].astype(p.dtype)
-    if not (p != c).any():
+    if inside:
         return value, grad
-    out = p - c
+    out = p - c.T
     out2 = (out * out) @ np.ones(3, dtype=p.dtype)
     grad = grad * (out == 0)
     if not t["closed"]:
