@@ -2,17 +2,19 @@
 attachments, each with the planner's covering spheres and its real shape for exact verdicts."""
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-import trimesh
 from torch import Tensor
 
 from spidp.lang.diagnostics import ConfigError
 from .bodies import Body, Shape, shape_at
+from .meshfile import LOADED, cached_mesh, loaded_arrays
 from .spheres import fit_spheres
+from .trianglemesh import as_triangle_mesh
 
 
 @dataclass(eq=False)
@@ -42,14 +44,16 @@ class Attachment:
 
     @classmethod
     def from_mesh(cls, name: str, mesh, n_spheres: int = 8) -> "Attachment":
-        """An object whose shape is a mesh given in the TCP frame (a trimesh or a file path); the
-        planner's spheres are fitted to it, the mesh itself is its ``body``."""
-        if not isinstance(mesh, trimesh.Trimesh):
+        """An object whose shape is a mesh given in the TCP frame (a ``TriangleMesh``, a
+        trimesh, or a file path: read by trimesh, its arrays cached, ``meshfile``); the planner's
+        spheres are fitted to it, the mesh itself is its ``body``."""
+        if isinstance(mesh, (str, os.PathLike)):
             path = Path(mesh)
             if not path.is_file():
                 raise ConfigError(f"attachment '{name}': mesh file not found: {path}", path=str(path))
-            mesh = trimesh.load(path, force="mesh")
-        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0 or not np.isfinite(mesh.vertices).all():
+            mesh = cached_mesh(path, LOADED, loaded_arrays)
+        mesh = as_triangle_mesh(mesh)
+        if len(mesh.faces) == 0 or not np.isfinite(mesh.vertices).all():
             raise ConfigError(f"attachment '{name}': the mesh holds no usable triangles")
         c, r = fit_spheres(mesh, max_spheres=n_spheres)
         return cls(name, c, r, Body(mesh=mesh)).fitted()

@@ -21,11 +21,11 @@ from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import fcl
 import numpy as np
 import torch
-import trimesh
 
 from spidp.lang.diagnostics import ConfigError
 from .distance import (ExactBody, SampleTree, body_clearance, box_distance, cylinder_distance, mesh_box_bound,
@@ -33,6 +33,10 @@ from .distance import (ExactBody, SampleTree, body_clearance, box_distance, cyli
 from .meshes import MESH_LINKS, has_meshes, link_meshes
 from .scene import Obstacle
 from .spheres import box_surface_cover, cylinder_surface_cover, fit_cover, mesh_surface_cover, segment_cover
+from .trianglemesh import TriangleMesh, as_triangle_mesh
+
+if TYPE_CHECKING:   # the type only: trimesh is imported where the view's meshes are made
+    import trimesh
 
 __all__ = ["Shape", "Body", "TOOL", "TOOL_TIP", "TOOL_TIP_DISTANCE", "RobotBodies", "Part", "robot_bodies",
            "arm_bodies", "apart_clearance", "overlap_clearance", "split_clearance", "ObstacleModel"]
@@ -133,6 +137,7 @@ class Shape:
 
     def trimesh(self) -> trimesh.Trimesh:
         """A triangle mesh of the shape in the body frame (for the 3D view)."""
+        import trimesh   # its primitive meshes: for the view and sphere fitting, off the planner's start-up
         if self.kind == "box":
             m = trimesh.creation.box(extents=list(self.dims))
         elif self.kind == "cylinder":
@@ -171,11 +176,12 @@ class Body:
     from the cover (in overlap, and the tool's tip) lie at most that far below the exact value.
     """
 
-    def __init__(self, shapes: list[Shape] | tuple[Shape, ...] = (), mesh: trimesh.Trimesh | None = None,
+    def __init__(self, shapes: list[Shape] | tuple[Shape, ...] = (), mesh: TriangleMesh | None = None,
                  resolution: float = DEFAULT_RESOLUTION) -> None:
         if not shapes and mesh is None:
             raise ConfigError("a body needs a mesh or at least one shape")
-        self.shapes, self.mesh_geometry, self.resolution = tuple(shapes), mesh, float(resolution)
+        self.shapes, self.resolution = tuple(shapes), float(resolution)
+        self.mesh_geometry = None if mesh is None else as_triangle_mesh(mesh)   # a trimesh: its arrays
 
     @cached_property
     def surface_cover(self) -> tuple[np.ndarray, np.ndarray, float]:
@@ -229,8 +235,8 @@ class Body:
         obstacle meets no surface: a reference point inside it shows that)."""
         refs = [s.pose[:3, 3] for s in self.shapes]
         if self.mesh_geometry is not None:   # a vertex of each connected part of the mesh
-            parts = self.mesh_geometry.split(only_watertight=False) if len(self.mesh_geometry.faces) else []
-            refs += [np.asarray(m.vertices[0]) for m in parts] or [np.asarray(self.mesh_geometry.vertices[0])]
+            parts = list(self.mesh_geometry.component_references())
+            refs += parts or [self.mesh_geometry.vertices[0]]
         return np.array(refs, dtype=np.float64)
 
     @cached_property
@@ -272,10 +278,11 @@ class Body:
         return np.min([p.lowest(n) for p in self.pieces], axis=0)
 
     def mesh(self) -> trimesh.Trimesh:
-        """All of the body as one triangle mesh in its frame (for the 3D view)."""
+        """All of the body as one trimesh in its frame (for the 3D view and sphere fitting)."""
+        import trimesh   # concatenation: for the view and sphere fitting, off the planner's start-up
         parts = [s.trimesh() for s in self.shapes]
         if self.mesh_geometry is not None:
-            parts.append(self.mesh_geometry.copy())
+            parts.append(self.mesh_geometry.to_trimesh())
         return trimesh.util.concatenate(parts)
 
     def __getstate__(self) -> dict:
@@ -293,7 +300,7 @@ class Body:
 _bvh_cache: dict[int, tuple[weakref.ref, object]] = {}
 
 
-def bvh_geometry(mesh: trimesh.Trimesh):
+def bvh_geometry(mesh: TriangleMesh):
     """An FCL BVH model of a mesh, built once per mesh object."""
     hit = _bvh_cache.get(id(mesh))
     if hit is not None and hit[0]() is mesh:

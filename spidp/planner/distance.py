@@ -14,10 +14,10 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-import trimesh
 
 from .scene import Obstacle
 from .spheres import mesh_surface_cover
+from .trianglemesh import TriangleMesh
 
 _PAIR_CHUNK = 65_536  # point x triangle pairs per numpy chunk (small: stays in cache)
 
@@ -136,7 +136,7 @@ def winding_number(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return out
 
 
-def mesh_distance(p: np.ndarray, mesh: trimesh.Trimesh, signed: bool = True) -> np.ndarray:
+def mesh_distance(p: np.ndarray, mesh: TriangleMesh, signed: bool = True) -> np.ndarray:
     """Distance to a mesh surface, negative inside when ``signed`` (watertight meshes only)."""
     tri = np.asarray(mesh.triangles, dtype=np.float64)
     p = np.asarray(p, dtype=np.float64)

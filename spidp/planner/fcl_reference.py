@@ -12,16 +12,20 @@ checkers with it; spidp's verdicts never use this module.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import fcl
 import numpy as np
 import torch
-import trimesh
 
 from spidp.planner.certify import motion_bound
 from spidp.planner.meshes import MESH_LINKS, has_meshes, link_meshes
 from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle
+from spidp.planner.trianglemesh import TriangleMesh
+
+if TYPE_CHECKING:   # the type only: trimesh is imported where the fine meshes are made
+    import trimesh
 
 __all__ = ["FclRobot", "geometry", "obstacle_object", "sweep", "transform"]
 
@@ -30,7 +34,7 @@ def transform(m: np.ndarray):
     return fcl.Transform(m[:3, :3], m[:3, 3])
 
 
-def geometry(kind: str, dims, mesh: trimesh.Trimesh | None = None):
+def geometry(kind: str, dims, mesh: TriangleMesh | None = None):
     if kind == "box":
         return fcl.Box(*dims)
     if kind == "cylinder":
@@ -54,7 +58,8 @@ def obstacle_object(o: Obstacle):
 
 
 def _fine_mesh(kind: str, dims) -> trimesh.Trimesh:
-    """A primitive as a fine mesh (its vertices for the lowest point against a plane)."""
+    """A primitive as a fine trimesh (its vertices for the lowest point against a plane)."""
+    import trimesh   # its primitive meshes: this cross-check reference only, not the planner's path
     if kind == "box":
         return trimesh.creation.box(extents=list(dims))
     if kind == "cylinder":

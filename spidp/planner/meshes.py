@@ -6,7 +6,8 @@ exemptions) and the 3D view use the links' real shapes: UR's collision meshes, s
 ``spidp/data/robots/<model>/collision/<link>.stl`` by ``bench/export_ur_meshes.py``. Each mesh is
 in the frame spidp's FK gives its link (``Robot.fk(q)[..., k, :, :]`` for the k-th moving
 link; the base link in the base frame). The UR20 and UR30 ship a documented stand-in (the
-UR10e's meshes scaled to their kinematics; ``SOURCE`` beside the meshes says so).
+UR10e's meshes scaled to their kinematics; ``SOURCE`` beside the meshes says so). trimesh reads
+each file once; later starts read its arrays from the mesh cache (``meshfile``).
 """
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
-import trimesh
+from .meshfile import LOADED, cached_mesh, loaded_arrays
+from .trianglemesh import TriangleMesh
 
 __all__ = ["MESH_LINKS", "link_meshes", "mesh_source", "has_meshes"]
 
@@ -32,13 +34,13 @@ def has_meshes(model: str) -> bool:
 
 
 @lru_cache(maxsize=None)
-def _load(model: str) -> tuple[trimesh.Trimesh, ...]:
+def _load(model: str) -> tuple[TriangleMesh, ...]:
     if not has_meshes(model):
         raise FileNotFoundError(f"no collision meshes ship for {model!r} (spidp/data/robots/{model}/collision)")
-    return tuple(trimesh.load(_folder(model) / f"{link}.stl", force="mesh") for link in MESH_LINKS)
+    return tuple(cached_mesh(_folder(model) / f"{link}.stl", LOADED, loaded_arrays) for link in MESH_LINKS)
 
 
-def link_meshes(model: str) -> dict[str, trimesh.Trimesh]:
+def link_meshes(model: str) -> dict[str, TriangleMesh]:
     """Link name -> its collision mesh (a copy: callers may transform it), base link first."""
     return {link: mesh.copy() for link, mesh in zip(MESH_LINKS, _load(model))}
 

@@ -14,12 +14,13 @@ from typing import Any
 
 import numpy as np
 import torch
-import trimesh
 
 from spidp.lang.diagnostics import ConfigError
 from spidp.lang.source import Span
 from spidp.lang.tomlpos import TomlFile
 from spidp.params.schema import nearest
+from .meshfile import LOADED, cached_mesh, loaded_arrays
+from .trianglemesh import TriangleMesh, as_triangle_mesh
 
 KINDS = ("box", "sphere", "cylinder", "plane", "mesh")
 DEFAULT_RESOLUTION = 0.01
@@ -54,7 +55,7 @@ class Obstacle:
     mesh_path: Path | None = None
     scale: float = 1.0
     movable: bool = False
-    mesh: trimesh.Trimesh | None = None
+    mesh: TriangleMesh | None = None   # a trimesh.Trimesh given here is taken as its arrays
     surface_only: bool = False  # a non-watertight mesh: only its surface is known, not its inside
 
     def __post_init__(self) -> None:
@@ -62,6 +63,8 @@ class Obstacle:
             raise ConfigError(f"obstacle {self.name!r}: unknown type {self.kind!r}",
                               notes=[f"expected one of: {', '.join(KINDS)}"])
         self.pose = torch.as_tensor(self.pose, dtype=torch.float64).reshape(4, 4)
+        if self.mesh is not None:
+            self.mesh = as_triangle_mesh(self.mesh)
 
     @property
     def pose_np(self) -> np.ndarray:
@@ -269,14 +272,15 @@ class _Loader:
                         mesh=mesh, surface_only=not mesh.is_watertight)
 
 
-def load_mesh(path: Path, name: str, scale: float = 1.0, error=None) -> trimesh.Trimesh:
-    """Read a mesh with trimesh (any format it knows), scaled; warn when it is not watertight."""
+def load_mesh(path: Path, name: str, scale: float = 1.0, error=None) -> TriangleMesh:
+    """Read a mesh with trimesh (any format it knows; its arrays cached, ``meshfile``), scaled;
+    warn when it is not watertight."""
     make_error = error or (lambda msg: ConfigError(msg, path=str(path)))
     try:
-        mesh = trimesh.load(str(path), force="mesh")
+        mesh = cached_mesh(Path(path), LOADED, loaded_arrays)
     except Exception as exc:  # trimesh raises many types for unreadable files
         raise make_error(f"obstacle {name!r}: cannot read mesh {path}: {exc}") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+    if len(mesh.faces) == 0:
         raise make_error(f"obstacle {name!r}: mesh {path} has no triangles")
     if scale != 1.0:
         mesh.apply_scale(scale)

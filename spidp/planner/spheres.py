@@ -19,14 +19,18 @@ import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-import trimesh
 from torch import Tensor
 
 from spidp.lang.diagnostics import ConfigError
 from spidp.lang.tomlpos import TomlFile
+from .trianglemesh import TriangleMesh
+
+if TYPE_CHECKING:   # the type only: trimesh is imported where sampling and URDF meshes need it
+    import trimesh
 
 __all__ = ["SphereSet", "fit_spheres", "fit_points", "fit_cover", "inside_mesh", "load_sphere_toml", "dump_sphere_toml",
            "fit_link_spheres", "collision_meshes", "box_surface_cover", "cylinder_surface_cover", "segment_cover",
@@ -86,7 +90,7 @@ def dump_sphere_toml(spheres: SphereSet, header: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def inside_mesh(mesh: trimesh.Trimesh, points: np.ndarray, chunk: int = 4096) -> np.ndarray:
+def inside_mesh(mesh: TriangleMesh | trimesh.Trimesh, points: np.ndarray, chunk: int = 4096) -> np.ndarray:
     """Inside test by the generalised winding number (solid angles); needs no rtree/embree."""
     tri = np.asarray(mesh.triangles)  # (F, 3, 3)
     out = np.empty(len(points), dtype=bool)
@@ -102,9 +106,11 @@ def inside_mesh(mesh: trimesh.Trimesh, points: np.ndarray, chunk: int = 4096) ->
     return out
 
 
-def _sample_solid(mesh: trimesh.Trimesh, n: int, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+def _sample_solid(mesh: TriangleMesh | trimesh.Trimesh, n: int, rng: np.random.Generator) -> tuple[np.ndarray, float]:
     """Surface samples plus interior samples (watertight meshes); returns points and spacing."""
-    surface, _ = trimesh.sample.sample_surface(mesh, n, seed=int(rng.integers(1 << 31)))
+    import trimesh   # its surface sampling: fitting only, kept off the planner's start-up
+    tm = mesh.to_trimesh() if isinstance(mesh, TriangleMesh) else mesh
+    surface, _ = trimesh.sample.sample_surface(tm, n, seed=int(rng.integers(1 << 31)))
     spacing = math.sqrt(mesh.area / n)
     pts = [np.asarray(surface), np.asarray(mesh.vertices)]
     if mesh.is_watertight:
@@ -317,7 +323,7 @@ def _nearest_on_triangle(px, py, bx, cx, cy):
     return np.where(inside, px, best[1]), np.where(inside, py, best[2])
 
 
-def fit_spheres(mesh: trimesh.Trimesh, max_spheres: int = 8, n_samples: int = 4000,
+def fit_spheres(mesh: TriangleMesh | trimesh.Trimesh, max_spheres: int = 8, n_samples: int = 4000,
                 seed: int = 0) -> tuple[Tensor, Tensor]:
     """Balls (centres (K, 3), radii (K,), float64) whose union encloses ``mesh``."""
     pts, spacing = _sample_solid(mesh, n_samples, np.random.default_rng(seed))
@@ -330,6 +336,7 @@ def _origin_matrix(el: ET.Element | None) -> np.ndarray:
         return np.eye(4)
     xyz = [float(v) for v in (el.get("xyz") or "0 0 0").split()]
     r, p, y = [float(v) for v in (el.get("rpy") or "0 0 0").split()]
+    import trimesh   # URDF collision geometry only (fitting a robot's spheres), off the planner's start-up
     m = trimesh.transformations.euler_matrix(r, p, y, "sxyz")
     m[:3, 3] = xyz
     return m
@@ -352,6 +359,7 @@ def _resolve_mesh(filename: str, base_dir: Path) -> Path:
 
 def collision_meshes(urdf_root: ET.Element, base_dir: Path) -> dict[str, list[trimesh.Trimesh]]:
     """Every link's <collision> geometry as trimesh meshes in the link frame."""
+    import trimesh   # URDF collision geometry only (fitting a robot's spheres), off the planner's start-up
     out: dict[str, list[trimesh.Trimesh]] = {}
     for link in urdf_root.findall("link"):
         meshes = []

@@ -19,12 +19,13 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-import trimesh
 
 from spidp.lang.diagnostics import ConfigError, SpidpError
 from spidp.lang.tomlpos import TomlFile
 from .bodies import DEFAULT_RESOLUTION, Body, Shape
+from .meshfile import cached_mesh
 from .scene import frame_with_z, rotvec_to_matrix
+from .trianglemesh import TriangleMesh
 
 __all__ = ["Tool", "ToolShape", "DEFAULT_TOOL_RADIUS", "DEFAULT_SPHERES", "DEFAULT_RESOLUTION", "tool_key_path"]
 
@@ -64,7 +65,7 @@ class Tool(Body):
     surface samples. ``assumed`` marks the stand-in capsule of ``assumed_capsule``.
     """
 
-    def __init__(self, shapes: list[ToolShape] | tuple[ToolShape, ...] = (), mesh: trimesh.Trimesh | None = None,
+    def __init__(self, shapes: list[ToolShape] | tuple[ToolShape, ...] = (), mesh: TriangleMesh | None = None,
                  name: str = "tool", max_spheres: int = DEFAULT_SPHERES, resolution: float = DEFAULT_RESOLUTION,
                  assumed: bool = False, mesh_file: Path | None = None) -> None:
         if not shapes and mesh is None:
@@ -244,10 +245,15 @@ def _shape(i: int, entry: Any, error: ErrorFactory) -> ToolShape:
     return ToolShape(kind, tuple(dims), pose, name)
 
 
-def _load_tool_mesh(table: dict, base_dir: Path, error: ErrorFactory) -> tuple[trimesh.Trimesh, Path]:
+#: the processing of a tool mesh file (``_tool_arrays``), named in its cache key
+_TOOL_PROCESSING = "trimesh.load(process=False); Trimesh(process=True); update_faces(nondegenerate_faces())"
+
+
+def _load_tool_mesh(table: dict, base_dir: Path, error: ErrorFactory) -> tuple[TriangleMesh, Path]:
     """The tool's mesh, scaled and posed; every way a mesh can be unusable is a located error: a
     file that is missing, unreadable or holds no triangles, vertices that are not numbers, a
-    surface that is not closed, and a size after ``mesh_scale`` that no tool has (units)."""
+    surface that is not closed, and a size after ``mesh_scale`` that no tool has (units). trimesh
+    reads and processes the file once; later loads read the result from the mesh cache."""
     file = table["mesh"]
     if not isinstance(file, str) or not file:
         raise error(f"tool mesh must be a file name, got {file!r}", "mesh")
@@ -259,15 +265,9 @@ def _load_tool_mesh(table: dict, base_dir: Path, error: ErrorFactory) -> tuple[t
     if not path.is_file():
         raise error(f"tool mesh not found: {path}", "mesh")
     try:
-        raw = trimesh.load(str(path), force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types for unreadable files
+        mesh = cached_mesh(path, _TOOL_PROCESSING, functools.partial(_tool_arrays, error=error))
+    except OSError as exc:
         raise error(f"cannot read tool mesh {path}: {exc}", "mesh") from None
-    if not isinstance(raw, trimesh.Trimesh) or len(raw.faces) == 0:
-        raise error(f"cannot read tool mesh {path}: it holds no triangles", "mesh")
-    if not np.isfinite(raw.vertices).all():
-        raise error(f"tool mesh {path} has vertices that are not numbers (NaN or infinite)", "mesh")
-    mesh = trimesh.Trimesh(raw.vertices, raw.faces, process=True)     # merges the duplicate vertices of STL
-    mesh.update_faces(mesh.nondegenerate_faces())
     if len(mesh.faces) == 0 or not mesh.is_watertight:
         raise error(f"tool mesh {path} is not a closed surface (a solid's every edge joins two triangles; "
                     f"this one has {len(mesh.faces)} triangle{'s' if len(mesh.faces) != 1 else ''} and open "
@@ -287,6 +287,23 @@ def _load_tool_mesh(table: dict, base_dir: Path, error: ErrorFactory) -> tuple[t
         mesh.apply_scale(float(scale))
     mesh.apply_transform(pose)
     return mesh, path
+
+
+def _tool_arrays(path: Path, error: ErrorFactory) -> tuple[np.ndarray, np.ndarray]:
+    """trimesh's reading of a tool mesh file: the raw triangles checked (some, numbers), then
+    processed (STL's duplicate vertices merged, faces without area dropped)."""
+    import trimesh   # parsing a file only (a cache miss): trimesh is kept off the planner's start-up
+    try:
+        raw = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise error(f"cannot read tool mesh {path}: {exc}", "mesh") from None
+    if not isinstance(raw, trimesh.Trimesh) or len(raw.faces) == 0:
+        raise error(f"cannot read tool mesh {path}: it holds no triangles", "mesh")
+    if not np.isfinite(raw.vertices).all():
+        raise error(f"tool mesh {path} has vertices that are not numbers (NaN or infinite)", "mesh")
+    mesh = trimesh.Trimesh(raw.vertices, raw.faces, process=True)     # merges the duplicate vertices of STL
+    mesh.update_faces(mesh.nondegenerate_faces())
+    return mesh.vertices, mesh.faces
 
 
 def tool_key_path(key: str | None) -> tuple:
