@@ -102,7 +102,7 @@ def test_engine_block_is_cut_into_convex_pieces_that_agree_with_its_mesh():
                           0.5 * h["diameter"], h["depth"]) for h in scene.meta["task"]["hole"]]
     pieces = parts.holed_box(lo, hi, cuts, 0.0005, 32, "engine_block")
     assert parts.check(block.mesh, pieces, "engine_block") < 0.005
-    assert sum(p.volume for p in pieces) == pytest.approx(block.mesh.volume, rel=2e-3)
+    assert sum(p.volume for p in pieces) == pytest.approx(block.mesh.to_trimesh().volume, rel=2e-3)
     for c in cuts:                                    # the hole's axis is free, its wall is solid
         axis = np.array([[c.x, c.y, z] for z in np.linspace(lo[2], hi[2], 7)])
         wall = axis + np.array([c.radius + 0.001, 0.0, 0.0])

@@ -157,7 +157,7 @@ def test_every_obstacle_kind_becomes_a_mesh_in_the_view(run, tmp_path):
     np.testing.assert_allclose(meshes["ball"].bounds, [[-0.05, 0.45, 0.25], [0.05, 0.55, 0.35]], atol=1e-3)
     np.testing.assert_allclose(meshes["post"].bounds, [[-0.43, 0.37, 0.0], [-0.37, 0.43, 0.5]], atol=1e-9)
     assert meshes["floor"].bounds[1][2] == pytest.approx(-0.06)  # the top face is the plane
-    assert meshes["block_copy"].volume == pytest.approx(block.mesh.volume)
+    assert meshes["block_copy"].volume == pytest.approx(block.mesh.to_trimesh().volume)
     world2 = dataclasses.replace(job.world(), scene=Scene("all_kinds", obstacles))
     path = tmp_path / "sub" / "kinds.html"
     commit({path: viz_html(job.job, world2, job.source.text)})

@@ -29,10 +29,10 @@ import math
 import re
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-import trimesh
 
 from spidp.app.job import Job
 from spidp.app.viz_cycle import Cycle, Motion, cycle, held_object
@@ -42,6 +42,9 @@ from spidp.lang.source import encode_text
 from spidp.planner.meshes import MESH_LINKS, link_meshes
 from spidp.plugins.manager import frontend_for
 from spidp.skills.gripper import OBJECTS
+
+if TYPE_CHECKING:   # the type only: trimesh is imported where the view's meshes are made (off --viz-less runs)
+    import trimesh
 
 PLANE_HALF_EXTENT = 1.0      # m, an (unbounded) plane is drawn as a 2 x 2 m slab
 PLANE_THICKNESS = 0.01       # m, below the plane (its solid side)
@@ -71,6 +74,7 @@ Z_UP_TO_Y_UP = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, -1.0, 0, 0], [0, 0,
 def obstacle_mesh(obstacle) -> trimesh.Trimesh:
     """A triangle mesh of one obstacle in the base frame (``spidp.planner.scene.Obstacle``).
     A plane, which is unbounded, becomes a 2 x 2 m slab whose top face is the plane."""
+    import trimesh   # its primitive meshes: only a view needs them (run.py imports this module always)
     pose = obstacle.pose_np
     if obstacle.kind == "box":
         mesh = trimesh.creation.box(extents=obstacle.size)
@@ -84,7 +88,7 @@ def obstacle_mesh(obstacle) -> trimesh.Trimesh:
     elif obstacle.kind == "mesh":
         if obstacle.mesh is None:
             raise ValueError(f"obstacle {obstacle.name!r} has no mesh loaded")
-        mesh = obstacle.mesh.copy()
+        mesh = obstacle.mesh.to_trimesh()
     else:  # pragma: no cover - Obstacle validates its kind
         raise ValueError(f"obstacle {obstacle.name!r}: unknown kind {obstacle.kind!r}")
     mesh.apply_transform(pose)
@@ -94,6 +98,7 @@ def obstacle_mesh(obstacle) -> trimesh.Trimesh:
 def object_mesh(name: str) -> trimesh.Trimesh:
     """The held object ``name`` in the TCP frame, as the output check models it: the union of
     its covering spheres (``spidp.skills.gripper.OBJECTS``)."""
+    import trimesh   # its primitive meshes: only a view needs them (run.py imports this module always)
     attachment = held_object(name)
     unit = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
     parts = [trimesh.Trimesh(unit.vertices * float(r) + c, unit.faces, process=False)
@@ -175,6 +180,7 @@ def _frame(world: World, cycles: list[Cycle], robot) -> dict:
     the link origins and TCP along the cycles with a margin for the links' bodies, a square of
     the base plane), their bounds, and a side to look from (away from the obstacles, turned a
     little, so the arm is in front of them)."""
+    import trimesh   # box corners and the convex hull: only a view needs them
     scene = world.scene
     obstacles = [o for o in scene.obstacles if o.kind != "plane"] if scene is not None else []
     corners = [trimesh.bounds.corners(obstacle_mesh(o).bounds) for o in obstacles]

@@ -15,11 +15,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
-from scipy.spatial import ConvexHull
 
 from spidp.lang.diagnostics import ConfigError
 from ...planner.checker import mesh_distance
+from ...planner.trianglemesh import TriangleMesh
 
 
 @dataclass(frozen=True)
@@ -40,11 +39,13 @@ class Convex:
     vertices: np.ndarray  # (V, 3) in the part's frame; the piece is their convex hull
 
     def contains(self, p: np.ndarray) -> np.ndarray:
+        from scipy.spatial import ConvexHull   # ~10 MB of scipy: only a MuJoCo run builds pieces
         eq = ConvexHull(self.vertices).equations          # rows [n, b]: n . x + b <= 0 inside
         return np.all(p @ eq[:, :3].T + eq[:, 3] <= 1e-12, axis=-1)
 
     @property
     def volume(self) -> float:
+        from scipy.spatial import ConvexHull   # ~10 MB of scipy: only a MuJoCo run builds pieces
         return float(ConvexHull(self.vertices).volume)
 
 
@@ -151,7 +152,7 @@ def _merge_grid(solid: np.ndarray, xs: np.ndarray, ys: np.ndarray, z0: float, z1
     return boxes
 
 
-def voxel_boxes(mesh: trimesh.Trimesh, pitch: float) -> list[Box]:
+def voxel_boxes(mesh: TriangleMesh, pitch: float) -> list[Box]:
     """Boxes of the mesh's filled voxels (centres inside the mesh), merged along x runs."""
     lo, hi = mesh.bounds
     n = np.maximum(1, np.ceil((hi - lo) / pitch).astype(int))
@@ -176,9 +177,9 @@ def voxel_boxes(mesh: trimesh.Trimesh, pitch: float) -> list[Box]:
     return boxes
 
 
-def mesh_pieces(mesh: trimesh.Trimesh, pitch: float, what: str) -> list:
+def mesh_pieces(mesh: TriangleMesh, pitch: float, what: str) -> list:
     """A convex mesh as itself, a non-convex watertight one as voxel boxes."""
-    if mesh.is_convex:
+    if mesh.to_trimesh().is_convex:
         return [Convex(np.asarray(mesh.vertices, dtype=float))]
     if not mesh.is_watertight:
         raise ConfigError(f"{what}: a non-convex mesh that is not watertight cannot be cut into convex pieces "
@@ -186,7 +187,7 @@ def mesh_pieces(mesh: trimesh.Trimesh, pitch: float, what: str) -> list:
     return voxel_boxes(mesh, pitch)
 
 
-def check(mesh: trimesh.Trimesh, pieces: list, part: str, samples: int = 4000, tolerance: float = 0.01,
+def check(mesh: TriangleMesh, pieces: list, part: str, samples: int = 4000, tolerance: float = 0.01,
           seed: int = 0) -> float:
     """Fraction of points, sampled in the mesh's bounding box, on which the pieces and the mesh
     disagree (inside one, outside the other); above ``tolerance`` the cut is not this mesh."""
