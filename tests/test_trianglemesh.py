@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import subprocess
 import sys
 from pathlib import Path
@@ -131,6 +132,14 @@ def test_the_arrays_are_read_only_and_copies_share_them():
     twin.apply_scale(2.0)
     assert np.allclose(twin.extents, 2 * mesh.extents) and np.allclose(mesh.extents, 0.1)
     assert same(mesh.to_trimesh().vertices, mesh.vertices) and same(mesh.to_trimesh().faces, mesh.faces)
+
+
+def test_a_mesh_pickles_as_its_read_only_arrays():
+    mesh = as_triangle_mesh(trimesh.creation.icosphere(1, 0.05))
+    _ = mesh.area
+    back = pickle.loads(pickle.dumps(mesh))
+    assert same(back.vertices, mesh.vertices) and same(back.faces, mesh.faces) and back.area == mesh.area
+    assert not back.vertices.flags.writeable and not back.faces.flags.writeable
 
 
 def test_a_body_takes_a_trimesh_as_its_arrays():

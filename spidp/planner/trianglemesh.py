@@ -165,6 +165,10 @@ class TriangleMesh:
         import trimesh   # trimesh's features only: kept off the planner's start-up (~47 MB)
         return trimesh.Trimesh(vertices=self._vertices.copy(), faces=self._faces.copy(), process=False)
 
+    def __reduce__(self):
+        """Pickled as its arrays (a copy in another process is read-only again, its cache empty)."""
+        return TriangleMesh, (self._vertices, self._faces)
+
     def __repr__(self) -> str:
         return f"TriangleMesh({len(self._vertices)} vertices, {len(self._faces)} faces)"
 
