@@ -3,7 +3,7 @@
 trimesh parses a mesh file (any format it knows) the first time; the vertex and face arrays that
 the caller's processing makes of it are cached as a file keyed by the mesh file's bytes, the
 processing's name and trimesh's version, in the SDF cache's folder (``$SPIDP_CACHE_DIR``, else
-``~/.cache/spidp/sdf``, as ``sdf.default_cache_dir``). A later load reads the arrays back bit for
+``~/.cache/spidp/sdf``, as the distance fields). A later load reads the arrays back bit for
 bit without importing trimesh (~47 MB and ~0.4 s of a start, with what only it imports). A cache
 file that is unreadable, truncated or corrupt is ignored (the mesh is parsed again and the file
 rewritten), never an error; one that cannot be written costs only the next start's parse.
@@ -34,7 +34,8 @@ LOADED = "trimesh.load(force=mesh)"
 
 
 def mesh_cache_dir() -> Path:
-    """The SDF cache's folder (the same rule as ``sdf.default_cache_dir``)."""
+    """The cache folder of mesh arrays and distance fields: ``$SPIDP_CACHE_DIR``, else
+    ``~/.cache/spidp/sdf``."""
     env = os.environ.get("SPIDP_CACHE_DIR")
     return Path(env) if env else Path.home() / ".cache" / "spidp" / "sdf"
 

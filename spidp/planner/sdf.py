@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy import ndimage
 
 from spidp.lang.diagnostics import ConfigError
 from . import checker
 from .checker import primitive_distance_xyz, triangle_distance, winding_number
+from .meshfile import mesh_cache_dir
 from .scene import Obstacle, Scene
 
 METHODS = ("trilinear", "gradmean26")
@@ -45,11 +45,6 @@ def _code_version() -> str:
     for source in (Path(__file__), Path(checker.__file__)):
         h.update(source.read_bytes())
     return h.hexdigest()[:16]
-
-
-def default_cache_dir() -> Path:
-    env = os.environ.get("SPIDP_CACHE_DIR")
-    return Path(env) if env else Path.home() / ".cache" / "spidp" / "sdf"
 
 
 # ------------------------------------------------------------------------------ grids
@@ -241,6 +236,7 @@ def _add_mesh(grid: Grid, o: Obstacle, pose: np.ndarray) -> None:
     near = tuple(slice(a[k] - ra[k], b[k] - ra[k]) for k in range(3))
     occupied = np.zeros(tuple((rb - ra).tolist()), dtype=bool)
     occupied[near] = solid.reshape(occupied[near].shape)
+    from scipy import ndimage     # only a field build needs it (a cache miss): kept off the planner's imports
     outside = ndimage.distance_transform_edt(~occupied, sampling=h)
     inside = ndimage.distance_transform_edt(occupied, sampling=h)
     region = np.where(occupied, -(inside - 0.5 * h), outside - 0.5 * h)
@@ -430,7 +426,7 @@ class SDF:
             raise ConfigError(f"bad SDF grid: resolution {res} must be > 0 and bounds {bounds} must be "
                               "[[x, y, z], [x, y, z]] with the high corner above the low one")
         key = content_key(scene, res, (lo, hi))
-        cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        cache = Path(cache_dir) if cache_dir is not None else mesh_cache_dir()
         file = cache / f"{key}.sdf"
         if use_cache and file.is_file():
             loaded = cls._load(file, scene, key)
