@@ -4,6 +4,7 @@ UR's meshes in those frames), and the same meshes as UR's data when it is presen
 from __future__ import annotations
 
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -15,7 +16,8 @@ from spidp.planner.meshes import MESH_LINKS, has_meshes, link_meshes, mesh_sourc
 from spidp.planner.robot import UR_MODELS, Robot
 
 ROOT = Path(__file__).parents[1]
-DATA = ROOT.parent / "shared" / "data" / "ur_description"
+# UR's description data (development data, not shipped), where test_ur_models looks for it
+DATA = Path(os.environ.get("SPIDP_UR_DESCRIPTION") or ROOT.parent / "shared" / "data" / "ur_description")
 
 
 @pytest.mark.parametrize("model", UR_MODELS)
@@ -44,7 +46,7 @@ def test_stand_ins_say_so():
     assert not mesh_source("ur5e").startswith("stand-in")
 
 
-@pytest.mark.skipif(not (DATA / "meshes").is_dir(), reason="UR's description data (../shared/data) is not here")
+@pytest.mark.skipif(not (DATA / "meshes").is_dir(), reason=f"UR's description data not found at {DATA} (set SPIDP_UR_DESCRIPTION)")
 @pytest.mark.parametrize("model", ["ur5", "ur5e", "ur16e", "ur30"])
 def test_shipped_meshes_are_the_exported_ones(model):
     sys.path.insert(0, str(ROOT / "bench"))
