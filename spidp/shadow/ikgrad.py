@@ -28,6 +28,7 @@ from torch import Tensor
 from spidp.lang.diagnostics import InfeasibleError
 from spidp.planner.lie import rotation_error
 from spidp.planner.robot import IK_RETRY, UR_DH, Attachment, Robot, ur_analytic_ik
+from spidp.shadow.memo import remembered
 from spidp.shadow.skill import SkillContext
 
 IK_MARGIN = 0.1   # rad of joint distance: a solution this close to the nearest one's distance may be the controller's choice too
@@ -115,7 +116,10 @@ def solve_ik(robot: Robot, pose: Tensor, seed: Tensor, what: str = "target pose"
     with torch.no_grad():
         p, s = pose.detach(), seed.detach()
         batch = p.shape[:-2]
-        q_star, ok = controller_ik(robot, p.reshape(-1, 4, 4), s.expand(*batch, s.shape[-1]).reshape(-1, s.shape[-1]), tol)
+        flat_p, flat_s = p.reshape(-1, 4, 4), s.expand(*batch, s.shape[-1]).reshape(-1, s.shape[-1])
+        # the same pose from the same seed as the last outer iteration (nothing free moved it): the same solution
+        q_star, ok = remembered(cache, ("controller_ik", key), (robot, flat_p, flat_s, tol),
+                                lambda: controller_ik(robot, flat_p, flat_s, tol))
         q_star, ok = q_star.reshape(*batch, -1), ok.reshape(batch)
         if valid is not None:          # a planned goal: another solution where the controller's is not valid
             ok = ok & valid(q_star)

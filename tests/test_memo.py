@@ -1,0 +1,50 @@
+"""spidp.shadow.memo: a call site's last result comes back only for the same bits without gradient."""
+import torch
+
+from spidp.shadow.memo import remembered, same
+
+
+def test_same_inputs_give_back_the_remembered_result():
+    cache, calls = {}, []
+
+    def compute(x):
+        calls.append(1)
+        return x * 2, [x + 1]
+
+    x = torch.tensor([1.0, 2.0], dtype=torch.float64)
+    first = remembered(cache, "site", (x, 3), lambda: compute(x))
+    again = remembered(cache, "site", (x.clone(), 3), lambda: compute(x))
+    assert len(calls) == 1 and torch.equal(first[0], again[0]) and torch.equal(first[1][0], again[1][0])
+    again[0].add_(1.0)                                  # a caller that changes the result in place ...
+    third = remembered(cache, "site", (x, 3), lambda: compute(x))
+    assert len(calls) == 1 and torch.equal(third[0], x * 2)   # ... does not change what is remembered
+    remembered(cache, "site", (x, 4), lambda: compute(x))      # another non-tensor input: computed again
+    y = x.clone()
+    y[0] = torch.nextafter(y[0], torch.tensor(2.0, dtype=torch.float64))
+    remembered(cache, "site", (y, 4), lambda: compute(y))      # one bit off: computed again
+    assert len(calls) == 3
+
+
+def test_gradients_and_other_call_sites_are_never_served_from_memory():
+    cache, calls = {}, []
+    x = torch.tensor([1.0], dtype=torch.float64, requires_grad=True)
+
+    def compute(v):
+        calls.append(1)
+        return v * 3
+
+    out = remembered(cache, "a", (x,), lambda: compute(x))
+    assert out.requires_grad and not cache                     # an input with a gradient: nothing kept
+    d = x.detach()
+    remembered(cache, "a", (d,), lambda: compute(d))
+    remembered(cache, "b", (d,), lambda: compute(d))           # another call site
+    remembered(None, "a", (d,), lambda: compute(d))            # no cache: always computed
+    assert len(calls) == 4
+
+
+def test_same_compares_shape_dtype_and_values():
+    a = torch.zeros(2, dtype=torch.float64)
+    assert same(a, a.clone()) and not same(a, a.float()) and not same(a, a[None]) and not same(a, None)
+    assert not same(torch.tensor([float("nan")]), torch.tensor([float("nan")]))
+    obj = object()
+    assert same((obj, 1.5, None), (obj, 1.5, None)) and not same((obj,), (object(),))
