@@ -31,9 +31,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from spidp.motion import (cycles, joint_chain, line_blend_time, path_clearance, plan_motion, rotation_error,
-                          sample_count, so3_exp, so3_log, synchronized_speed, tcp_positions, trapezoid_duration,
-                          trapezoid_fraction)
+from spidp.motion import (cycles, joint_chain, line_blend_time, path_clearance, plan_motion, remembered,
+                          rotation_error, sample_count, so3_exp, so3_log, synchronized_speed, tcp_positions,
+                          trapezoid_duration, trapezoid_fraction)
 from spidp.robot import Robot, collision_free, solve_ik
 from spidp.signatures import default_table
 from spidp.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement, hold
@@ -136,7 +136,6 @@ class _Motion(ShadowSkill):
             frac = trapezoid_fraction(s, v_lead, a, dist)
             q = state.q[:, None] + frac[..., None] * (q1 - state.q)[:, None]
             tcp = robot.tcp_pose(q)
-            path = state.q[:, None] + u[..., None] * (q1 - state.q)[:, None]
         else:                  # the TCP line, the joints tracking it by IK from the start
             tcp0 = robot.tcp_pose(state.q)
             tcp1 = pose if pose is not None else robot.tcp_pose(q1)
@@ -147,16 +146,30 @@ class _Motion(ShadowSkill):
             floor = ((q1 - state.q).abs() / robot.max_velocity.to(q1)).amax(-1)   # no faster than its slowest joint
             duration = torch.maximum(duration, floor)
             frac = trapezoid_fraction(s, v, a, key)
-            at = torch.cat((frac, u), -1)
-            tcp_all = _interp_pose(tcp0, tcp1, at)
-            joints = track_line(robot, tcp_all, state.q[:, None] + at[..., None] * (q1 - state.q)[:, None])
-            q, path, tcp = joints[:, :ctx.samples], joints[:, ctx.samples:], tcp_all[:, :ctx.samples]
+            tcp = _interp_pose(tcp0, tcp1, frac)
+            q = track_line(robot, tcp, state.q[:, None] + frac[..., None] * (q1 - state.q)[:, None])
         terms = {}
-        clear = path_clearance(path, state.attachment, ctx)
+        clear = self._clearance(stmt, state, q1, u, ctx, None if self.joint_space else (tcp0, tcp1))
         if clear is not None:
             terms["clearance"] = clear
         return SkillOutput(q=q, tcp=tcp, wrench=q.new_zeros(k, ctx.samples, 6), duration=duration,
                            success=q.new_ones(k), end=RobotState(q1, state.attachment, state.holding), terms=terms)
+
+    def _clearance(self, stmt: Statement, state: RobotState, q1: Tensor, u: Tensor, ctx: SkillContext,
+                   line: tuple[Tensor, Tensor] | None) -> Tensor | None:
+        """The clearance term of the commanded path at the fractions ``u`` (K, N) of the move: the
+        joint-linear path, or with ``line`` (its end TCP poses) the TCP line tracked by IK. It
+        depends on where the move starts and ends, not on its speed: a move whose ends no free
+        value moves samples the same path every outer iteration (``remembered``)."""
+        def compute() -> Tensor | None:
+            if line is None:
+                path = state.q[:, None] + u[..., None] * (q1 - state.q)[:, None]
+            else:
+                seed = state.q[:, None] + u[..., None] * (q1 - state.q)[:, None]
+                path = track_line(ctx.robot, _interp_pose(line[0], line[1], u), seed)
+            return path_clearance(path, state.attachment, ctx)
+        ends = (state.q, q1) if line is None else (state.q, q1, *line)
+        return remembered(ctx.cache, ("clearance", stmt.index), (ctx.robot, state.attachment, u, *ends), compute)
 
     def _target_optional(self) -> bool:
         slot = self.signatures[0].slot(self.target_slot)

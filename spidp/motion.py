@@ -18,6 +18,10 @@ Planning: ``plan_motion(stmt, state, q_goal, pose, v, a, ctx, ...)`` plans a col
 motion with DGPMP2-ND inside the forward pass and returns its ``SkillOutput`` (timed as what is
 written for it: via-points and blends).
 
+Memory: ``remembered(ctx.cache, key, inputs, compute)`` gives back the last result at a call
+site whose inputs are the same bits as last time and need no gradient (a pure computation that
+no free value reaches runs once, not every outer iteration).
+
 Pose maths: ``so3_exp``, ``so3_log``, ``rotation_error``, ``vec_to_pose``.
 
 The implementations live in ``spidp.shadow`` and ``spidp.planner.lie``. Importing this module
@@ -26,9 +30,10 @@ imports torch.
 from spidp.planner.lie import rotation_error, so3_exp, so3_log, vec_to_pose  # noqa: F401
 from spidp.shadow.blends import DT, cycles, joint_chain, line_blend_time, tcp_positions  # noqa: F401
 from spidp.shadow.clearance import path_clearance, sample_count  # noqa: F401
+from spidp.shadow.memo import remembered  # noqa: F401
 from spidp.shadow.planned import plan_motion  # noqa: F401
 from spidp.shadow.trapezoid import synchronized_speed, trapezoid_duration, trapezoid_fraction  # noqa: F401
 
-__all__ = ["DT", "cycles", "joint_chain", "line_blend_time", "path_clearance", "plan_motion", "rotation_error",
-           "sample_count", "so3_exp", "so3_log", "synchronized_speed", "tcp_positions", "trapezoid_duration",
-           "trapezoid_fraction", "vec_to_pose"]
+__all__ = ["DT", "cycles", "joint_chain", "line_blend_time", "path_clearance", "plan_motion", "remembered",
+           "rotation_error", "sample_count", "so3_exp", "so3_log", "synchronized_speed", "tcp_positions",
+           "trapezoid_duration", "trapezoid_fraction", "vec_to_pose"]
