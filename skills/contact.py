@@ -199,6 +199,9 @@ class Place(ShadowSkill):
     signatures = (_TABLE.lookup("Place"),)
     doc = "move to the target, then descend until contact: all of it force-controlled at the placing speed"
 
+    def pure(self, stmt: Statement, args) -> bool:
+        return True
+
     def support_gap(self, pose: Tensor, state: RobotState, ctx: SkillContext) -> Tensor:
         """Vertical gap (K,) between the held object's (or the TCP's) lowest point and the support."""
         att = state.attachment

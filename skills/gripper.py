@@ -34,6 +34,9 @@ class Grasp(ShadowSkill):
     signatures = (_TABLE.lookup("Grasp"),)
     doc = "close the gripper and attach the task object"
 
+    def pure(self, stmt: Statement, args) -> bool:
+        return True
+
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         name, obj = task_object(ctx)
         end = RobotState(state.q, obj, name)
@@ -43,6 +46,9 @@ class Grasp(ShadowSkill):
 class Release(ShadowSkill):
     signatures = (_TABLE.lookup("Release"),)
     doc = "open the gripper and detach the held object"
+
+    def pure(self, stmt: Statement, args) -> bool:
+        return True
 
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         return hold(state, ctx, float(ctx.task.get("gripper_time", 0.5)), end=RobotState(state.q, None, None))

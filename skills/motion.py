@@ -171,6 +171,11 @@ class _Motion(ShadowSkill):
         ends = (state.q, q1) if line is None else (state.q, q1, *line)
         return remembered(ctx.cache, ("clearance", stmt.index), (ctx.robot, state.attachment, u, *ends), compute)
 
+    def pure(self, stmt: Statement, args) -> bool:
+        """A planned motion warm-starts from the last plan and keeps its via-points; any other is a
+        function of its target, its speeds and where it starts."""
+        return not self._planned(stmt, args)
+
     def _target_optional(self) -> bool:
         slot = self.signatures[0].slot(self.target_slot)
         return slot is not None and slot.default is None

@@ -13,6 +13,9 @@ class Opaque(ShadowSkill):
     names = ()
     doc = "statement without a shadow model: known duration, no motion"
 
+    def pure(self, stmt: Statement, args) -> bool:
+        return True
+
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         return hold(state, ctx, 0.0)
 
@@ -20,6 +23,9 @@ class Opaque(ShadowSkill):
 class Sleep(ShadowSkill):
     signatures = (_TABLE.lookup("sleep"),)
     doc = "wait t seconds"
+
+    def pure(self, stmt: Statement, args) -> bool:
+        return True
 
     def forward(self, stmt: Statement, args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         t = args.get("t")

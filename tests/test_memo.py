@@ -48,3 +48,43 @@ def test_same_compares_shape_dtype_and_values():
     assert not same(torch.tensor([float("nan")]), torch.tensor([float("nan")]))
     obj = object()
     assert same((obj, 1.5, None), (obj, 1.5, None)) and not same((obj,), (object(),))
+
+
+CHAIN = """\
+# spidp: free movel[1].v bounds=[0.05, 0.8]
+movej([0, -1.5708, 1.5708, -1.5708, -1.5708, 0], a=1.4, v=1.05)
+movel(p[0.3, -0.4, 0.3, 0, 3.1416, 0], a=1.2, v=0.25)
+movel(p[0.3, -0.3, 0.3, 0, 3.1416, 0], a=1.2, v=0.25)
+sleep(0.5)
+"""
+
+
+def _iteration(world, free, v):
+    values = {free.name: torch.tensor([[v]], dtype=torch.float64, requires_grad=True)}
+    traj = world.shadow.forward(values, world.start_q.reshape(1, -1))
+    traj.cycle_time.sum().backward()
+    return traj, values[free.name].grad
+
+
+def test_untouched_statements_are_reused_and_the_iteration_is_unchanged(monkeypatch):
+    from spidp.app.api import load_job
+    from spidp.app.job import JobOptions
+    from spidp.shadow.program import ShadowProgram
+
+    job = load_job("chain.script", JobOptions(write_program=False), text=CHAIN)
+    world = job.world()
+    fresh = load_job("chain.script", JobOptions(write_program=False), text=CHAIN).world()
+    _iteration(world, job.free[0], 0.25)
+    ran = []
+    run = ShadowProgram._run
+    monkeypatch.setattr(ShadowProgram, "_run", lambda self, b, args, state: ran.append(b.stmt.name) or run(self, b, args, state))
+    computed = []
+    for skill in {id(b.skill): b.skill for b in world.shadow.statements}.values():
+        forward = skill.forward
+        monkeypatch.setattr(skill, "forward", lambda stmt, *a, _f=forward: computed.append(stmt.index) or _f(stmt, *a))
+    traj, grad = _iteration(world, job.free[0], 0.3)          # another v: only the first movel is recomputed ...
+    assert len(ran) == 4 and computed == [world.shadow.statements[1].stmt.index]
+    want, want_grad = _iteration(fresh, job.free[0], 0.3)      # ... and the iteration is that of a fresh job
+    assert torch.equal(grad, want_grad) and torch.equal(traj.durations, want.durations)
+    for a, b in zip(traj.segments, want.segments):
+        assert torch.equal(a.q, b.q) and torch.equal(a.tcp, b.tcp) and torch.equal(a.end.q, b.end.q)

@@ -21,17 +21,20 @@ T = TypeVar("T")
 
 def same(a: Any, b: Any) -> bool:
     """Whether two inputs are the same bits: tensors of one shape, dtype and device with equal
-    elements (NaN never equals), other values by ``==`` (``is`` for objects without it)."""
+    elements (NaN never equals), tuples, lists and dicts element by element, other values by
+    ``is``, else ``==`` (False where that is not a plain truth value)."""
     if isinstance(a, Tensor) or isinstance(b, Tensor):
         return isinstance(a, Tensor) and isinstance(b, Tensor) and a.shape == b.shape and a.dtype == b.dtype \
             and a.device == b.device and bool(torch.equal(a, b))
     if isinstance(a, (tuple, list)) and isinstance(b, (tuple, list)):
         return type(a) is type(b) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
     if a is b:
         return True
     try:
         return bool(a == b)
-    except (TypeError, RuntimeError):
+    except (TypeError, RuntimeError, ValueError):    # values without a plain equality (arrays, tensors inside)
         return False
 
 
@@ -43,7 +46,9 @@ def _frozen(value: Any) -> Any:
         return tuple(_frozen(v) for v in value)
     if isinstance(value, list):
         return [_frozen(v) for v in value]
-    return value
+    if isinstance(value, dict):
+        return {k: _frozen(v) for k, v in value.items()}
+    return value           # any other object is kept by reference (compared by identity, or its ==)
 
 
 def _needs_grad(value: Any) -> bool:
@@ -51,6 +56,8 @@ def _needs_grad(value: Any) -> bool:
         return value.requires_grad
     if isinstance(value, (tuple, list)):
         return any(_needs_grad(v) for v in value)
+    if isinstance(value, dict):
+        return any(_needs_grad(v) for v in value.values())
     return False
 
 

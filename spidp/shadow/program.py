@@ -27,6 +27,7 @@ from spidp.params.find import Parameter
 from spidp.planner.lie import vec_to_pose
 from spidp.params.signatures import SignatureTable, bind
 from spidp.shadow.computed import computed_pose, evaluate
+from spidp.shadow.memo import remembered
 from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
 
 MAX_CALL_DEPTH = 32
@@ -276,7 +277,7 @@ class ShadowProgram:
             if p.name in values:
                 args[slot] = tensor_value(p, values[p.name])
             elif p.value is not None and p.literals:
-                args[slot] = tensor_value(p, self.ctx.tensor(p.initial()).unsqueeze(0))
+                args[slot] = self._constant(p)
             elif p.value is not None and not p.literals:
                 args[slot] = p.value  # a fixed non-numeric or nested value (string, bool, demonstration)
             else:
@@ -287,8 +288,9 @@ class ShadowProgram:
             args[slot] = evaluate(spec, lambda p: self._pose_value(p, values), self.ctx.tensor, tcp)
         for slot, value in list(args.items()):
             if isinstance(value, list) and value and all(isinstance(v, (int, float)) for v in value):
-                t = self.ctx.tensor(value).unsqueeze(0)
-                args[slot] = vec_to_pose(t) if len(value) == 6 and self._is_pose_slot(b, slot) else t
+                pose = len(value) == 6 and self._is_pose_slot(b, slot)
+                args[slot] = remembered(self.ctx.cache, ("literal", b.stmt.index, slot), (value, pose),
+                                        lambda: _literal(self.ctx.tensor(value).unsqueeze(0), pose))
         return args
 
     def _pose_value(self, p: Parameter, values: Mapping[str, Tensor]) -> Tensor | None:
@@ -298,8 +300,15 @@ class ShadowProgram:
         if p.name in values:
             return tensor_value(p, values[p.name])
         if p.value is not None and p.literals:
-            return tensor_value(p, self.ctx.tensor(p.initial()).unsqueeze(0))
+            return self._constant(p)
         return None
+
+    def _constant(self, p: Parameter) -> Tensor:
+        """A fixed parameter's value as skills take it, made once (a pose's matrix is a dozen small
+        ops that every outer iteration would repeat)."""
+        init = p.initial()
+        return remembered(self.ctx.cache, ("constant", p.name), (p.kind, p.size, init),
+                          lambda: tensor_value(p, self.ctx.tensor(init).unsqueeze(0)))
 
     @staticmethod
     def _is_pose_slot(b: BoundStatement, slot: str) -> bool:
@@ -323,7 +332,7 @@ class ShadowProgram:
         segments = []
         for b in self.statements:
             try:
-                out = b.skill(b.stmt, self.arguments(b, values, state), state, self.ctx)
+                out = self._run(b, self.arguments(b, values, state), state)
             except SpidpError as err:
                 if err.span is None:
                     self._locate(err, b)
@@ -334,3 +343,32 @@ class ShadowProgram:
             else start_q.new_zeros(start_q.shape[0], 0)
         starts = torch.cumsum(durations, -1) - durations
         return ProgramTrajectory(segments, self.statements, starts, durations)
+
+    def _run(self, b: BoundStatement, args: dict[str, Any], state: RobotState) -> SkillOutput:
+        """The statement's segment. A pure skill (``ShadowSkill.pure``, no learned residual) given
+        the same arguments and start state as in the last outer iteration, none with a gradient,
+        gives the same segment: it is reused (``spidp.shadow.memo``), as most statements of a
+        program are untouched by the free values."""
+        skill = b.skill
+        if skill.residual is not None or not skill.pure(b.stmt, args):
+            return skill(b.stmt, args, state, self.ctx)
+        packed = remembered(self.ctx.cache, ("statement", b.stmt.index),
+                            (b, args, state.q, state.attachment, state.holding),
+                            lambda: _pack(skill(b.stmt, args, state, self.ctx)))
+        return _unpack(packed)
+
+
+def _literal(t: Tensor, pose: bool) -> Tensor:
+    return vec_to_pose(t) if pose else t
+
+
+def _pack(out: SkillOutput) -> tuple:
+    """A segment as the tensors ``remembered`` copies (and checks for a graph) and the rest."""
+    return (out.q, out.tcp, out.wrench, out.duration, out.success, out.end.q, out.terms,
+            (out.end.attachment, out.end.holding, out.plan, out.via))
+
+
+def _unpack(packed: tuple) -> SkillOutput:
+    q, tcp, wrench, duration, success, end_q, terms, (attachment, holding, plan, via) = packed
+    return SkillOutput(q=q, tcp=tcp, wrench=wrench, duration=duration, success=success,
+                       end=RobotState(end_q, attachment, holding), terms=terms, plan=plan, via=via)

@@ -134,6 +134,13 @@ class ShadowSkill:
     def forward(self, stmt: Statement, args: Args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         raise NotImplementedError
 
+    def pure(self, stmt: Statement, args: Args) -> bool:
+        """Whether ``forward`` of this statement is a function of its arguments and start state
+        alone (it warms no cache that changes what it gives, draws no randomness per call): then
+        an outer iteration that gives it the same bits without gradient reuses the last output
+        (``ShadowProgram.forward``). False unless a skill says so."""
+        return False
+
     def scalar(self, args: Args, name: str, ctx: SkillContext, k: int) -> Tensor:
         """Slot ``name`` as a (K,) tensor: the argument, else the default of the skill's signature."""
         value = args.get(name)
@@ -178,6 +185,9 @@ class LazySkill(ShadowSkill):
 
     def forward(self, stmt: Statement, args: Args, state: RobotState, ctx: SkillContext) -> SkillOutput:
         return self.impl.forward(stmt, args, state, ctx)
+
+    def pure(self, stmt: Statement, args: Args) -> bool:
+        return self.impl.pure(stmt, args)
 
     def __getattr__(self, name: str) -> Any:
         if name.startswith("_"):
