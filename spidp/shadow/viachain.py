@@ -80,16 +80,15 @@ class PlanPath:
 
     def __init__(self, positions: Positions, q: Tensor, step: float = JOINT_STEP) -> None:
         q = q.detach()
-        steps = (q[1:] - q[:-1]).abs().amax(-1)
-        counts = [max(1, math.ceil(float(s) / step)) for s in steps]
-        pieces, where = [q[:1]], [torch.zeros(1, dtype=q.dtype, device=q.device)]
-        for i, n in enumerate(counts):
-            s = torch.arange(1, n + 1, dtype=q.dtype, device=q.device) / n
-            pieces.append(q[i] + s[:, None] * (q[i + 1] - q[i]))
-            where.append(i + s)
+        dq = q[1:] - q[:-1]
+        counts = torch.tensor([max(1, math.ceil(s / step)) for s in dq.abs().amax(-1).tolist()], device=q.device)
+        # every segment at once: sample j (1..n) of segment i is q[i] + (j / n) (q[i+1] - q[i])
+        seg = torch.repeat_interleave(torch.arange(len(counts), device=q.device), counts)
+        j = torch.arange(len(seg), device=q.device) - (torch.cumsum(counts, 0) - counts)[seg] + 1
+        s = j.to(q.dtype) / counts[seg].to(q.dtype)
         with torch.no_grad():
-            self.tcp = positions(torch.cat(pieces))       # (M, 3)
-        self.where = torch.cat(where)                     # waypoint index (continuous) of each sample
+            self.tcp = positions(torch.cat((q[:1], q[seg] + s[:, None] * dq[seg])))   # (M, 3)
+        self.where = torch.cat((q.new_zeros(1), seg.to(q.dtype) + s))   # waypoint index (continuous) of each sample
 
 
 def polyline_distance(points: Tensor, line: Tensor, chunk: int = 256) -> tuple[Tensor, Tensor]:
@@ -99,10 +98,13 @@ def polyline_distance(points: Tensor, line: Tensor, chunk: int = 256) -> tuple[T
         return (points - line[0]).norm(dim=-1), torch.zeros(len(points), dtype=torch.long, device=points.device)
     a, ab = line[:-1], line[1:] - line[:-1]
     den = (ab * ab).sum(-1).clamp_min(1e-300)
+    (ax, ay, az), (bx, by, bz) = a.unbind(-1), ab.unbind(-1)
     dists, index = [], []
     for p in points.split(chunk):
-        t = (((p[:, None] - a[None]) * ab[None]).sum(-1) / den).clamp(0.0, 1.0)
-        d = (p[:, None] - (a[None] + t[..., None] * ab[None])).norm(dim=-1)
+        # per coordinate: the same products and sums as ((p - a) * ab).sum(-1) on (N, M, 3), faster
+        px, py, pz = (c[:, None] for c in p.unbind(-1))
+        t = ((((px - ax) * bx + (py - ay) * by) + (pz - az) * bz) / den).clamp(0.0, 1.0)
+        d = torch.stack((px - (ax + t * bx), py - (ay + t * by), pz - (az + t * bz)), -1).norm(dim=-1)
         best, which = d.min(dim=1)
         dists.append(best)
         index.append(which)
