@@ -16,6 +16,8 @@ from typing import Any, Callable, MutableMapping, Sequence, TypeVar
 import torch
 from torch import Tensor
 
+from spidp.shadow.skill import RobotState, SkillOutput
+
 T = TypeVar("T")
 
 
@@ -61,6 +63,33 @@ def _needs_grad(value: Any) -> bool:
     return False
 
 
+def needs_grad(value: Any) -> bool:
+    """Whether a tensor in ``value`` (tuples, lists and dicts looked into) needs a gradient."""
+    return _needs_grad(value)
+
+
+def recall(cache: MutableMapping[Any, Any] | None, key: Any, inputs: Sequence[Any]) -> Any | None:
+    """A copy of what ``keep`` left at ``key`` for the same ``inputs`` (``same``), None where
+    there is nothing, the inputs differ or one needs a gradient."""
+    if cache is None or _needs_grad(inputs):
+        return None
+    entry = cache.get(("memo", key))
+    if entry is not None and same(entry[0], tuple(inputs)):
+        return _frozen(entry[1])
+    return None
+
+
+def keep(cache: MutableMapping[Any, Any] | None, key: Any, inputs: Sequence[Any], result: Any) -> None:
+    """Leave ``result`` at ``key`` for ``recall`` with the same ``inputs`` (copies of both); a
+    result or inputs with a gradient (not constants) clear the key instead."""
+    if cache is None:
+        return
+    if _needs_grad(inputs) or _needs_grad(result):
+        cache.pop(("memo", key), None)
+        return
+    cache[("memo", key)] = (_frozen(tuple(inputs)), _frozen(result))
+
+
 def remembered(cache: MutableMapping[Any, Any] | None, key: Any, inputs: Sequence[Any],
                compute: Callable[[], T]) -> T:
     """``compute()``, or the result of the last call at ``key`` when ``inputs`` are the same bits
@@ -70,12 +99,23 @@ def remembered(cache: MutableMapping[Any, Any] | None, key: Any, inputs: Sequenc
     place cannot change what is remembered."""
     if cache is None or _needs_grad(inputs):
         return compute()
-    slot = ("memo", key)
-    entry = cache.get(slot)
-    if entry is not None and same(entry[0], tuple(inputs)):
-        return _frozen(entry[1])
+    hit = recall(cache, key, inputs)
+    if hit is not None:
+        return hit
     result = compute()
-    if _needs_grad(result):
-        return result          # a result with a graph is not a constant: never reused
-    cache[slot] = (_frozen(tuple(inputs)), _frozen(result))
+    keep(cache, key, inputs, result)
     return result
+
+
+def segment_parts(out: SkillOutput) -> tuple:
+    """A segment as what ``keep`` copies (its tensors) and what it keeps by reference (the held
+    object, which caches downstream know by identity, and a planned motion's results)."""
+    return (out.q, out.tcp, out.wrench, out.duration, out.success, out.end.q, out.terms,
+            (out.end.attachment, out.end.holding, out.plan, out.via))
+
+
+def segment(parts: tuple) -> SkillOutput:
+    """The segment of ``segment_parts``."""
+    q, tcp, wrench, duration, success, end_q, terms, (attachment, holding, plan, via) = parts
+    return SkillOutput(q=q, tcp=tcp, wrench=wrench, duration=duration, success=success,
+                       end=RobotState(end_q, attachment, holding), terms=terms, plan=plan, via=via)

@@ -27,7 +27,7 @@ from spidp.params.find import Parameter
 from spidp.planner.lie import vec_to_pose
 from spidp.params.signatures import SignatureTable, bind
 from spidp.shadow.computed import computed_pose, evaluate
-from spidp.shadow.memo import remembered
+from spidp.shadow.memo import remembered, segment, segment_parts
 from spidp.shadow.skill import RobotState, ShadowSkill, SkillContext, SkillOutput, Statement
 
 MAX_CALL_DEPTH = 32
@@ -352,23 +352,10 @@ class ShadowProgram:
         skill = b.skill
         if skill.residual is not None or not skill.pure(b.stmt, args):
             return skill(b.stmt, args, state, self.ctx)
-        packed = remembered(self.ctx.cache, ("statement", b.stmt.index),
-                            (b, args, state.q, state.attachment, state.holding),
-                            lambda: _pack(skill(b.stmt, args, state, self.ctx)))
-        return _unpack(packed)
+        return segment(remembered(self.ctx.cache, ("statement", b.stmt.index),
+                                  (b, args, state.q, state.attachment, state.holding),
+                                  lambda: segment_parts(skill(b.stmt, args, state, self.ctx))))
 
 
 def _literal(t: Tensor, pose: bool) -> Tensor:
     return vec_to_pose(t) if pose else t
-
-
-def _pack(out: SkillOutput) -> tuple:
-    """A segment as the tensors ``remembered`` copies (and checks for a graph) and the rest."""
-    return (out.q, out.tcp, out.wrench, out.duration, out.success, out.end.q, out.terms,
-            (out.end.attachment, out.end.holding, out.plan, out.via))
-
-
-def _unpack(packed: tuple) -> SkillOutput:
-    q, tcp, wrench, duration, success, end_q, terms, (attachment, holding, plan, via) = packed
-    return SkillOutput(q=q, tcp=tcp, wrench=wrench, duration=duration, success=success,
-                       end=RobotState(end_q, attachment, holding), terms=terms, plan=plan, via=via)
