@@ -530,3 +530,22 @@ def test_spiral_time_includes_the_descent_to_the_part_and_stops_at_the_capture_c
     assert float(near.duration[0]) == pytest.approx(0.4 + missed, abs=0.005)
     far = (math.pi * (0.003 - 0.001) ** 2) / (0.001 * 0.01)  # the spiral out to 2 mm
     assert float(below.duration[0]) == pytest.approx(0.4 + far, rel=0.05)
+
+
+def test_a_settled_plan_that_no_free_value_reaches_is_kept(monkeypatch):
+    import spidp.shadow.planned as planned
+    calls = []
+    real = planned.plan
+    monkeypatch.setattr(planned, "plan", lambda *a: calls.append(1) or real(*a))
+    c, target = ctx(), T(QT)
+    outs = [MoveArm()(stmt("MoveArm"), {"target": target}, RobotState(start()), c) for _ in range(4)]
+    # fresh, then warm-started twice (the second settles: its last step is round-off), then kept
+    assert len(calls) == 3 and all(p.iterations == 1 and p.final_step < planned.SETTLED for p in outs[2].plan)
+    assert torch.equal(outs[3].q, outs[2].q) and torch.equal(outs[3].duration, outs[2].duration)
+    assert (outs[3].q - outs[1].q).abs().max() < 1e-12       # what planning again moves: round-off
+    MoveArm()(stmt("MoveArm"), {"target": target}, RobotState(start(offset=(1e-3, 1e-3))), c)
+    MoveArm()(stmt("MoveArm"), {"target": target}, RobotState(start(grad=True)), c)   # a gradient to carry
+    MoveArm()(stmt("MoveArm"), {"target": target, "v": T([0.5, 0.5])}, RobotState(start()), c)
+    with torch.no_grad():                                     # the written result always plans
+        MoveArm()(stmt("MoveArm"), {"target": target}, RobotState(start()), c)
+    assert len(calls) == 3 + 3 + 2

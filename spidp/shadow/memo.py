@@ -80,11 +80,11 @@ def recall(cache: MutableMapping[Any, Any] | None, key: Any, inputs: Sequence[An
 
 
 def keep(cache: MutableMapping[Any, Any] | None, key: Any, inputs: Sequence[Any], result: Any) -> None:
-    """Leave ``result`` at ``key`` for ``recall`` with the same ``inputs`` (copies of both); a
-    result or inputs with a gradient (not constants) clear the key instead."""
+    """Leave ``result`` at ``key`` for ``recall`` with the same ``inputs`` (copies of both); None,
+    or a result or inputs with a gradient (not constants), clear the key instead."""
     if cache is None:
         return
-    if _needs_grad(inputs) or _needs_grad(result):
+    if result is None or _needs_grad(inputs) or _needs_grad(result):
         cache.pop(("memo", key), None)
         return
     cache[("memo", key)] = (_frozen(tuple(inputs)), _frozen(result))

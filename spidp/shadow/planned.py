@@ -33,12 +33,14 @@ from spidp.planner.problem import PlannerConfig, PlanProblem
 from spidp.planner.demonstrations import as_poses, load_demo_csv, resample_poses
 from spidp.shadow.blends import DT, Chain, joint_chain, tcp_positions
 from spidp.shadow.clearance import path_clearance
+from spidp.shadow.memo import keep, recall, segment, segment_parts
 from spidp.shadow.trapezoid import synchronized_speed, trapezoid_duration
 from spidp.shadow.skill import RobotState, SkillContext, SkillOutput, Statement
 from spidp.shadow.viachain import STRIDE, TIE, TOLERANCE, PlanPath, ViaChain, choose, deviation
 
 DEFAULT_WAYPOINTS = 32
 RECHOOSE = 1.25     # while optimizing, a via-chain is chosen afresh once the plan moves it this far past the tolerance
+SETTLED = 1e-9      # rad (and rad/s): a warm start whose last step is smaller has settled (see plan_motion)
 
 
 def _demo(stmt: Statement, ctx: SkillContext, arg: Any = None) -> Tensor | None:
@@ -76,7 +78,30 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
     ``demo`` and ``waypoints`` are the skill's own arguments (the statement's options win);
     ``tool_space``: the statement moves the tool (its ``v``/``a`` in m/s, m/s^2), so its
     via-points run at movej's defaults and its goal is the last via-point; ``r`` is the
-    statement's own blend radius (into the motion after it)."""
+    statement's own blend radius (into the motion after it).
+
+    While the optimizer iterates, a motion whose problem no free value reaches (the same start,
+    goal, speeds and held object as in the last iteration, none with a gradient) and whose last
+    warm start settled (every plan converged with a last step under ``SETTLED``) keeps that
+    segment: planning it again from there moves the plan by round-off only."""
+    # a tool-space statement's v, a only set the planner's time estimate (without gradient): their values count
+    speeds = (v.detach(), a.detach()) if tool_space else (v, a)
+    inputs = (stmt, state.q, state.attachment, q_goal, pose, *speeds, demo, waypoints, tool_space, r)
+    key = ("settled plan", stmt.index)
+    if torch.is_grad_enabled():
+        kept = recall(ctx.cache, key, inputs)
+        if kept is not None:
+            return segment(kept)
+    out, warm = _plan_motion(stmt, state, q_goal, pose, v, a, ctx, demo, waypoints, tool_space, r)
+    settled = warm and all(p.converged and p.final_step < SETTLED for p in out.plan)
+    keep(ctx.cache, key, inputs, segment_parts(out) if settled and torch.is_grad_enabled() else None)
+    return out
+
+
+def _plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor | None,
+                 v: Tensor, a: Tensor, ctx: SkillContext, demo: Any, waypoints: Any,
+                 tool_space: bool, r: Tensor | None) -> tuple[SkillOutput, bool]:
+    """``plan_motion``'s segment, and whether every plan was warm-started."""
     robot = ctx.robot
     k = state.q.shape[0]
     n = _waypoints(stmt, waypoints, ctx)
@@ -143,7 +168,7 @@ def plan_motion(stmt: Statement, state: RobotState, q_goal: Tensor, pose: Tensor
         terms["demonstration"] = (tcp[..., :3, 3] - ref[None]).pow(2).sum(-1).mean(-1)
     return SkillOutput(q=q, tcp=tcp, wrench=q.new_zeros(k, n, 6), duration=duration,
                        success=q.new_ones(k), end=RobotState(q[:, -1], state.attachment, state.holding),
-                       terms=terms, plan=results, via=chains)
+                       terms=terms, plan=results, via=chains), all(w is not None for w in warm)
 
 
 def _written(stmt: Statement, i: int, q: Tensor, v: Tensor, a: Tensor, tolerance: float, final_r: float,
