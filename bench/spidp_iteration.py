@@ -6,6 +6,8 @@
     one outer iteration (shadow forward + objectives, then backward) is timed: median of several
     after a warm-up, forward and backward separately. ``--batch K`` runs K copies of the program's
     values at once (K plans per planned motion), ``--device`` puts the job on that device.
+    The iterations repeat the initial values; ``--moving`` moves them a little every iteration,
+    as an optimizer does, so that what the free values reach is computed afresh each time.
 (2) ``LoadedJob.optimize`` on each shipped example program with its own config
     (examples/peg_in_hole.script with examples/peg_in_hole.script.toml, examples/pick_and_place.spi
     with examples/pick_and_place.toml), printing objective before/after and wall time.
@@ -16,7 +18,7 @@ run of the test suite (one timed iteration, one example at one optimizer iterati
 
     .venv/bin/python bench/spidp_iteration.py [--quick] [--smoke] [--iteration-only] [--iterations N]
                                               [--repeats N] [--warmup N] [--batch K] [--device cpu|cuda]
-                                              [--profile]
+                                              [--profile] [--moving]
 """
 from __future__ import annotations
 
@@ -79,10 +81,16 @@ def check_targets(job) -> list[tuple[str, bool, bool, bool]]:
     return rows
 
 
-def free_values(job, batch: int, device: torch.device) -> dict[str, torch.Tensor]:
-    """The free parameters' initial values, ``batch`` copies of each, as leaves."""
-    return {p.name: torch.as_tensor(p.initial(), dtype=torch.float64, device=device)[None]
-            .expand(batch, *torch.as_tensor(p.initial()).shape).clone().requires_grad_(True) for p in job.free}
+def free_values(job, batch: int, device: torch.device, step: float = 0.0) -> dict[str, torch.Tensor]:
+    """The free parameters' initial values, ``batch`` copies of each, as leaves; ``step`` moves
+    every element that its bounds let move by that much (an optimizer step's size)."""
+    out = {}
+    for p in job.free:
+        x = torch.as_tensor(p.initial(), dtype=torch.float64)
+        if step and p.bounds is not None:
+            x = x + step * (torch.as_tensor(p.bounds[1], dtype=torch.float64) > torch.as_tensor(p.bounds[0]))
+        out[p.name] = x.to(device)[None].expand(batch, *x.shape).clone().requires_grad_(True)
+    return out
 
 
 def sync(device: torch.device) -> None:
@@ -90,16 +98,18 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_iteration(job, repeats: int, warmup: int, batch: int,
-                   device: torch.device) -> tuple[list[float], list[float], float, int]:
+def time_iteration(job, repeats: int, warmup: int, batch: int, device: torch.device,
+                   moving: bool = False) -> tuple[list[float], list[float], float, int]:
     """(forward times, backward times, last objective, planned motions) of outer iterations on
-    the initial values."""
+    the initial values; ``moving``: every iteration on other values (initial + i * 1e-4 in every
+    element its bounds let move), so that whatever the free values reach is computed afresh each
+    time, as in an optimization (``spidp.shadow.memo`` reuses only what they do not reach)."""
     fwd, bwd = [], []
     total = traj = None
     world = job.world()
     q0 = world.start_q.expand(batch, -1)
     for i in range(warmup + repeats):
-        values = free_values(job, batch, device)
+        values = free_values(job, batch, device, 1e-4 * i if moving else 0.0)
         sync(device)
         t0 = time.perf_counter()
         traj = world.shadow.forward(values, q0)
@@ -115,7 +125,7 @@ def time_iteration(job, repeats: int, warmup: int, batch: int,
         if i >= warmup:
             fwd.append(t1 - t0)
             bwd.append(t2 - t1)
-    planned = sum(1 for s in traj.segments if "clearance" in s.terms)
+    planned = sum(1 for s in traj.segments if getattr(s, "plan", None) is not None)
     return fwd, bwd, float(total.detach()[0]), planned
 
 
@@ -157,6 +167,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=1, help="copies of the program's values per iteration (default 1)")
     ap.add_argument("--device", default="cpu", help="torch device of the job (cpu or cuda)")
     ap.add_argument("--profile", action="store_true", help="print a cProfile of one outer iteration")
+    ap.add_argument("--moving", action="store_true",
+                    help="move the free values a little every iteration (as an optimizer does) instead of repeating them")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch.set_num_threads for the timed iterations (default 1, as the optimizer runs)")
     args = ap.parse_args()
@@ -176,12 +188,12 @@ def main() -> None:
         for name, ok, free, held in check_targets(job):
             print(f"{name:<10} {'ok' if ok else 'FAIL':>4} {'yes' if free else 'NO':>5} {'yes' if held else 'no':>7}")
 
-    fwd, bwd, obj, planned = time_iteration(job, repeats, warmup, args.batch, device)
+    fwd, bwd, obj, planned = time_iteration(job, repeats, warmup, args.batch, device, args.moving)
     f_med, b_med = statistics.median(fwd), statistics.median(bwd)
     outer = statistics.median([f + b for f, b in zip(fwd, bwd)])
     print()
     print(f"outer iteration, {planned} planned motions ({repeats} timed after {warmup} warm-up, "
-          f"torch threads {torch.get_num_threads()}):")
+          f"torch threads {torch.get_num_threads()}{', moving values' if args.moving else ''}):")
     print(f"  {'':<10} {'median s':>9} {'min s':>7} {'max s':>7}")
     for label, xs in (("forward", fwd), ("backward", bwd), ("total", [f + b for f, b in zip(fwd, bwd)])):
         print(f"  {label:<10} {statistics.median(xs):9.3f} {min(xs):7.3f} {max(xs):7.3f}")
@@ -202,7 +214,7 @@ def main() -> None:
               f"{r['objective_after']:10.4f} {r['cycle_time_before']:6.2f} -> {r['cycle_time_after']:5.2f} "
               f"{r['wall_s']:7.2f}")
     out = {"outer_iteration_s": round(outer, 4), "forward_s": round(f_med, 4), "backward_s": round(b_med, 4),
-           "batch": args.batch, "device": str(device), "planned_motions": planned,
+           "moving": args.moving, "batch": args.batch, "device": str(device), "planned_motions": planned,
            "examples": {n: {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v)
                             for k, v in r.items() if k in ("objective_before", "objective_after", "wall_s")}
                         for n, r in examples.items()}}

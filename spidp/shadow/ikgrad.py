@@ -48,12 +48,36 @@ def controller_limits(robot) -> tuple[Tensor, Tensor]:
     return robot.lower.detach().cpu(), robot.upper.detach().cpu()
 
 
-def ik_solutions(robot, pose: Tensor, qnear: Tensor, tol: float = 1e-10) -> tuple[Tensor, Tensor]:
+def _branches(robot, pose: Tensor, tol: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The 8 closed-form branches of ``pose`` (B, 4, 4), polished where approximate: the joints
+    (8, B, dof; zeros where a branch does not reach), which reach and which solve the pose to
+    ``tol``. A function of the pose alone (``ik_solutions`` remembers it per call site)."""
+    b = pose.shape[0]
+    flange = pose @ torch.linalg.inv(robot.tcp_offset.to(pose))
+    branches = ur_analytic_ik(flange, robot.analytic_dh)                     # (8, B, dof)
+    reach = ~torch.isnan(branches).any(-1)
+    q = torch.where(reach[..., None], branches, 0.0)   # FK is row by row: what stands for a miss changes no hit
+    target = pose.expand(8, b, 4, 4)
+    tcp = robot.tcp_pose(q)
+    e = torch.cat((target[..., :3, 3] - tcp[..., :3, 3], rotation_error(tcp[..., :3, :3], target[..., :3, :3])), -1)
+    ok = reach & ((e * e).sum(-1) < tol)
+    rough = reach & ~ok                # near a singular wrist the closed form is approximate: polish it
+    if bool(rough.any()):
+        fixed, conv = robot.inverse_kinematics(target[rough], q[rough], tol=tol)
+        q[rough] = fixed
+        ok[rough] = conv & ((fixed - branches[rough]).abs().amax(-1) < 1e-3)
+    return q, reach, ok
+
+
+def ik_solutions(robot, pose: Tensor, qnear: Tensor, tol: float = 1e-10,
+                 cache: MutableMapping[Any, Any] | None = None, key: Any = None) -> tuple[Tensor, Tensor]:
     """Every solution of ``pose`` (B, 4, 4) the controller can choose, sorted by joint distance
     (root of the sum of squares) to ``qnear`` (B, dof): the 8 closed-form branches, each joint
     on its two turns nearest ``qnear`` within ``controller_limits``. Returns the solutions
     (B, M, dof) and their distances (B, M), inf where a branch does not reach the pose. A robot
-    without a closed form gives the one solution ``Robot.inverse_kinematics`` finds from ``qnear``."""
+    without a closed form gives the one solution ``Robot.inverse_kinematics`` finds from ``qnear``.
+    With a ``cache``, the branches of the last pose at call site ``key`` are remembered: an
+    optimizer step that moves only the seed (the joints the motion starts from) solves no pose."""
     with torch.no_grad():
         pose, qnear = pose.detach(), qnear.detach()
         b = pose.shape[0]
@@ -61,19 +85,8 @@ def ik_solutions(robot, pose: Tensor, qnear: Tensor, tol: float = 1e-10) -> tupl
             q, ok = robot.inverse_kinematics(pose, qnear, tol=tol)
             dist = torch.where(ok, (q - qnear).norm(dim=-1), math.inf)
             return q[:, None], dist[:, None]
-        flange = pose @ torch.linalg.inv(robot.tcp_offset.to(pose))
-        branches = ur_analytic_ik(flange, robot.analytic_dh)                     # (8, B, dof)
-        reach = ~torch.isnan(branches).any(-1)
-        q = torch.where(reach[..., None], branches, qnear[None])
-        target = pose.expand(8, b, 4, 4)
-        tcp = robot.tcp_pose(q)
-        e = torch.cat((target[..., :3, 3] - tcp[..., :3, 3], rotation_error(tcp[..., :3, :3], target[..., :3, :3])), -1)
-        ok = reach & ((e * e).sum(-1) < tol)
-        rough = reach & ~ok                # near a singular wrist the closed form is approximate: polish it
-        if bool(rough.any()):
-            fixed, conv = robot.inverse_kinematics(target[rough], q[rough], tol=tol)
-            q[rough] = fixed
-            ok[rough] = conv & ((fixed - branches[rough]).abs().amax(-1) < 1e-3)
+        q, reach, ok = remembered(cache, ("ik branches", key), (robot, pose, tol), lambda: _branches(robot, pose, tol))
+        q = torch.where(reach[..., None], q, qnear[None])
         lo, hi = (x.to(q) for x in controller_limits(robot))
         two_pi = 2 * math.pi
         k0 = torch.round((qnear[None] - q) / two_pi)
@@ -95,10 +108,12 @@ def ik_solutions(robot, pose: Tensor, qnear: Tensor, tol: float = 1e-10) -> tupl
         return torch.gather(cand, 1, order[..., None].expand(-1, -1, robot.dof)), dist
 
 
-def controller_ik(robot, pose: Tensor, qnear: Tensor, tol: float = 1e-10) -> tuple[Tensor, Tensor]:
+def controller_ik(robot, pose: Tensor, qnear: Tensor, tol: float = 1e-10,
+                  cache: MutableMapping[Any, Any] | None = None, key: Any = None) -> tuple[Tensor, Tensor]:
     """The controller's solution of ``pose`` (B, 4, 4): nearest ``qnear`` (B, dof) by the sum of
-    squared joint differences (``ik_solutions``); ``ok`` (B,) False where there is none."""
-    q, dist = ik_solutions(robot, pose, qnear, tol)
+    squared joint differences (``ik_solutions``, with its ``cache`` and ``key``); ``ok`` (B,)
+    False where there is none."""
+    q, dist = ik_solutions(robot, pose, qnear, tol, cache, key)
     return q[:, 0], torch.isfinite(dist[:, 0])
 
 
@@ -119,7 +134,7 @@ def solve_ik(robot: Robot, pose: Tensor, seed: Tensor, what: str = "target pose"
         flat_p, flat_s = p.reshape(-1, 4, 4), s.expand(*batch, s.shape[-1]).reshape(-1, s.shape[-1])
         # the same pose from the same seed as the last outer iteration (nothing free moved it): the same solution
         q_star, ok = remembered(cache, ("controller_ik", key), (robot, flat_p, flat_s, tol),
-                                lambda: controller_ik(robot, flat_p, flat_s, tol))
+                                lambda: controller_ik(robot, flat_p, flat_s, tol, cache, key))
         q_star, ok = q_star.reshape(*batch, -1), ok.reshape(batch)
         if valid is not None:          # a planned goal: another solution where the controller's is not valid
             ok = ok & valid(q_star)
