@@ -46,6 +46,7 @@ def test_same_compares_shape_dtype_and_values():
     a = torch.zeros(2, dtype=torch.float64)
     assert same(a, a.clone()) and not same(a, a.float()) and not same(a, a[None]) and not same(a, None)
     assert not same(torch.tensor([float("nan")]), torch.tensor([float("nan")]))
+    assert not same(torch.tensor([0.0]), torch.tensor([-0.0])) and not same((0.0,), (-0.0,)) and same(-0.0, -0.0)
     obj = object()
     assert same((obj, 1.5, None), (obj, 1.5, None)) and not same((obj,), (object(),))
 

@@ -11,6 +11,7 @@ call site: the memory does not grow with the iterations.
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, MutableMapping, Sequence, TypeVar
 
 import torch
@@ -23,11 +24,17 @@ T = TypeVar("T")
 
 def same(a: Any, b: Any) -> bool:
     """Whether two inputs are the same bits: tensors of one shape, dtype and device with equal
-    elements (NaN never equals), tuples, lists and dicts element by element, other values by
-    ``is``, else ``==`` (False where that is not a plain truth value)."""
+    elements and signs of zero (NaN never equals), floats the same, tuples, lists and dicts
+    element by element, other values by ``is``, else ``==`` (False where that is not a plain
+    truth value)."""
     if isinstance(a, Tensor) or isinstance(b, Tensor):
-        return isinstance(a, Tensor) and isinstance(b, Tensor) and a.shape == b.shape and a.dtype == b.dtype \
-            and a.device == b.device and bool(torch.equal(a, b))
+        if not (isinstance(a, Tensor) and isinstance(b, Tensor) and a.shape == b.shape and a.dtype == b.dtype
+                and a.device == b.device and bool(torch.equal(a, b))):
+            return False
+        # equal values may still differ in the sign of a zero (atan2 tells them apart)
+        return not a.is_floating_point() or bool(torch.equal(torch.signbit(a), torch.signbit(b)))
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
     if isinstance(a, (tuple, list)) and isinstance(b, (tuple, list)):
         return type(a) is type(b) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
     if isinstance(a, dict) and isinstance(b, dict):
