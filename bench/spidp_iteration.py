@@ -6,8 +6,10 @@
     one outer iteration (shadow forward + objectives, then backward) is timed: median of several
     after a warm-up, forward and backward separately. ``--batch K`` runs K copies of the program's
     values at once (K plans per planned motion), ``--device`` puts the job on that device.
-    The iterations repeat the initial values; ``--moving`` moves them a little every iteration,
-    as an optimizer does, so that what the free values reach is computed afresh each time.
+    Every iteration runs on slightly other values (the initial ones moved by 1e-4 per iteration),
+    as an optimizer's do, so that what the free values reach is computed afresh each time;
+    ``--same-values`` repeats the initial values instead, so that everything is reused that the
+    shadow program remembers for unchanged inputs (``spidp.shadow.memo``): a flattering figure.
 (2) ``LoadedJob.optimize`` on each shipped example program with its own config
     (examples/peg_in_hole.script with examples/peg_in_hole.script.toml, examples/pick_and_place.spi
     with examples/pick_and_place.toml), printing objective before/after and wall time.
@@ -18,7 +20,7 @@ run of the test suite (one timed iteration, one example at one optimizer iterati
 
     .venv/bin/python bench/spidp_iteration.py [--quick] [--smoke] [--iteration-only] [--iterations N]
                                               [--repeats N] [--warmup N] [--batch K] [--device cpu|cuda]
-                                              [--profile] [--moving]
+                                              [--profile] [--same-values]
 """
 from __future__ import annotations
 
@@ -167,8 +169,9 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=1, help="copies of the program's values per iteration (default 1)")
     ap.add_argument("--device", default="cpu", help="torch device of the job (cpu or cuda)")
     ap.add_argument("--profile", action="store_true", help="print a cProfile of one outer iteration")
-    ap.add_argument("--moving", action="store_true",
-                    help="move the free values a little every iteration (as an optimizer does) instead of repeating them")
+    ap.add_argument("--same-values", action="store_true",
+                    help="repeat the initial values every iteration instead of moving them a little as an "
+                         "optimizer does (what is remembered for unchanged inputs is then reused: flattering)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch.set_num_threads for the timed iterations (default 1, as the optimizer runs)")
     args = ap.parse_args()
@@ -188,12 +191,12 @@ def main() -> None:
         for name, ok, free, held in check_targets(job):
             print(f"{name:<10} {'ok' if ok else 'FAIL':>4} {'yes' if free else 'NO':>5} {'yes' if held else 'no':>7}")
 
-    fwd, bwd, obj, planned = time_iteration(job, repeats, warmup, args.batch, device, args.moving)
+    fwd, bwd, obj, planned = time_iteration(job, repeats, warmup, args.batch, device, not args.same_values)
     f_med, b_med = statistics.median(fwd), statistics.median(bwd)
     outer = statistics.median([f + b for f, b in zip(fwd, bwd)])
     print()
     print(f"outer iteration, {planned} planned motions ({repeats} timed after {warmup} warm-up, "
-          f"torch threads {torch.get_num_threads()}{', moving values' if args.moving else ''}):")
+          f"torch threads {torch.get_num_threads()}{', the same values' if args.same_values else ', moving values'}):")
     print(f"  {'':<10} {'median s':>9} {'min s':>7} {'max s':>7}")
     for label, xs in (("forward", fwd), ("backward", bwd), ("total", [f + b for f, b in zip(fwd, bwd)])):
         print(f"  {label:<10} {statistics.median(xs):9.3f} {min(xs):7.3f} {max(xs):7.3f}")
@@ -214,7 +217,7 @@ def main() -> None:
               f"{r['objective_after']:10.4f} {r['cycle_time_before']:6.2f} -> {r['cycle_time_after']:5.2f} "
               f"{r['wall_s']:7.2f}")
     out = {"outer_iteration_s": round(outer, 4), "forward_s": round(f_med, 4), "backward_s": round(b_med, 4),
-           "moving": args.moving, "batch": args.batch, "device": str(device), "planned_motions": planned,
+           "moving": not args.same_values, "batch": args.batch, "device": str(device), "planned_motions": planned,
            "examples": {n: {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v)
                             for k, v in r.items() if k in ("objective_before", "objective_after", "wall_s")}
                         for n, r in examples.items()}}
