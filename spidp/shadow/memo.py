@@ -61,6 +61,7 @@ def _frozen(value: Any) -> Any:
 
 
 def _needs_grad(value: Any) -> bool:
+    """Whether a tensor in ``value`` (tuples, lists and dicts looked into) needs a gradient."""
     if isinstance(value, Tensor):
         return value.requires_grad
     if isinstance(value, (tuple, list)):
@@ -68,11 +69,6 @@ def _needs_grad(value: Any) -> bool:
     if isinstance(value, dict):
         return any(_needs_grad(v) for v in value.values())
     return False
-
-
-def needs_grad(value: Any) -> bool:
-    """Whether a tensor in ``value`` (tuples, lists and dicts looked into) needs a gradient."""
-    return _needs_grad(value)
 
 
 def recall(cache: MutableMapping[Any, Any] | None, key: Any, inputs: Sequence[Any]) -> Any | None:
