@@ -57,6 +57,8 @@ def test_the_shipped_mesh_files_are_all_found():
             "bench/data/safety_programs/cnc_gripper.stl", "spidp/data/robots/ur5/collision/wrist_3_link.stl"} <= names
 
 
+# every shipped file parsed by trimesh (6 s): in the slow part; the cases below cover the cache in the fast one
+@pytest.mark.slow
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_cached_arrays_are_trimesh_s_for_every_shipped_mesh(path, cache):
     theirs = trimesh.load(str(path), force="mesh")
