@@ -363,6 +363,7 @@ def run(args: argparse.Namespace, argv, folder: Path) -> dict:
     from spidp.app.tune import evaluate, program_scores, tune
 
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
+    code = args.code_rev or code_revision()    # before the variants are written: they are this run's output
     made = dict(variants(folder))
     programs = shipped_programs()
     settings = sweep_settings()
@@ -389,9 +390,8 @@ def run(args: argparse.Namespace, argv, folder: Path) -> dict:
     loads = (load0, os.getloadavg()[0])
     if not args.quick and not args.smoke and not args.no_doc:
         command = shlex.join([".venv/bin/python", "bench/tuning.py", *(argv if argv is not None else sys.argv[1:])])
-        write_doc(command, args, programs, made, sweep_rows, result, wall, loads,
-                  args.code_rev or code_revision())
-    summary = {"bench": "tuning", "code": args.code_rev or code_revision(), "iterations": args.iterations,
+        write_doc(command, args, programs, made, sweep_rows, result, wall, loads, code)
+    summary = {"bench": "tuning", "code": code, "iterations": args.iterations,
                "jobs": args.jobs, "trials": args.trials,
                "seed": args.seed, "wall_s": wall, "load_start": loads[0], "load_end": loads[1],
                "sweeps": sweep_rows, "tune": result.to_json()}
