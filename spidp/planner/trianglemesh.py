@@ -91,10 +91,13 @@ class TriangleMesh:
         def make() -> bool:
             if len(self._faces) == 0:
                 return False
-            edges = np.sort(self._faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-            _, counts = np.unique(edges, axis=0, return_counts=True)
+            _, counts = np.unique(self._edges_sorted(), axis=0, return_counts=True)
             return bool((counts == 2).all())
         return self._cached("is_watertight", make)
+
+    def _edges_sorted(self) -> np.ndarray:
+        """(3F, 2): each face's three edges (0-1, 1-2, 2-0), their vertex indices in ascending order."""
+        return self._cached("edges_sorted", lambda: np.sort(self._faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1))
 
     def component_references(self) -> np.ndarray:
         """(P, 3): one vertex of each connected part, the parts in the order of their first face;
@@ -107,7 +110,7 @@ class TriangleMesh:
         n = len(self._faces)
         if n == 0:
             return np.zeros((0, 3))
-        edges = np.sort(self._faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        edges = self._edges_sorted()
         owner = np.repeat(np.arange(n), 3)
         order = np.lexsort((edges[:, 1], edges[:, 0]))
         e = edges[order]
