@@ -101,11 +101,12 @@ def sync(device: torch.device) -> None:
 
 
 def time_iteration(job, repeats: int, warmup: int, batch: int, device: torch.device,
-                   moving: bool = False) -> tuple[list[float], list[float], float, int]:
-    """(forward times, backward times, last objective, planned motions) of outer iterations on
-    the initial values; ``moving``: every iteration on other values (initial + i * 1e-4 in every
-    element its bounds let move), so that whatever the free values reach is computed afresh each
-    time, as in an optimization (``spidp.shadow.memo`` reuses only what they do not reach)."""
+                   moving: bool = True) -> tuple[list[float], list[float], float, int]:
+    """(forward times, backward times, last objective, planned motions) of outer iterations;
+    ``moving``: every iteration on other values (initial + i * 1e-4 in every element its bounds
+    let move), so that whatever the free values reach is computed afresh each time, as in an
+    optimization (``spidp.shadow.memo`` reuses only what they do not reach); else all on the
+    initial values."""
     fwd, bwd = [], []
     total = traj = None
     world = job.world()
