@@ -397,3 +397,55 @@ def test_gradient_wrt_demonstration_matches_finite_differences(robot, mode, form
     assert fd_off[:, 2].abs().max() > 0.5 * fd.abs().max(), fd_off
     tol = 1e-6 if mode == "unrolled" else 0.1
     assert ((grad - fd).abs() <= tol * fd.abs().max()).all(), (grad, fd)
+
+
+def _inference_tensors(obj, seen=None, depth=0) -> list:
+    """Every inference-mode tensor reachable from ``obj`` through attributes and containers."""
+    seen = set() if seen is None else seen
+    if id(obj) in seen or depth > 8:
+        return []
+    seen.add(id(obj))
+    if isinstance(obj, torch.Tensor):
+        return [obj.shape] if obj.is_inference() else []
+    if isinstance(obj, dict):
+        items = list(obj.values())
+    elif isinstance(obj, (list, tuple, set)):
+        items = list(obj)
+    elif hasattr(obj, "__dict__") and type(obj).__module__.startswith("spidp"):
+        items = list(vars(obj).values())
+    else:
+        return []
+    return [s for v in items for s in _inference_tensors(v, seen, depth + 1)]
+
+
+def test_no_grad_plans_leave_no_inference_tensors_behind(tmp_path):
+    """The iterations nobody differentiates run in inference mode. Nothing they make may stay in a
+    cache of the robot, the field or the attachment, nor reach the caller: autograd refuses to
+    save an inference tensor, and it cannot be changed in place. So a no-grad plan on fresh
+    objects, then differentiated plans on the same objects, give the gradients of fresh ones."""
+    from spidp.planner.attachments import Attachment
+
+    def objects():
+        scene = Scene("wall", [Obstacle("wall", "box", make_pose((-0.3416, -0.4753, 0.4153)), size=(0.1, 0.1, 0.1)),
+                               Obstacle("obj", "sphere", make_pose((0.3, 0.3, 0.9)), size=(0.05,), movable=True)],
+                      bounds=((-1.2, -1.2, -0.3), (1.2, 1.2, 1.2)), resolution=0.02)
+        return Robot.ur5(), SDF.build(scene, cache_dir=tmp_path), Attachment.box("bar", (0.02, 0.02, 0.1), offset=(0, 0, 0.05))
+
+    def grads(robot, sdf, held, mode):
+        goal = GOAL.clone().requires_grad_(True)
+        res = plan(robot, [PlanProblem(START, goal_q=goal, sdf=sdf, n_waypoints=12, attachment=held)],
+                   PlannerConfig(grad_mode=mode))[0]
+        (g,) = torch.autograd.grad((res.q * torch.arange(6.0)).sum() + res.qd.sum(), goal)
+        return res.q.detach(), g
+
+    used = objects()
+    with torch.no_grad():
+        res = plan(used[0], [PlanProblem(START, goal_q=GOAL, sdf=used[1], n_waypoints=12, attachment=used[2])],
+                   PlannerConfig())[0]
+    assert res.iterations > 0 and not res.q.is_inference() and not res.qd.is_inference()
+    res.q.add_(0.0)                                   # the caller may change its result in place
+    assert _inference_tensors(used) == []
+    for mode in ("implicit", "unrolled"):
+        q_used, g_used = grads(*used, mode)
+        q_new, g_new = grads(*objects(), mode)
+        assert torch.equal(q_used, q_new) and torch.equal(g_used, g_new), mode

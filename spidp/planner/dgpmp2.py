@@ -81,7 +81,11 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
     # implicit gradient linearize there again, and with it as their prior they look up only the
     # spheres it does not prove out of the hinge's band (the same rows and clearances)
     ends: Support | None = None
-    with torch.set_grad_enabled(cfg.grad_mode == "unrolled" and torch.is_grad_enabled()):
+    # Iterations nobody differentiates run in inference mode: torch then skips its autograd
+    # bookkeeping on every call (~10 % of a CPU plan, which is mostly per-call overhead). Their
+    # tensors leave through ``_normal``; the caches they may fill are made outside it (``prepare``).
+    unrolled = cfg.grad_mode == "unrolled" and torch.is_grad_enabled()
+    with torch.enable_grad() if unrolled else torch.inference_mode():
         while runs:
             which, phase = runs.pop(0)
             rows = which.nonzero().flatten()
@@ -111,9 +115,25 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
                 else:
                     theta = theta.index_copy(0, restart, batch.init[restart])
             runs.append((torch.zeros_like(which).index_fill(0, rows[go], True), phase + 1))
+    if not unrolled:
+        theta, iters, reason, last_step, clearance, spacing, interp_on, costs, ends = _normal(
+            (theta, iters, reason, last_step, clearance, spacing, interp_on, costs, ends))
     if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():
         theta = _attach_implicit(robot, batch, theta.detach(), cfg, interp_on, ends)
     return _results(robot, batch, theta, cfg, iters, reason, last_step, costs, clearance, spacing)
+
+
+def _normal(x):
+    """Tensors made in inference mode, nested in tuples, dicts and NamedTuples, as normal tensors
+    (copies): autograd may save them (the implicit gradient) and callers may change them in place."""
+    if isinstance(x, Tensor):
+        return x.clone() if x.is_inference() else x
+    if isinstance(x, dict):
+        return {k: _normal(v) for k, v in x.items()}
+    if isinstance(x, tuple):
+        items = [_normal(v) for v in x]
+        return type(x)(*items) if hasattr(x, "_fields") else tuple(items)
+    return x
 
 
 class _End(NamedTuple):
