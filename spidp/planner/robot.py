@@ -488,10 +488,15 @@ class Robot:
         180 us here, and the IK's many small FK calls gain the same)."""
         self._kinematics(q)
         basis, end = self._kin_cache[(q.dtype, q.device, "numpy")]
-        flat = q.detach().reshape(-1, self.dof).numpy()
-        coef = np.stack((np.ones_like(flat), np.sin(flat), 1.0 - np.cos(flat)), -1).transpose(1, 0, 2)
+        flat = q.detach().reshape(-1, self.dof)
+        # [1, sin q, 1 - cos q] per joint (dof, N, 3); the sines and cosines by torch, as in ``fk``'s
+        # own path (its vectorized float64 sine is ~3x numpy's on a few thousand angles)
+        coef = np.empty((self.dof, flat.shape[0], 3), dtype=basis.dtype)
+        coef[:, :, 0] = 1.0
+        coef[:, :, 1] = torch.sin(flat.T).numpy()
+        coef[:, :, 2] = 1.0 - torch.cos(flat.T).numpy()
         joints = (coef @ basis).reshape(self.dof, -1, 4, 4)
-        out = np.empty((flat.shape[0], self.dof + 1, 4, 4), dtype=flat.dtype)
+        out = np.empty((flat.shape[0], self.dof + 1, 4, 4), dtype=basis.dtype)
         frame = out[:, 0] = joints[0]
         for j in range(1, self.dof):
             frame = out[:, j] = frame @ joints[j]
