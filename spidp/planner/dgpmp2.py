@@ -250,9 +250,12 @@ def _results(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, iters: Tens
     d = theta.shape[-1] // 2
     with torch.no_grad():
         q_end = theta[:, -1, :d].detach()
-        pose = robot.tcp_pose(q_end)
-        pos_err = (pose[:, :3, 3] - batch.goal_pose[:, :3, 3]).norm(dim=-1)
-        rot_err = so3_log(batch.goal_pose[:, :3, :3].mT @ pose[:, :3, :3]).norm(dim=-1)
+        if bool(batch.has_pose.any()):
+            pose = robot.tcp_pose(q_end)
+            pos_err = (pose[:, :3, 3] - batch.goal_pose[:, :3, 3]).norm(dim=-1)
+            rot_err = so3_log(batch.goal_pose[:, :3, :3].mT @ pose[:, :3, :3]).norm(dim=-1)
+        else:   # joint goals only: their errors are the joints' (~60 small calls saved per plan)
+            pos_err = rot_err = q_end.new_zeros(q_end.shape[0])
         joint_err = (q_end - batch.goal_q).abs().amax(-1)
         # every number of every result in one host read
         names = list(costs)
