@@ -1,4 +1,7 @@
 """The block-tridiagonal solver against the dense reference (values, gradients, guard)."""
+import gc
+import weakref
+
 import pytest
 import torch
 
@@ -134,3 +137,20 @@ def test_band_batch_solves_each_problem_as_alone(indefinite):
         assert alone.damping[0] == fac.damping[k]
         torch.testing.assert_close(x[k:k + 1], solve(alone, rhs[k:k + 1]), rtol=1e-12, atol=1e-14)
     assert (fac.damping[2] > 1e-3) == indefinite
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_the_backward_frees_the_factor_unless_the_graph_is_retained(method):
+    """The solve's result may outlive its backward (a plan's result kept by its caller): autograd
+    frees the factor with the other saved tensors then, and keeps it for a retained graph."""
+    d, l, rhs = random_system(4)
+    leaves = [t.clone().requires_grad_(True) for t in (d, l, rhs)]
+    x, fac = blocktri_solve(*leaves, method=method)
+    held = weakref.ref(fac.band if fac.band is not None else fac.cinv)
+    first = torch.autograd.grad(x.sum(), leaves, retain_graph=True)
+    again = torch.autograd.grad(x.sum(), leaves, retain_graph=True)   # the retained graph still has it
+    assert all(torch.equal(a, b) for a, b in zip(first, again))
+    x.sum().backward()
+    del fac
+    gc.collect()
+    assert held() is None and x.grad_fn is not None    # freed, though the result and its graph live on

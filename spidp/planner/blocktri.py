@@ -244,20 +244,31 @@ class _RhsSolve(torch.autograd.Function):
         return _band_solve(ctx.fac, gx), None
 
 
+_FACTOR_TENSORS = ("damping", "cinv", "m_fwd", "m_bwd")   # BlockTriFactor's tensor fields, in order
+
+
 class _BlockTriSolve(torch.autograd.Function):
     """x = A^-1 b with A given by its blocks; backward reuses the factorization (A is symmetric)."""
 
     @staticmethod
     def forward(ctx, d: Tensor, l: Tensor, rhs: Tensor, fac: BlockTriFactor) -> Tensor:  # type: ignore[override]
         x = solve(fac, rhs)
-        ctx.fac = fac
-        ctx.save_for_backward(x)
+        # the factor is saved as tensors (the band as a view of LAPACK's array), so autograd frees
+        # it after the backward as it frees x; kept on ctx it would live as long as the result
+        # (11 MB for an unrolled batch of 16)
+        parts = [getattr(fac, k) for k in _FACTOR_TENSORS]
+        parts.append(torch.from_numpy(fac.band) if fac.band is not None else None)
+        ctx.shape, ctx.present = fac.shape, [p is not None for p in parts]
+        ctx.save_for_backward(x, *(p for p in parts if p is not None))
         return x
 
     @staticmethod
     def backward(ctx, gx: Tensor):  # type: ignore[override]
-        (x,) = ctx.saved_tensors
-        w = solve(ctx.fac, gx)
+        x, *saved = ctx.saved_tensors
+        rest = iter(saved)
+        *parts, band = (next(rest) if here else None for here in ctx.present)
+        fac = BlockTriFactor(ctx.shape, *parts, band=band.numpy() if band is not None else None)
+        w = solve(fac, gx)
         gd = gl = None
         if ctx.needs_input_grad[0]:
             wx = w[..., :, None] * x[..., None, :]
