@@ -317,6 +317,55 @@ def _cross(a: Tensor, b: Tensor) -> Tensor:
     return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), dim=-1)
 
 
+def _chain_frames(flat: Tensor, basis: Tensor, end: Tensor) -> list[Tensor]:
+    """The joint frames (N, 4, 4) along the chain and the TCP last (``Robot.fk``): all joints'
+    local transforms at once, one product of ``[1, sin q, 1 - cos q]`` (``flat`` (N, dof)) with
+    ``_FusedChain.local_basis`` (dof, 3, 16), then one 4x4 product per joint."""
+    coef = torch.stack((torch.ones_like(flat), torch.sin(flat), 1.0 - torch.cos(flat)), -1).transpose(0, 1)
+    joints = (coef @ basis).unbind(0)                          # dof x (N, 16)
+    frames = [joints[0].view(-1, 4, 4)]
+    for m in joints[1:]:
+        frames.append(frames[-1] @ m.view(-1, 4, 4))
+    frames.append(frames[-1] @ end)
+    return frames
+
+
+class _ChainFrames(torch.autograd.Function):
+    """``_chain_frames`` stacked (N, dof+1, 4, 4), differentiable in the joint values only, with a
+    backward that keeps just them: autograd of the chain keeps both (N, 4, 4) operands of every
+    joint's product (an unrolled plan's largest saved tensors), this backward recomputes the
+    chain from q and runs it in reverse (adjoint of frame j: its own gradient plus the next
+    one's times the next local transform, transposed), then d/dq of ``A + sin q B + (1 - cos q) C``
+    is ``cos q B + sin q C``. First order only (the planner never differentiates twice)."""
+
+    @staticmethod
+    def forward(ctx, flat: Tensor, basis: Tensor, end: Tensor) -> Tensor:
+        ctx.save_for_backward(flat)
+        ctx.basis, ctx.end = basis, end     # constants (fk takes this path only when they need no gradient)
+        return torch.stack(_chain_frames(flat, basis, end), -3)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
+        (flat,) = ctx.saved_tensors
+        basis, end = ctx.basis, ctx.end
+        dof = flat.shape[-1]
+        sin, cos = torch.sin(flat).T, torch.cos(flat).T                        # (dof, N)
+        coef = torch.stack((torch.ones_like(sin), sin, 1.0 - cos), -1)         # (dof, N, 3)
+        joints = (coef @ basis).view(dof, -1, 4, 4)
+        frames = [joints[0]]
+        for j in range(1, dof - 1):
+            frames.append(frames[-1] @ joints[j])
+        adj = grad[:, dof - 1] + grad[:, dof] @ end.mT                         # d loss / d frame_j
+        local = [None] * dof                                                   # d loss / d joint j's transform
+        for j in range(dof - 1, 0, -1):
+            local[j] = frames[j - 1].mT @ adj
+            adj = grad[:, j - 1] + adj @ joints[j].mT
+        local[0] = adj
+        dcoef = torch.stack(local).view(dof, -1, 16) @ basis.mT                # (dof, N, 3)
+        return (dcoef[..., 1] * cos + dcoef[..., 2] * sin).T, None, None
+
+
 class Robot:
     """A serial-chain arm with collision spheres. Build with ``Robot.ur(name)`` or ``Robot.from_urdf``."""
 
@@ -502,7 +551,8 @@ class Robot:
         """Joint frames (after each joint's rotation) and the TCP last: (..., dof) -> (..., dof+1, 4, 4).
 
         All joints' local transforms at once, one product with ``_FusedChain.local_basis``, then
-        one 4x4 product per joint along the chain (about 20 small ops, whatever the batch)."""
+        one 4x4 product per joint along the chain (about 20 small ops, whatever the batch);
+        differentiated in q by ``_ChainFrames``, which saves only q for its backward."""
         if q.shape[-1] != self.dof:
             raise ValueError(f"expected {self.dof} joint values, got shape {tuple(q.shape)}")
         if q.device.type == "cpu" and q.dtype in (torch.float64, torch.float32) and not (
@@ -511,13 +561,11 @@ class Robot:
             return self._fk_numpy(q)
         basis, end, _ = self._kinematics(q)
         flat = q.reshape(-1, self.dof)
-        coef = torch.stack((torch.ones_like(flat), torch.sin(flat), 1.0 - torch.cos(flat)), -1).transpose(0, 1)
-        joints = (coef @ basis).unbind(0)                          # dof x (N, 16)
-        frames = [joints[0].view(-1, 4, 4)]
-        for m in joints[1:]:
-            frames.append(frames[-1] @ m.view(-1, 4, 4))
-        frames.append(frames[-1] @ end)
-        return torch.stack(frames, -3).reshape(*q.shape[:-1], self.dof + 1, 4, 4)
+        if torch.is_grad_enabled() and q.requires_grad and not (basis.requires_grad or end.requires_grad):
+            out = _ChainFrames.apply(flat, basis, end)
+        else:
+            out = torch.stack(_chain_frames(flat, basis, end), -3)
+        return out.reshape(*q.shape[:-1], self.dof + 1, 4, 4)
 
     def tcp_pose(self, q: Tensor) -> Tensor:
         """TCP pose in the base frame: (..., dof) -> (..., 4, 4)."""

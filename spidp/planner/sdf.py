@@ -295,17 +295,19 @@ def content_key(scene: Scene, resolution: float, bounds) -> str:
 
 
 # ------------------------------------------------------------------------------ lookup
-def _interpolate(t: dict, p: torch.Tensor, method: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """Distance and gradient at points (N, 3) of one grid's frame, extrapolated outside it.
+def _cell_lookup(t: dict, p: torch.Tensor, method: str,
+                 hessian: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """``_interpolate``'s lookup at the box point ``c`` nearest each of the points (N, 3): distance
+    (N,), gradient (N, 3), c, and for ``hessian`` (trilinear only) the interpolant's mixed second
+    derivatives (N, 3) [xy, xz, yz] (its Hessian's diagonal is zero).
 
     Written for few library calls (the planner looks up ~1.2 batches per iteration): the
     reductions over the 3 axes are small matrix products (torch's sum over a last dim of 3
-    measured ~10x slower here), and the extrapolation is skipped on CPU when every point lies
-    in the box (one host check; it changes nothing there)."""
+    measured ~10x slower here)."""
     c = torch.clamp(p, min=t["lo"], max=t["hi"])
     h = t["h"]
     f = (c - t["lo"]) / h
-    i0 = torch.minimum(f.detach().floor(), t["cells"])                  # f >= 0: c is clamped
+    i0 = torch.minimum(f.floor(), t["cells"])                           # f >= 0: c is clamped
     w = f - i0
     base = ((i0 if t["index64"] else i0.double()) @ t["strides"]).long()
     corner = t["values"][base.unsqueeze(-1) + t["offsets"]].to(p.dtype)  # (N, 8), bits (x, y, z)
@@ -314,23 +316,71 @@ def _interpolate(t: dict, p: torch.Tensor, method: str) -> tuple[torch.Tensor, t
     dz = hi_z - lo_z
     cz = lo_z + wz.unsqueeze(-1) * dz
     dy = cz[:, 1::2] - cz[:, 0::2]                                      # (N, 2) over x
+    mixed = None
     if method == "trilinear":
-        dzy = dz[:, 0::2] + wy.unsqueeze(-1) * (dz[:, 1::2] - dz[:, 0::2])
+        dzz = dz[:, 1::2] - dz[:, 0::2]                                 # (N, 2) over x: d2/dydz
+        dzy = dz[:, 0::2] + wy.unsqueeze(-1) * dzz
         # rows (value, d/dy, d/dz) over x, then all three interpolated along x at once
         rows = torch.stack((cz[:, 0::2] + wy.unsqueeze(-1) * dy, dy, dzy), 1)      # (N, 3, 2)
         x0 = rows[..., 0]
-        dx = rows[..., 1] - x0
+        dx = rows[..., 1] - x0                                          # (N, 3): d/dx, d2/dxdy, d2/dxdz
         along = x0 + wx.unsqueeze(-1) * dx
         value = along[:, 0]
         grad = torch.cat((dx[:, :1], along[:, 1:]), 1) / h
+        if hessian:
+            yz = dzz[:, 0] + wx * (dzz[:, 1] - dzz[:, 0])
+            mixed = torch.cat((dx[:, 1:], yz[:, None]), 1) / (h * h)
     else:
         cy = cz[:, 0::2] + wy.unsqueeze(-1) * dy
         value = cy[:, 0] + wx * (cy[:, 1] - cy[:, 0])
-        nearest = torch.minimum(torch.round(f.detach()), t["top"])
+        nearest = torch.minimum(torch.round(f), t["top"])
         grad = t["grad26"][((nearest if t["index64"] else nearest.double()) @ t["strides"]).long()].to(p.dtype)
-        value = value.detach() + ((c - c.detach()) * grad).sum(-1)       # autograd sees ``grad``
+    return value, grad, c, mixed
+
+
+class _CellLookup(torch.autograd.Function):
+    """``_cell_lookup`` differentiable in the points, with a backward that keeps little: the
+    gradient, the Hessian's three mixed entries (trilinear) and which axes the clamp passed, 51
+    bytes per float64 point where autograd through the interpolation kept ~140 (its every
+    intermediate (N, 4) and (N, 2) array). d value / d c is the gradient; d gradient / d c is
+    the trilinear interpolant's Hessian (piecewise bilinear: zero diagonal); ``gradmean26``'s
+    gradient is a table lookup, constant in c, as before. c = clamp(p) passes the gradient where
+    lo <= p <= hi (as torch.clamp does). First order only."""
+
+    @staticmethod
+    def forward(ctx, p: torch.Tensor, t: dict, method: str):
+        value, grad, c, mixed = _cell_lookup(t, p, method, ctx.needs_input_grad[0] and method == "trilinear")
+        if ctx.needs_input_grad[0]:
+            passed = (p >= t["lo"]) & (p <= t["hi"])
+            ctx.save_for_backward(grad, passed, *(() if mixed is None else (mixed,)))
+        ctx.mark_non_differentiable(c)
+        if method != "trilinear":
+            ctx.mark_non_differentiable(grad)
+        return value, grad, c
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, d_value: torch.Tensor, d_grad: torch.Tensor, _):
+        grad, passed, *mixed = ctx.saved_tensors
+        dc = d_value.unsqueeze(-1) * grad
+        if mixed:
+            (m,) = mixed                                                # [xy, xz, yz]
+            gx, gy, gz = d_grad.unbind(-1)
+            dc = dc + torch.stack((m[:, 0] * gy + m[:, 1] * gz, m[:, 0] * gx + m[:, 2] * gz,
+                                   m[:, 1] * gx + m[:, 2] * gy), -1)
+        return torch.where(passed, dc, 0.0), None, None
+
+
+def _interpolate(t: dict, p: torch.Tensor, method: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance and gradient at points (N, 3) of one grid's frame, extrapolated outside it.
+
+    The lookup inside the box is ``_CellLookup``; the extrapolation (plain autograd) is skipped
+    on CPU when every point lies in the box (one host check; it changes nothing there)."""
+    value, grad, c = _CellLookup.apply(p, t, method)
     if p.device.type == "cpu" and not bool((p != c).any()):
         return value, grad
+    if p.requires_grad and torch.is_grad_enabled():
+        c = torch.clamp(p, min=t["lo"], max=t["hi"])                    # out's derivative: where clamped
     out = p - c
     out2 = (out * out) @ out.new_ones(3)
     grad = grad * (out == 0)                                            # clamped axes: no slope
