@@ -120,6 +120,7 @@ def timed(fn, repeat: int = 3, device: torch.device = torch.device("cpu")) -> tu
     """Median wall time (ms) of ``repeat`` calls, and the last result."""
     times, out = [], None
     for _ in range(repeat):
+        out = None   # not kept while the next call runs (an unrolled plan's result holds its graph)
         sync(device)
         t = time.perf_counter()
         out = fn()

@@ -366,6 +366,30 @@ class _ChainFrames(torch.autograd.Function):
         return (dcoef[..., 1] * cos + dcoef[..., 2] * sin).T, None, None
 
 
+class _ConstMatmul(torch.autograd.Function):
+    """``x @ k`` for a constant ``k`` that broadcasts against the batch dims of ``x``, whose
+    backward keeps only ``k``: torch's broadcasting matmul keeps ``k`` expanded to every batch
+    element (the sphere centres' (B, T, S, 4, 1) copy, the joint axes' (N, dof, 3, 1))."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, k: Tensor) -> Tensor:
+        ctx.k = k
+        return x @ k
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
+        return grad @ ctx.k.mT, None
+
+
+def _const_matmul(x: Tensor, k: Tensor) -> Tensor:
+    """``x @ k``, through ``_ConstMatmul`` where only ``x`` needs a gradient (and ``x`` carries
+    the batch dims of the product)."""
+    if torch.is_grad_enabled() and x.requires_grad and not k.requires_grad and x.dim() >= k.dim():
+        return _ConstMatmul.apply(x, k)
+    return x @ k
+
+
 class Robot:
     """A serial-chain arm with collision spheres. Build with ``Robot.ur(name)`` or ``Robot.from_urdf``."""
 
@@ -573,7 +597,7 @@ class Robot:
 
     def _axes_origins(self, frames: Tensor) -> tuple[Tensor, Tensor]:
         axes = self._kinematics(frames)[2]
-        z = (frames[..., :-1, :3, :3] @ axes[..., None]).squeeze(-1)   # (..., dof, 3)
+        z = _const_matmul(frames[..., :-1, :3, :3], axes[..., None]).squeeze(-1)   # (..., dof, 3)
         return z, frames[..., :-1, :3, 3]
 
     def tcp_jacobian(self, q: Tensor, frames: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -601,7 +625,7 @@ class Robot:
         one product with the homogeneous centres (an elementwise sum over the 4 columns measured
         4x slower)."""
         hom = torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]    # (S, 4, 1)
-        return (frames.index_select(-3, idx)[..., :3, :] @ hom).squeeze(-1)
+        return _const_matmul(frames[..., :3, :].index_select(-3, idx), hom).squeeze(-1)
 
     def spheres(self, q: Tensor, attachment: Attachment | None = None) -> tuple[Tensor, Tensor]:
         """Sphere centres (..., S, 3) in the base frame and radii (S,); S = robot + attachment."""
