@@ -315,3 +315,45 @@ def test_fk_without_autograd_equals_fk_with_it(dtype):
     tol = 1e-14 if dtype == torch.float64 else 1e-5
     assert torch.allclose(plain, traced.detach(), rtol=0, atol=tol)
     assert torch.allclose(robot.fk(q[0, 0]), plain[0, 0], rtol=0, atol=tol)
+
+
+def _autograd_frames(robot: Robot, q: torch.Tensor) -> torch.Tensor:
+    """FK as plain autograd sees it (the chain's products, torch differentiating each): the
+    reference for ``_ChainFrames``'s own backward."""
+    basis, end, _ = robot._kinematics(q)
+    flat = q.reshape(-1, robot.dof)
+    coef = torch.stack((torch.ones_like(flat), torch.sin(flat), 1.0 - torch.cos(flat)), -1).transpose(0, 1)
+    joints = (coef @ basis).unbind(0)
+    frames = [joints[0].view(-1, 4, 4)]
+    for m in joints[1:]:
+        frames.append(frames[-1] @ m.view(-1, 4, 4))
+    frames.append(frames[-1] @ end)
+    return torch.stack(frames, -3).reshape(*q.shape[:-1], robot.dof + 1, 4, 4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fk_backward_that_saves_only_q_equals_autograd(dtype):
+    """Under autograd, FK, sphere centres and joint axes save little for the backward
+    (``_ChainFrames``: q only; ``_ConstMatmul``: the constant factor); their numbers are the plain
+    products' bit for bit and their gradients autograd's, with a TCP offset, any leading shape."""
+    robot = Robot.ur5(tcp_offset=torch.tensor([[0.0, -1, 0, 0.02], [1, 0, 0, 0], [0, 0, 1, 0.15], [0, 0, 0, 1]],
+                                              dtype=torch.float64)).to(dtype=dtype)
+    gen = torch.Generator().manual_seed(7)
+    q = (6 * torch.rand(3, 5, 6, generator=gen, dtype=torch.float64) - 3).to(dtype)
+    mine, ref = q.clone().requires_grad_(True), q.clone().requires_grad_(True)
+    frames, plain = robot.fk(mine), _autograd_frames(robot, ref)
+    assert torch.equal(frames, plain) and frames.grad_fn is not None
+    idx, local, _ = robot._all_spheres(None, q)
+    hom = torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]
+    centers, plain_c = robot._place(frames, idx, local), (plain.index_select(-3, idx)[..., :3, :] @ hom).squeeze(-1)
+    axes = robot._kinematics(q)[2]
+    z, plain_z = robot._axes_origins(frames)[0], (plain[..., :-1, :3, :3] @ axes[..., None]).squeeze(-1)
+    assert torch.equal(centers, plain_c) and torch.equal(z, plain_z)
+    w = [torch.randn(x.shape, generator=gen, dtype=torch.float64).to(dtype) for x in (frames, centers, z)]
+    (g,) = torch.autograd.grad((frames * w[0]).sum() + (centers * w[1]).sum() + (z * w[2]).sum(), mine)
+    (g_ref,) = torch.autograd.grad((plain * w[0]).sum() + (plain_c * w[1]).sum() + (plain_z * w[2]).sum(), ref)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    assert (g - g_ref).abs().max() <= tol * g_ref.abs().max()
+    if dtype == torch.float64:
+        small = q[0, :2].clone().requires_grad_(True)
+        assert torch.autograd.gradcheck(lambda x: robot._place(robot.fk(x), idx, local), (small,))

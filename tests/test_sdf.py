@@ -259,3 +259,90 @@ def test_bad_method_and_grid_are_config_errors(field):
         sdf.query(torch.zeros(1, 3), method="nearest")
     with pytest.raises(ConfigError, match="bad SDF grid"):
         SDF.build(Scene("x", [], BOUNDS, RES), resolution=-1.0, use_cache=False)
+
+
+def _autograd_interpolate(t: dict, p: torch.Tensor, method: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The lookup as plain autograd sees it (torch differentiating every step of the trilinear
+    interpolation): the reference for ``_CellLookup``'s own backward."""
+    c = torch.clamp(p, min=t["lo"], max=t["hi"])
+    h = t["h"]
+    f = (c - t["lo"]) / h
+    i0 = torch.minimum(f.detach().floor(), t["cells"])
+    w = f - i0
+    base = ((i0 if t["index64"] else i0.double()) @ t["strides"]).long()
+    corner = t["values"][base.unsqueeze(-1) + t["offsets"]].to(p.dtype)
+    wx, wy, wz = w.unbind(-1)
+    lo_z, hi_z = corner[:, 0::2], corner[:, 1::2]
+    dz = hi_z - lo_z
+    cz = lo_z + wz.unsqueeze(-1) * dz
+    dy = cz[:, 1::2] - cz[:, 0::2]
+    if method == "trilinear":
+        dzy = dz[:, 0::2] + wy.unsqueeze(-1) * (dz[:, 1::2] - dz[:, 0::2])
+        rows = torch.stack((cz[:, 0::2] + wy.unsqueeze(-1) * dy, dy, dzy), 1)
+        dx = rows[..., 1] - rows[..., 0]
+        along = rows[..., 0] + wx.unsqueeze(-1) * dx
+        value, grad = along[:, 0], torch.cat((dx[:, :1], along[:, 1:]), 1) / h
+    else:
+        cy = cz[:, 0::2] + wy.unsqueeze(-1) * dy
+        value = cy[:, 0] + wx * (cy[:, 1] - cy[:, 0])
+        nearest = torch.minimum(torch.round(f.detach()), t["top"])
+        grad = t["grad26"][((nearest if t["index64"] else nearest.double()) @ t["strides"]).long()].to(p.dtype)
+        value = value.detach() + ((c - c.detach()) * grad).sum(-1)
+    out = p - c
+    out2 = (out * out) @ out.new_ones(3)
+    grad = grad * (out == 0)
+    if not t["closed"]:
+        return value, grad
+    beyond = (out2 > 0) & (value >= 0)
+    far = torch.sqrt((out2 + value * value).clamp_min(torch.finfo(p.dtype).tiny))
+    far_grad = (out + value.unsqueeze(-1) * grad) / far.unsqueeze(-1)
+    return torch.where(beyond, far, value), torch.where(beyond.unsqueeze(-1), far_grad, grad)
+
+
+@pytest.mark.parametrize("closed", [True, False])
+@pytest.mark.parametrize("method", ["trilinear", "gradmean26"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("where", ["inside", "outside"])
+def test_lookup_backward_that_saves_little_equals_autograd(tmp_path, monkeypatch, closed, method, dtype, where):
+    """The torch lookup under autograd (``_CellLookup``: it saves the gradient, the Hessian's mixed
+    entries and the clamp's mask) gives plain autograd's distances and gradients bit for bit and
+    its derivatives of both (in the points and a movable obstacle's pose) to rounding: inside the
+    grid, on its faces and outside it, both methods and dtypes."""
+    import spidp.planner.sdf as sdf_module
+    obstacles = primitives(movable=True)[:3] if closed else primitives(movable=True)
+    sdf = SDF.build(Scene("bw", obstacles, BOUNDS, RES), cache_dir=tmp_path)
+    p = near_points(obstacles, 120, seed=4)
+    if where == "outside":
+        p = torch.cat((p, torch.tensor(OUTSIDE, dtype=torch.float64), torch.tensor(BOUNDS, dtype=torch.float64)))
+    p = p.to(dtype)
+    gen = torch.Generator().manual_seed(2)
+    w_d = torch.randn(p.shape[:-1], generator=gen, dtype=torch.float64).to(dtype)
+    w_g = torch.randn(p.shape, generator=gen, dtype=torch.float64).to(dtype)
+
+    def run():
+        pts = p.clone().requires_grad_(True)
+        pose = make_pose((0.1, 0.1, 0.45), rotvec_to_matrix([0.3, -0.2, 0.1])).to(dtype).requires_grad_(True)
+        d, g = sdf.query(pts, method, obstacle_poses={"ball": pose})
+        return d, g, torch.autograd.grad((d * w_d).sum() + (g * w_g).sum(), (pts, pose))
+
+    d, g, grads = run()
+    monkeypatch.setattr(sdf_module, "_interpolate", _autograd_interpolate)
+    d_ref, g_ref, grads_ref = run()
+    assert torch.equal(d, d_ref) and torch.equal(g, g_ref)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    for mine, ref in zip(grads, grads_ref):
+        assert (mine - ref).abs().max() <= tol * ref.abs().max()
+
+
+def test_numpy_lookup_in_chunks_gives_the_same_numbers(field, monkeypatch):
+    """A large numpy lookup runs ``_LOOKUP_CHUNK`` points at a time: the numbers of one pass."""
+    import spidp.planner.sdf as sdf_module
+    _, sdf = field
+    p = torch.cat((near_points(field[0].obstacles, 300, seed=6), torch.tensor(OUTSIDE, dtype=torch.float64)))
+    for method in ("trilinear", "gradmean26"):
+        whole, whole_d = sdf.query(p, method), sdf.query(p, method, gradient=False)[0]
+        monkeypatch.setattr(sdf_module, "_LOOKUP_CHUNK", 64)
+        d, g = sdf.query(p, method)
+        assert torch.equal(d, whole[0]) and torch.equal(g, whole[1])
+        assert torch.equal(sdf.query(p, method, gradient=False)[0], whole_d)
+        monkeypatch.undo()
