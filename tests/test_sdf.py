@@ -333,16 +333,3 @@ def test_lookup_backward_that_saves_little_equals_autograd(tmp_path, monkeypatch
     for mine, ref in zip(grads, grads_ref):
         assert (mine - ref).abs().max() <= tol * ref.abs().max()
 
-
-def test_numpy_lookup_in_chunks_gives_the_same_numbers(field, monkeypatch):
-    """A large numpy lookup runs ``_LOOKUP_CHUNK`` points at a time: the numbers of one pass."""
-    import spidp.planner.sdf as sdf_module
-    _, sdf = field
-    p = torch.cat((near_points(field[0].obstacles, 300, seed=6), torch.tensor(OUTSIDE, dtype=torch.float64)))
-    for method in ("trilinear", "gradmean26"):
-        whole, whole_d = sdf.query(p, method), sdf.query(p, method, gradient=False)[0]
-        monkeypatch.setattr(sdf_module, "_LOOKUP_CHUNK", 64)
-        d, g = sdf.query(p, method)
-        assert torch.equal(d, whole[0]) and torch.equal(g, whole[1])
-        assert torch.equal(sdf.query(p, method, gradient=False)[0], whole_d)
-        monkeypatch.undo()

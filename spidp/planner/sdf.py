@@ -34,7 +34,6 @@ _MAGIC = b"SPIDPSDF"
 _MOVABLE_MARGIN = 0.1        # m of free space kept around a movable obstacle in its own grid
 _MESH_REGION = 0.25          # m around a mesh where its field comes from distance transforms
 _SLAB_POINTS = 65_536        # grid points evaluated per chunk while building (float64 temporaries)
-_LOOKUP_CHUNK = 4096         # points per numpy lookup (its temporaries: ~700 bytes a point)
 STORAGE = np.float32         # grid values are stored (on disk, in memory, as tensors) in float32:
                              # rounding <= 6e-8 m for |d| < 1 m, far below the trilinear error
 
@@ -401,23 +400,7 @@ def _interpolate_np(t: dict, p: np.ndarray, method: str, gradient: bool = True) 
     order (tests/test_sdf.py compares the two), on the points transposed (3, N) and the corners
     gathered as (8, N): every operation then runs along contiguous rows of N points (a third
     faster than along the columns of (N, 8) and (N, 3) arrays). Without ``gradient`` the
-    distances only. More than ``_LOOKUP_CHUNK`` points are looked up that many at a time (the
-    same numbers): the temporaries, ~700 bytes a point, then stay small (an unrolled plan's last
-    evaluation of 27 000 sphere centres made them its process's peak of memory)."""
-    if p.shape[0] <= _LOOKUP_CHUNK:
-        return _interpolate_np_chunk(t, p, method, gradient)
-    value = np.empty(p.shape[0], dtype=p.dtype)
-    grad = np.empty(p.shape, dtype=p.dtype) if gradient else None
-    for s in range(0, p.shape[0], _LOOKUP_CHUNK):
-        v, g = _interpolate_np_chunk(t, p[s:s + _LOOKUP_CHUNK], method, gradient)
-        value[s:s + _LOOKUP_CHUNK] = v
-        if gradient:
-            grad[s:s + _LOOKUP_CHUNK] = g
-    return value, grad
-
-
-def _interpolate_np_chunk(t: dict, p: np.ndarray, method: str, gradient: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    """``_interpolate_np`` of points (N, 3) at once."""
+    distances only."""
     n = t["np"]
     pt = p.T
     c = np.minimum(np.maximum(pt, n["lo"][:, None]), n["hi"][:, None])
