@@ -332,4 +332,3 @@ def test_lookup_backward_that_saves_little_equals_autograd(tmp_path, monkeypatch
     tol = 1e-12 if dtype == torch.float64 else 1e-5
     for mine, ref in zip(grads, grads_ref):
         assert (mine - ref).abs().max() <= tol * ref.abs().max()
-
