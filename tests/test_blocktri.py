@@ -139,13 +139,18 @@ def test_band_batch_solves_each_problem_as_alone(indefinite):
     assert (fac.damping[2] > 1e-3) == indefinite
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_the_backward_frees_the_factor_unless_the_graph_is_retained(method):
+@pytest.mark.parametrize("method,through", [(m, w) for m in METHODS for w in ("blocktri_solve", "solve")])
+def test_the_backward_frees_the_factor_unless_the_graph_is_retained(method, through):
     """The solve's result may outlive its backward (a plan's result kept by its caller): autograd
-    frees the factor with the other saved tensors then, and keeps it for a retained graph."""
+    frees the factor with the other saved tensors then, and keeps it for a retained graph
+    (through the system's blocks, or only the right-hand side)."""
     d, l, rhs = random_system(4)
-    leaves = [t.clone().requires_grad_(True) for t in (d, l, rhs)]
-    x, fac = blocktri_solve(*leaves, method=method)
+    if through == "solve":
+        fac, leaves = factor(d, l, method=method), [rhs.clone().requires_grad_(True)]
+        x = solve(fac, leaves[0])
+    else:
+        leaves = [t.clone().requires_grad_(True) for t in (d, l, rhs)]
+        x, fac = blocktri_solve(*leaves, method=method)
     held = weakref.ref(fac.band if fac.band is not None else fac.cinv)
     first = torch.autograd.grad(x.sum(), leaves, retain_graph=True)
     again = torch.autograd.grad(x.sum(), leaves, retain_graph=True)   # the retained graph still has it

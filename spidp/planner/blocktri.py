@@ -231,20 +231,39 @@ def solve(f: BlockTriFactor, rhs: Tensor) -> Tensor:
     return x[..., 0] if vec else x
 
 
+_FACTOR_TENSORS = ("damping", "cinv", "m_fwd", "m_bwd")   # BlockTriFactor's tensor fields, in order
+
+
+def _save_factor(ctx, fac: BlockTriFactor, *tensors: Tensor) -> None:
+    """Save ``fac`` (after ``tensors``) as tensors, the band as a view of LAPACK's array: autograd
+    then frees it after the backward with the other saved tensors, where on ctx it would live as
+    long as the result (11 MB for an unrolled batch of 16); a retained graph keeps it."""
+    parts = [getattr(fac, k) for k in _FACTOR_TENSORS]
+    parts.append(torch.from_numpy(fac.band) if fac.band is not None else None)
+    ctx.shape, ctx.present = fac.shape, [p is not None for p in parts]
+    ctx.save_for_backward(*tensors, *(p for p in parts if p is not None))
+
+
+def _saved_factor(ctx) -> tuple[BlockTriFactor, list[Tensor]]:
+    """The factor ``_save_factor`` saved, and the tensors saved before it."""
+    saved = ctx.saved_tensors
+    head = len(saved) - sum(ctx.present)
+    rest = iter(saved[head:])
+    *parts, band = (next(rest) if here else None for here in ctx.present)
+    return BlockTriFactor(ctx.shape, *parts, band=band.numpy() if band is not None else None), list(saved[:head])
+
+
 class _RhsSolve(torch.autograd.Function):
     """x = A^-1 b for a band factor, differentiable in b (LAPACK is outside autograd)."""
 
     @staticmethod
     def forward(ctx, rhs: Tensor, fac: BlockTriFactor) -> Tensor:  # type: ignore[override]
-        ctx.fac = fac
+        _save_factor(ctx, fac)
         return _band_solve(fac, rhs)
 
     @staticmethod
     def backward(ctx, gx: Tensor):  # type: ignore[override]
-        return _band_solve(ctx.fac, gx), None
-
-
-_FACTOR_TENSORS = ("damping", "cinv", "m_fwd", "m_bwd")   # BlockTriFactor's tensor fields, in order
+        return _band_solve(_saved_factor(ctx)[0], gx), None
 
 
 class _BlockTriSolve(torch.autograd.Function):
@@ -253,21 +272,12 @@ class _BlockTriSolve(torch.autograd.Function):
     @staticmethod
     def forward(ctx, d: Tensor, l: Tensor, rhs: Tensor, fac: BlockTriFactor) -> Tensor:  # type: ignore[override]
         x = solve(fac, rhs)
-        # the factor is saved as tensors (the band as a view of LAPACK's array), so autograd frees
-        # it after the backward as it frees x; kept on ctx it would live as long as the result
-        # (11 MB for an unrolled batch of 16)
-        parts = [getattr(fac, k) for k in _FACTOR_TENSORS]
-        parts.append(torch.from_numpy(fac.band) if fac.band is not None else None)
-        ctx.shape, ctx.present = fac.shape, [p is not None for p in parts]
-        ctx.save_for_backward(x, *(p for p in parts if p is not None))
+        _save_factor(ctx, fac, x)
         return x
 
     @staticmethod
     def backward(ctx, gx: Tensor):  # type: ignore[override]
-        x, *saved = ctx.saved_tensors
-        rest = iter(saved)
-        *parts, band = (next(rest) if here else None for here in ctx.present)
-        fac = BlockTriFactor(ctx.shape, *parts, band=band.numpy() if band is not None else None)
+        fac, (x,) = _saved_factor(ctx)
         w = solve(fac, gx)
         gd = gl = None
         if ctx.needs_input_grad[0]:
