@@ -82,7 +82,7 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
     # spheres it does not prove out of the hinge's band (the same rows and clearances)
     ends: Support | None = None
     # Iterations nobody differentiates run in inference mode: torch then skips its autograd
-    # bookkeeping on every call (~10 % of a CPU plan, which is mostly per-call overhead). Their
+    # bookkeeping on every call (~13 % of a CPU forward plan, which is mostly per-call overhead). Their
     # tensors leave through ``_normal``; the caches they may fill are made outside it (``prepare``).
     unrolled = cfg.grad_mode == "unrolled" and torch.is_grad_enabled()
     with torch.enable_grad() if unrolled else torch.inference_mode():
