@@ -1,7 +1,14 @@
 """spidp.shadow.memo: a call site's last result comes back only for the same bits without gradient."""
+from typing import NamedTuple
+
 import torch
 
 from spidp.shadow.memo import remembered, same
+
+
+class _Pair(NamedTuple):
+    a: torch.Tensor
+    b: float
 
 
 def test_same_inputs_give_back_the_remembered_result():
@@ -23,6 +30,21 @@ def test_same_inputs_give_back_the_remembered_result():
     y[0] = torch.nextafter(y[0], torch.tensor(2.0, dtype=torch.float64))
     remembered(cache, "site", (y, 4), lambda: compute(y))      # one bit off: computed again
     assert len(calls) == 3
+
+
+def test_named_tuples_keep_their_type_as_inputs_and_results():
+    """A NamedTuple input is remembered as one (so the same input hits), and a remembered
+    NamedTuple result comes back as its own type."""
+    cache, calls = {}, []
+    x = _Pair(torch.tensor([1.0, 2.0], dtype=torch.float64), 0.5)
+
+    def compute():
+        calls.append(1)
+        return _Pair(x.a * 2, x.b)
+
+    first = remembered(cache, "site", (x,), compute)
+    again = remembered(cache, "site", (_Pair(x.a.clone(), 0.5),), compute)
+    assert len(calls) == 1 and isinstance(again, _Pair) and torch.equal(again.a, first.a) and again.b == 0.5
 
 
 def test_gradients_and_other_call_sites_are_never_served_from_memory():

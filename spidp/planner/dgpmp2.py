@@ -25,6 +25,7 @@ from .blocktri import _BlockTriSolve, damp, factor, solve
 from .collision import Support, interp_check
 from .lie import so3_log
 from .linearize import linearize
+from .nested import map_tensors
 from .problem import PlannerConfig, PlanResult
 from .stopping import stopping
 from .threads import cpu_threads
@@ -126,14 +127,7 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
 def _normal(x):
     """Tensors made in inference mode, nested in tuples, dicts and NamedTuples, as normal tensors
     (copies): autograd may save them (the implicit gradient) and callers may change them in place."""
-    if isinstance(x, Tensor):
-        return x.clone() if x.is_inference() else x
-    if isinstance(x, dict):
-        return {k: _normal(v) for k, v in x.items()}
-    if isinstance(x, tuple):
-        items = [_normal(v) for v in x]
-        return type(x)(*items) if hasattr(x, "_fields") else tuple(items)
-    return x
+    return map_tensors(lambda t: t.clone() if t.is_inference() else t, x)
 
 
 class _End(NamedTuple):

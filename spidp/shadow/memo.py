@@ -17,6 +17,7 @@ from typing import Any, Callable, MutableMapping, Sequence, TypeVar
 import torch
 from torch import Tensor
 
+from spidp.planner.nested import any_tensor, map_tensors
 from spidp.shadow.skill import RobotState, SkillOutput
 
 T = TypeVar("T")
@@ -48,27 +49,14 @@ def same(a: Any, b: Any) -> bool:
 
 
 def _frozen(value: Any) -> Any:
-    """A copy of ``value`` no later in-place change of the caller's tensors reaches."""
-    if isinstance(value, Tensor):
-        return value.detach().clone()
-    if isinstance(value, tuple):
-        return tuple(_frozen(v) for v in value)
-    if isinstance(value, list):
-        return [_frozen(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _frozen(v) for k, v in value.items()}
-    return value           # any other object is kept by reference (compared by identity, or its ==)
+    """A copy of ``value`` no later in-place change of the caller's tensors reaches (any other
+    object is kept by reference: compared by identity, or its ==)."""
+    return map_tensors(lambda t: t.detach().clone(), value)
 
 
 def _needs_grad(value: Any) -> bool:
     """Whether a tensor in ``value`` (tuples, lists and dicts looked into) needs a gradient."""
-    if isinstance(value, Tensor):
-        return value.requires_grad
-    if isinstance(value, (tuple, list)):
-        return any(_needs_grad(v) for v in value)
-    if isinstance(value, dict):
-        return any(_needs_grad(v) for v in value.values())
-    return False
+    return any_tensor(lambda t: t.requires_grad, value)
 
 
 def recall(cache: MutableMapping[Any, Any] | None, key: Any, inputs: Sequence[Any]) -> Any | None:
