@@ -421,7 +421,8 @@ def _interpolate_np(t: dict, p: np.ndarray, method: str, gradient: bool = True) 
         value = cy[0] + wx * (cy[1] - cy[0])
         if inside or not t["closed"]:
             return value, None
-        out2 = ((p - c.T) * (p - c.T)) @ np.ones(3, dtype=p.dtype)
+        out = p - c.T
+        out2 = (out * out) @ np.ones(3, dtype=p.dtype)
         far = np.sqrt(np.maximum(out2 + value * value, np.finfo(p.dtype).tiny))
         return np.where((out2 > 0) & (value >= 0), far, value), None
     if method == "trilinear":
