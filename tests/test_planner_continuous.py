@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from spidp.planner.batch import lever_bounds, prepare
+from spidp.planner.batch import lever_bounds, prepare, subset
 from spidp.planner.checker import check_trajectory, fixed_spheres
-from spidp.planner.collision import lowered
+from spidp.planner.collision import DENSE_ROWS, Support, lowered, states_for
 from spidp.planner.dgpmp2 import plan
 from spidp.planner.factors import gp_interpolation, gp_matrices, gp_speed_bound
 from spidp.planner.linearize import linearize
@@ -167,6 +167,38 @@ def test_skipped_lookups_change_nothing(robot, held, thin_wall):
     lower = lowered(batch, theta, before.support)[0]
     looked_up = (lower < cfg.epsilon).float().mean().item()
     assert 0 < looked_up < 0.2, looked_up
+
+
+def test_a_large_batch_chooses_the_states_each_problem_gets_alone(robot, held, thin_wall):
+    """Above DENSE_ROWS (interval, sphere) pairs, a centre's travel over an interval is made only
+    where its bound (every lever at its largest) leaves the sphere able to act: the states, their
+    pairs and the spacing are bitwise those each problem gets alone, where every travel is made."""
+    _, sdf = thin_wall
+    cfg = PlannerConfig()
+    goal = _tool_down(robot, 1.15)
+    problems = [PlanProblem(_tool_down(robot, -1.15 + 0.1 * k), goal_q=goal, sdf=sdf, attachment=held)
+                for k in range(4)]
+    batch = prepare(robot, problems, list(range(4)), cfg)
+    before = linearize(robot, batch, batch.init, cfg)
+    theta = batch.init + 0.02 * torch.randn(batch.init.shape, generator=torch.Generator().manual_seed(4))
+    lower = lowered(batch, theta, before.support)
+    b, t, s = lower.shape
+    assert b * (t - 1) * s > DENSE_ROWS and (b - 1) * (t - 1) * s <= 4 * DENSE_ROWS
+    turn = gp_speed_bound(theta, batch.dt) * batch.dt[:, None, None]
+    may_act = (lower[:, :-1] + lower[:, 1:] - turn @ batch.lever.mT < 2 * cfg.epsilon) & batch.watched
+    assert 0 < may_act.sum() < 0.5 * batch.watched.expand_as(may_act).sum()   # most travels are left out
+    together, spacing = states_for(batch, theta, lower, before.support, cfg)
+    for k in range(b):
+        alone, own = states_for(subset(batch, [k]), theta[k:k + 1], lower[k:k + 1],
+                                Support(*(x[k:k + 1] for x in before.support)), cfg)
+        assert torch.equal(own[0], spacing[k])
+        rows = (together.prob == k).nonzero().flatten()
+        assert rows.numel() > 0 and torch.equal(rows, torch.arange(rows[0], rows[-1] + 1))
+        assert torch.equal(together.interval[rows] - k * (t - 1), alone.interval)
+        assert torch.equal(together.coef[rows], alone.coef) and torch.equal(together.share[rows], alone.share)
+        pairs = (together.state >= rows[0]) & (together.state <= rows[-1])
+        assert torch.equal(together.state[pairs] - rows[0], alone.state)
+        assert torch.equal(together.sphere[pairs], alone.sphere)
 
 
 def test_evaluated_waypoints_as_prior_change_nothing(robot, held, thin_wall):

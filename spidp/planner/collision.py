@@ -191,17 +191,15 @@ def _active_normal(batch: Batch, z: Tensor, o: Tensor, centers: Tensor | None, p
     return full, jth.new_zeros(b * t, d).index_put((owners,), jth).reshape(b, t, d)
 
 
-@torch.no_grad()
-def _axis_distances(batch: Batch, ref: Support) -> Tensor:
-    """The distances (B, T, S, dof) of the sphere centres from the joint axes at ``ref``'s
-    waypoints (0 where the joint does not move the sphere)."""
+def _axis_distances(c: Tensor, z: Tensor, o: Tensor) -> Tensor:
+    """The distances (..., S, dof) of sphere centres ``c`` (..., S, 3) from the joint axes ``z``
+    through the origins ``o`` (..., dof, 3) of their waypoints."""
     # |z_j x (c - o_j)|^2 = |c - o_j|^2 - (z_j.(c - o_j))^2, as small matmuls
     # (sums over the 3 axes as products with ones: torch's sum over a last dim of 3 is slow)
-    c, z, o = ref.centers, ref.z, ref.o.contiguous()   # a strided o: bmm loops over T
     ones = c.new_ones(3, 1)
     along = c @ z.mT - ((z * o) @ ones).mT
     sq = (c * c) @ ones - 2 * (c @ o.mT) + ((o * o) @ ones).mT - along * along
-    return sq.clamp_min(0.0).sqrt() * batch.joint_mask
+    return sq.clamp_min(0.0).sqrt()
 
 
 # A bound on how fast the planner's distance field changes along a path (m per m): the trilinear
@@ -239,11 +237,7 @@ def states_for(batch: Batch, theta: Tensor, gap: Tensor, ref: Support, cfg: Plan
         return None, theta.new_zeros(b)
     if rows is not None:   # the choice costs per problem: leave the others out
         batch, theta, gap, ref = subset(batch, rows.tolist()), theta[rows], gap[rows], Support(*(x[rows] for x in ref))
-    lever = _axis_distances(batch, ref)
-    step = (theta[..., :n // 2] - ref.q).abs()
-    if bool(step.any()):
-        lever = lever + _after(batch.lever * step[..., None, :])
-    interp, spacing = _choose_states(batch, theta, gap, lever, cfg)
+    interp, spacing = _choose_states(batch, theta, gap, ref, cfg)
     if rows is None:
         return interp, spacing
     spacing = spacing.new_zeros(b).index_copy(0, rows, spacing)
@@ -253,12 +247,17 @@ def states_for(batch: Batch, theta: Tensor, gap: Tensor, ref: Support, cfg: Plan
     return interp._replace(interval=prob * (t - 1) + interp.interval % (t - 1), prob=prob), spacing
 
 
+# What the test of which centres' travel ``_choose_states`` makes adds to its interval test (m):
+# the bound and the travel are sums in different orders, so a tie could fall either way by an ulp.
+_TIE = 1e-9
+
+
 @torch.no_grad()
-def _choose_states(batch: Batch, theta: Tensor, gap: Tensor, lever: Tensor,
+def _choose_states(batch: Batch, theta: Tensor, gap: Tensor, ref: Support,
                    cfg: PlannerConfig) -> tuple[Interp | None, Tensor]:
     """The interpolated states and (state, sphere) pairs for ``theta`` and the spacing (B,), from
-    waypoint clearances ``gap`` (B, T, S) and axis distances ``lever`` (B, T, S, dof) that hold at
-    ``theta`` (``states_for``).
+    waypoint clearances ``gap`` (B, T, S) that hold at ``theta`` and the centres, axes and
+    origins of ``ref``'s waypoints (``states_for``).
 
     Over interval i the GP mean moves sphere s's centre at a speed of at most sum_j V_ij L_sj:
     V bounds the joint speeds (``gp_speed_bound``) and L_sj the centre's distance from axis j on
@@ -279,12 +278,21 @@ def _choose_states(batch: Batch, theta: Tensor, gap: Tensor, lever: Tensor,
     can have moved sphere s by at most ``sum_j R_sj |dq_j|`` and changed its distance from axis j
     by at most ``sum_{m>j} R_sm |dq_m|``: ``lowered`` lowers the clearances by ``LIPSCHITZ``
     times the first (a bound for the planner's own field, so the waypoint lookups ``linearize``
-    skips with them change nothing) and ``states_for`` raises the distances by the second.
+    skips with them change nothing) and the distances are raised by the second.
+
+    In a large batch ``D_is`` is made only where its bound ``dt sum_j V_ij R_sj`` leaves the
+    sphere able to act (about a fifth of the pairs on the bench): elsewhere the bound stands for
+    it, and both tests above fail with it as with ``D_is`` itself, so the choice is the same.
     """
     b, t, n = theta.shape
-    turn = (gp_speed_bound(theta, batch.dt) * batch.dt[:, None, None])[..., None, :]      # (B, T-1, 1, dof)
-    lever = torch.minimum(torch.minimum(lever[:, :-1], lever[:, 1:]) + _after(batch.lever * turn), batch.lever)
-    travel = (lever @ turn.mT)[..., 0]                                                    # D (B, T-1, S)
+    turn = gp_speed_bound(theta, batch.dt) * batch.dt[:, None, None]                     # (B, T-1, dof)
+    if b * (t - 1) * gap.shape[-1] <= DENSE_ROWS:   # few pairs: all at once (fewer calls)
+        travel = _travel(batch, theta, ref, turn)                                       # D (B, T-1, S)
+    else:
+        travel = turn @ batch.lever.mT                                                  # D's bound
+        pick = ((gap[:, :-1] + gap[:, 1:] - travel) < 2 * cfg.epsilon + _TIE).nonzero().unbind(1)
+        if pick[0].numel():
+            travel = travel.index_put(pick, _travel(batch, theta, ref, turn, pick))     # D there
     can_act = (gap[:, :-1] + gap[:, 1:] - travel) < 2 * cfg.epsilon
     worst = torch.where(can_act, travel, 0.0).amax(-1)                                    # (B, T-1)
     count = (worst / (cfg.interp_step or cfg.epsilon)).ceil().sub(1).clamp(0, cfg.interp_max if cfg.interpolate else 0)
@@ -308,6 +316,33 @@ def _choose_states(batch: Batch, theta: Tensor, gap: Tensor, lever: Tensor,
     prob = torch.div(interval, t - 1, rounding_mode="floor")
     state, sphere = act[rows].nonzero().unbind(1)
     return Interp(interval, prob, gp_interpolation(s[rows, 0], batch.dt[prob]), share[rows], state, sphere), spacing
+
+
+def _travel(batch: Batch, theta: Tensor, ref: Support, turn: Tensor,
+            pick: tuple[Tensor, Tensor, Tensor] | None = None) -> Tensor:
+    """``D_is`` of ``_choose_states`` (B, T-1, S) from the joint turns ``turn`` (B, T-1, dof) over
+    the intervals, or with ``pick`` (problems, intervals, spheres (K,)) for those only (K,)."""
+    d = theta.shape[-1] // 2
+    step = (theta[..., :d] - ref.q).abs()
+    if pick is None:
+        # a strided o: bmm loops over T
+        c, z, o, mask, r, st = ref.centers, ref.z, ref.o.contiguous(), batch.joint_mask, batch.lever, step[..., None, :]
+    else:   # both ends of each picked interval: (2K, 1, ...), a sphere dim of one
+        pb, pi, ps = pick
+        pbb, at, pss = pb.repeat(2), torch.cat((pi, pi + 1)), ps.repeat(2)
+        c, z, o = ref.centers[pbb, at, pss][:, None], ref.z[pbb, at], ref.o[pbb, at]
+        mask, r, st = batch.joint_mask[pss][:, None], batch.lever[pss][:, None], step[pbb, at][:, None]
+    lever = _axis_distances(c, z, o) * mask
+    if bool(step.any()):
+        lever = lever + _after(r * st)
+    if pick is None:
+        lo, hi, r, v = lever[:, :-1], lever[:, 1:], batch.lever, turn[..., None, :]
+    else:
+        k = pb.shape[0]
+        lo, hi, r, v = lever[:k], lever[k:], batch.lever[ps][:, None], turn[pb, pi][:, None]
+    lever = torch.minimum(torch.minimum(lo, hi) + _after(r * v), r)
+    travel = (lever @ v.mT)[..., 0]
+    return travel if pick is None else travel[:, 0]
 
 
 def active_only(robot, batch: Batch, theta: Tensor, interp: Interp | None,
