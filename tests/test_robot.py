@@ -317,6 +317,20 @@ def test_fk_without_autograd_equals_fk_with_it(dtype):
     assert torch.allclose(robot.fk(q[0, 0]), plain[0, 0], rtol=0, atol=tol)
 
 
+@pytest.mark.parametrize("n", [1, 7, 64, 65, 1024])
+def test_fk_without_autograd_any_batch_size(n):
+    """Robot._fk_numpy's transposed layout (rows padded to an odd number of cache lines) gives
+    the torch path's frames, contiguous, for batches on either side of the padding's steps."""
+    robot = Robot.ur5()
+    q = 3.0 * torch.randn(n, 6, generator=torch.Generator().manual_seed(n), dtype=torch.float64)
+    with torch.no_grad():
+        plain = robot.fk(q)
+    traced = robot.fk(q.clone().requires_grad_(True)).detach()
+    assert plain.is_contiguous() and plain.shape == (n, 7, 4, 4)
+    assert torch.allclose(plain, traced, rtol=0, atol=1e-14)
+    assert torch.equal(plain[:, :, 3], traced[:, :, 3])        # the exact last rows [0, 0, 0, 1]
+
+
 def _autograd_frames(robot: Robot, q: torch.Tensor) -> torch.Tensor:
     """FK as plain autograd sees it (the chain's products, torch differentiating each): the
     reference for ``_ChainFrames``'s own backward."""

@@ -390,6 +390,17 @@ def _const_matmul(x: Tensor, k: Tensor) -> Tensor:
     return x @ k
 
 
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])  # of every homogeneous transform
+
+
+def _padded(n: int) -> int:
+    """A row length of at least ``n`` doubles that is an odd number of 64-byte lines: the
+    transposing copy out of ``Robot._fk_numpy``'s rows then spreads them over the cache sets (rows
+    of 512 or 1024 doubles all fall into the same sets: a 6x slower copy measured)."""
+    lines = -(-n // 8)
+    return 8 * (lines + 1 - lines % 2)
+
+
 class Robot:
     """A serial-chain arm with collision spheres. Build with ``Robot.ur(name)`` or ``Robot.from_urdf``."""
 
@@ -552,29 +563,42 @@ class Robot:
         if not end.requires_grad:
             self._kin_cache[key] = (self.tcp_offset, consts)
             if like.device.type == "cpu":
-                self._kin_cache[key + ("numpy",)] = (f.local_basis.numpy(), end.numpy())
+                # transposed for ``_fk_numpy``'s layout: (dof, 16, 3) and the TCP offset's transpose
+                self._kin_cache[key + ("numpy",)] = (np.ascontiguousarray(f.local_basis.numpy().transpose(0, 2, 1)),
+                                                     np.ascontiguousarray(end.numpy().T))
         return consts
 
     def _fk_numpy(self, q: Tensor) -> Tensor:
-        """``fk`` in numpy, for configurations without autograd on the CPU: the same products
-        (a numpy call costs a fraction of a torch call; FK of 32 configurations 85 us against
-        180 us here, and the IK's many small FK calls gain the same)."""
+        """``fk`` in numpy, for configurations without autograd on the CPU: the products of
+        ``_chain_frames`` (in the same order: the same frames to the last bit here) in a transposed
+        layout, every matrix entry a row of the N configurations, so each product along the chain
+        is one einsum over contiguous rows (numpy's stacked 4x4 matmul makes a BLAS call per
+        matrix, ~140 ns each); one transposing copy at the end gives ``fk``'s (..., dof+1, 4, 4).
+        Half the time of the stacked matmuls from ~100 configurations on, the same below."""
         self._kinematics(q)
-        basis, end = self._kin_cache[(q.dtype, q.device, "numpy")]
-        flat = q.detach().reshape(-1, self.dof)
-        # [1, sin q, 1 - cos q] per joint (dof, N, 3); the sines and cosines by torch, as in ``fk``'s
+        basis_t, end_t = self._kin_cache[(q.dtype, q.device, "numpy")]
+        dof = self.dof
+        flat = q.detach().reshape(-1, dof)
+        n = flat.shape[0]
+        # [1, sin q, 1 - cos q] per joint (dof, 3, N); the sines and cosines by torch, as in ``fk``'s
         # own path (its vectorized float64 sine is ~3x numpy's on a few thousand angles)
-        coef = np.empty((self.dof, flat.shape[0], 3), dtype=basis.dtype)
-        coef[:, :, 0] = 1.0
-        coef[:, :, 1] = torch.sin(flat.T).numpy()
-        coef[:, :, 2] = 1.0 - torch.cos(flat.T).numpy()
-        joints = (coef @ basis).reshape(self.dof, -1, 4, 4)
-        out = np.empty((flat.shape[0], self.dof + 1, 4, 4), dtype=basis.dtype)
-        frame = out[:, 0] = joints[0]
-        for j in range(1, self.dof):
-            frame = out[:, j] = frame @ joints[j]
-        out[:, self.dof] = frame @ end
-        return torch.from_numpy(out).reshape(*q.shape[:-1], self.dof + 1, 4, 4)
+        coef = np.empty((dof, 3, n), dtype=basis_t.dtype)
+        coef[:, 0] = 1.0
+        rows = torch.from_numpy(coef)
+        torch.sin(flat.T, out=rows[:, 1])
+        torch.cos(flat.T, out=rows[:, 2])
+        np.subtract(1.0, coef[:, 2], out=coef[:, 2])
+        local = (basis_t @ coef).reshape(dof, 4, 4, n)               # every joint's transform
+        frames = np.empty((dof + 1, 3, 4, _padded(n)), dtype=basis_t.dtype)[..., :n]   # rows 0-2
+        frames[0] = local[0, :3]
+        for j in range(1, dof):
+            np.einsum("rkn,kcn->rcn", frames[j - 1], local[j], out=frames[j])
+        np.matmul(end_t, frames[dof - 1], out=frames[dof])
+        out = np.empty((n, dof + 1, 4, 4), dtype=basis_t.dtype)
+        out[:, :, 3] = _LAST_ROW
+        np.copyto(out[:, :, :3], frames.transpose(3, 0, 1, 2))
+        out = torch.from_numpy(out)
+        return out if q.dim() == 2 else out.reshape(*q.shape[:-1], dof + 1, 4, 4)
 
     def fk(self, q: Tensor) -> Tensor:
         """Joint frames (after each joint's rotation) and the TCP last: (..., dof) -> (..., dof+1, 4, 4).
