@@ -574,20 +574,20 @@ class Robot:
         layout, every matrix entry a row of the N configurations, so each product along the chain
         is one einsum over contiguous rows (numpy's stacked 4x4 matmul makes a BLAS call per
         matrix, ~140 ns each); one transposing copy at the end gives ``fk``'s (..., dof+1, 4, 4).
-        Half the time of the stacked matmuls from ~100 configurations on, the same below."""
+        Against those matmuls: 0.6x the time at 256 configurations, 0.9x at 64, 1.2x at 16 (an
+        einsum's call costs more than a tiny matmul's)."""
         self._kinematics(q)
         basis_t, end_t = self._kin_cache[(q.dtype, q.device, "numpy")]
         dof = self.dof
         flat = q.detach().reshape(-1, dof)
         n = flat.shape[0]
-        # [1, sin q, 1 - cos q] per joint (dof, 3, N); the sines and cosines by torch, as in ``fk``'s
-        # own path (its vectorized float64 sine is ~3x numpy's on a few thousand angles)
+        # [1, sin q, 1 - cos q] per joint (dof, 3, N); the sines and cosines by torch of the same
+        # (N, dof) array as in ``fk``'s own path (its vectorized float64 sine is ~3x numpy's on a
+        # few thousand angles), then transposed
         coef = np.empty((dof, 3, n), dtype=basis_t.dtype)
         coef[:, 0] = 1.0
-        rows = torch.from_numpy(coef)
-        torch.sin(flat.T, out=rows[:, 1])
-        torch.cos(flat.T, out=rows[:, 2])
-        np.subtract(1.0, coef[:, 2], out=coef[:, 2])
+        coef[:, 1] = torch.sin(flat).numpy().T
+        np.subtract(1.0, torch.cos(flat).numpy().T, out=coef[:, 2])
         local = (basis_t @ coef).reshape(dof, 4, 4, n)               # every joint's transform
         frames = np.empty((dof + 1, 3, 4, _padded(n)), dtype=basis_t.dtype)[..., :n]   # rows 0-2
         frames[0] = local[0, :3]
