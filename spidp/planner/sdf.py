@@ -403,16 +403,19 @@ def _interpolate_np(t: dict, p: np.ndarray, method: str, gradient: bool = True) 
     distances only."""
     n = t["np"]
     pt = p.T
-    c = np.minimum(np.maximum(pt, n["lo"][:, None]), n["hi"][:, None])
+    # in row order: a ufunc keeps its input's order, and the transposed points' would make every
+    # array after it strided along its rows (3x slower operations)
+    c = np.minimum(np.maximum(pt, n["lo"][:, None], order="C"), n["hi"][:, None])
     h = t["h"]
     f = (c - n["lo"][:, None]) / h
     i0 = np.minimum(np.floor(f), n["cells"][:, None])
     w = f - i0
     base = (n["strides"] @ (i0 if t["index64"] else i0.astype(np.float64))).astype(np.int64)
-    corner = np.take(n["values"], n["offsets"][:, None] + base).astype(p.dtype)     # (8, N), bits (x, y, z)
+    # (8, N), bits (x, y, z), as stored: their first use casts them (exactly), no pass of its own
+    corner = np.take(n["values"], n["offsets"][:, None] + base)
     wx, wy, wz = w
-    lo_z, hi_z = corner[0::2], corner[1::2]
-    dz = hi_z - lo_z
+    lo_z = corner[0::2]
+    dz = np.subtract(corner[1::2], lo_z, dtype=p.dtype)
     cz = lo_z + wz * dz
     dy = cz[1::2] - cz[0::2]
     inside = not (pt != c).any()
