@@ -19,7 +19,8 @@ __all__ = ["Support", "Interp", "geometry", "support_collision", "lowered", "sta
 
 class Support(NamedTuple):
     """What choosing interpolated states needs from a linearization's waypoints (detached): the
-    configurations (B, T, dof), clearances (B, T, S; +inf where not checked), the sphere centres
+    configurations (B, T, dof), clearances (B, T, S; +inf for a sphere nothing can touch, a lower
+    bound where it was not looked up), the sphere centres
     (B, T, S, 3; None from a linearization without interpolated states, ``geometry``) and the
     joint axes and origins (B, T, dof, 3), from which ``_axis_distances`` gives the centres'
     distances from the axes when states are chosen."""
