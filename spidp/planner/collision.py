@@ -20,10 +20,9 @@ __all__ = ["Support", "Interp", "geometry", "support_collision", "lowered", "sta
 class Support(NamedTuple):
     """What choosing interpolated states needs from a linearization's waypoints (detached): the
     configurations (B, T, dof), clearances (B, T, S; +inf for a sphere nothing can touch, a lower
-    bound where it was not looked up), the sphere centres
-    (B, T, S, 3; None from a linearization without interpolated states, ``geometry``) and the
-    joint axes and origins (B, T, dof, 3), from which ``_axis_distances`` gives the centres'
-    distances from the axes when states are chosen."""
+    bound where it was not looked up), the sphere centres (B, T, S, 3; None from a linearization
+    without interpolated states, ``geometry``) and the joint axes and origins (B, T, dof, 3), from
+    which ``_axis_distances`` gives the centres' distances from the axes when states are chosen."""
 
     q: Tensor
     gap: Tensor
@@ -232,7 +231,7 @@ def states_for(batch: Batch, theta: Tensor, gap: Tensor, ref: Support, cfg: Plan
     """``_choose_states`` for the problems ``on`` (B,) only (None: all; the others get no states
     and spacing 0), with ``ref``'s axis distances raised by the step from ``ref.q`` to ``theta``
     and ``gap`` the clearances that hold at ``theta`` (``lowered``)."""
-    b, t, n = theta.shape
+    b, t = theta.shape[:2]
     rows = None if on is None or bool(on.all()) else on.nonzero().flatten()
     if rows is not None and rows.numel() == 0:
         return None, theta.new_zeros(b)
@@ -248,8 +247,9 @@ def states_for(batch: Batch, theta: Tensor, gap: Tensor, ref: Support, cfg: Plan
     return interp._replace(interval=prob * (t - 1) + interp.interval % (t - 1), prob=prob), spacing
 
 
-# What the test of which centres' travel ``_choose_states`` makes adds to its interval test (m):
-# the bound and the travel are sums in different orders, so a tie could fall either way by an ulp.
+# The margin (m) by which ``_choose_states`` widens its interval test where it decides which
+# travels to make: the bound and the travel are sums in different orders, so a tie could fall
+# either way by an ulp.
 _TIE = 1e-9
 
 
