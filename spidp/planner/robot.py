@@ -317,15 +317,20 @@ def _cross(a: Tensor, b: Tensor) -> Tensor:
     return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), dim=-1)
 
 
-def _chain_frames(flat: Tensor, basis: Tensor, end: Tensor) -> list[Tensor]:
-    """The joint frames (N, 4, 4) along the chain and the TCP last (``Robot.fk``): all joints'
-    local transforms at once, one product of ``[1, sin q, 1 - cos q]`` (``flat`` (N, dof)) with
-    ``_FusedChain.local_basis`` (dof, 3, 16), then one 4x4 product per joint."""
+def _local_transforms(flat: Tensor, basis: Tensor) -> Tensor:
+    """Every joint's local transform (dof, N, 4, 4) at once: one product of ``[1, sin q,
+    1 - cos q]`` (``flat`` (N, dof)) with ``_FusedChain.local_basis`` (dof, 3, 16)."""
     coef = torch.stack((torch.ones_like(flat), torch.sin(flat), 1.0 - torch.cos(flat)), -1).transpose(0, 1)
-    joints = (coef @ basis).unbind(0)                          # dof x (N, 16)
-    frames = [joints[0].view(-1, 4, 4)]
+    return (coef @ basis).view(flat.shape[-1], -1, 4, 4)
+
+
+def _chain_frames(flat: Tensor, basis: Tensor, end: Tensor) -> list[Tensor]:
+    """The joint frames (N, 4, 4) along the chain and the TCP last (``Robot.fk``): the local
+    transforms (``_local_transforms``), then one 4x4 product per joint."""
+    joints = _local_transforms(flat, basis).unbind(0)
+    frames = [joints[0]]
     for m in joints[1:]:
-        frames.append(frames[-1] @ m.view(-1, 4, 4))
+        frames.append(frames[-1] @ m)
     frames.append(frames[-1] @ end)
     return frames
 
@@ -350,9 +355,7 @@ class _ChainFrames(torch.autograd.Function):
         (flat,) = ctx.saved_tensors
         basis, end = ctx.basis, ctx.end
         dof = flat.shape[-1]
-        sin, cos = torch.sin(flat).T, torch.cos(flat).T                        # (dof, N)
-        coef = torch.stack((torch.ones_like(sin), sin, 1.0 - cos), -1)         # (dof, N, 3)
-        joints = (coef @ basis).view(dof, -1, 4, 4)
+        joints = _local_transforms(flat, basis)
         frames = [joints[0]]
         for j in range(1, dof - 1):
             frames.append(frames[-1] @ joints[j])
@@ -363,7 +366,7 @@ class _ChainFrames(torch.autograd.Function):
             adj = grad[:, j - 1] + adj @ joints[j].mT
         local[0] = adj
         dcoef = torch.stack(local).view(dof, -1, 16) @ basis.mT                # (dof, N, 3)
-        return (dcoef[..., 1] * cos + dcoef[..., 2] * sin).T, None, None
+        return (dcoef[..., 1] * torch.cos(flat).T + dcoef[..., 2] * torch.sin(flat).T).T, None, None
 
 
 class _ConstMatmul(torch.autograd.Function):
