@@ -285,7 +285,7 @@ def _choose_states(batch: Batch, theta: Tensor, gap: Tensor, ref: Support,
     sphere able to act (about a fifth of the pairs on the bench): elsewhere the bound stands for
     it, and both tests above fail with it as with ``D_is`` itself, so the choice is the same.
     """
-    b, t, n = theta.shape
+    b, t = theta.shape[:2]
     turn = gp_speed_bound(theta, batch.dt) * batch.dt[:, None, None]                     # (B, T-1, dof)
     if b * (t - 1) * gap.shape[-1] <= DENSE_ROWS:   # few pairs: all at once (fewer calls)
         travel = _travel(batch, theta, ref, turn)                                       # D (B, T-1, S)
