@@ -9,7 +9,7 @@ import trimesh
 
 from spidp.lang.diagnostics import ConfigError
 from spidp.planner.attachments import Attachment
-from spidp.planner.robot import UR_DH, IKRetry, Robot, ur_urdf_path
+from spidp.planner.robot import UR_DH, IKRetry, Robot, _FusedChain, ur_urdf_path
 from spidp.planner.spheres import fit_spheres
 
 D = torch.float64
@@ -329,6 +329,36 @@ def test_fk_without_autograd_any_batch_size(n):
     assert plain.is_contiguous() and plain.shape == (n, 7, 4, 4)
     assert torch.allclose(plain, traced, rtol=0, atol=1e-14)
     assert torch.equal(plain[:, :, 3], traced[:, :, 3])        # the exact last rows [0, 0, 0, 1]
+
+
+def test_axes_and_centres_without_autograd_are_the_traced_numbers():
+    """Without autograd the joint axes are a column of each frame (every UR joint turns about its
+    own z) and the sphere centres come from ``_place_numpy``: the traced path's numbers to the last
+    bit, for any leading batch dims."""
+    robot = Robot.ur5()
+    q = 3.0 * torch.randn(3, 5, 6, generator=torch.Generator().manual_seed(7), dtype=D)
+    with torch.no_grad():
+        frames = robot.fk(q)
+        z, o = robot._axes_origins(frames)
+        idx, local, _ = robot._all_spheres(None, q)
+        centres = robot._place(frames, idx, local)
+    traced = frames.clone().requires_grad_(True)
+    z_t, o_t = robot._axes_origins(traced)
+    axes = robot._kinematics(q)[2]
+    assert torch.equal(z, (frames[..., :-1, :3, :3] @ axes[..., None]).squeeze(-1)) and torch.equal(o, o_t)
+    assert torch.equal(z, z_t.detach())
+    centres_t = robot._place(traced, idx, local)
+    assert centres_t.requires_grad and centres.shape == (3, 5, robot.n_spheres, 3)
+    assert torch.equal(centres, centres_t.detach())
+
+
+def test_axis_column_only_where_every_joint_turns_about_one_unit_vector():
+    eye = torch.eye(4, dtype=D).expand(2, 4, 4)
+    chain = lambda *axes: _FusedChain(eye, torch.tensor(axes, dtype=D), torch.eye(4, dtype=D), {}, {})  # noqa: E731
+    assert chain((0, 0, 1), (0, 0, 1)).axis_column == 2
+    assert chain((0, 1, 0), (0, 1, 0)).axis_column == 1
+    assert chain((0, 0, 1), (0, 1, 0)).axis_column is None     # URDF_TWO_LINK's joints: the product
+    assert chain((0, 0, -1), (0, 0, -1)).axis_column is None
 
 
 def _autograd_frames(robot: Robot, q: torch.Tensor) -> torch.Tensor:

@@ -190,6 +190,15 @@ class _FusedChain:
         b[:, :3, :3], c[:, :3, :3] = rot @ k, rot @ (k @ k)
         return torch.stack((self.pre, b, c), 1).reshape(-1, 3, 16)
 
+    @cached_property
+    def axis_column(self) -> int | None:
+        """k where every joint turns about the unit vector e_k of its own frame (UR's arms: z),
+        else None: each axis in the base frame is then column k of its frame's rotation."""
+        for k in range(3):
+            if bool((self.axes == torch.eye(3, dtype=self.axes.dtype, device=self.axes.device)[k]).all()):
+                return k
+        return None
+
     def to(self, device, dtype) -> "_FusedChain":
         return _FusedChain(self.pre.to(device, dtype), self.axes.to(device, dtype), self.post.to(device, dtype),
                            dict(self.link_parent), {k: v.to(device, dtype) for k, v in self.link_offset.items()})
@@ -402,6 +411,18 @@ def _padded(n: int) -> int:
     of 512 or 1024 doubles all fall into the same sets: a 6x slower copy measured)."""
     lines = -(-n // 8)
     return 8 * (lines + 1 - lines % 2)
+
+
+def _place_numpy(frames: np.ndarray, idx: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """``Robot._place`` without autograd on the CPU: the same four products summed in the same
+    order (so the same centres to the last bit), as whole-array numpy operations (half the time
+    of torch's 3x4 by 4x1 matmul per sphere at 32 configurations, 0.85x at 512)."""
+    g = frames[..., idx, :3, :]                       # (..., S, 3, 4)
+    out = g[..., 0] * local[:, None, 0]
+    out += g[..., 1] * local[:, None, 1]
+    out += g[..., 2] * local[:, None, 2]
+    out += g[..., 3]
+    return out
 
 
 class Robot:
@@ -628,6 +649,10 @@ class Robot:
         return self.fk(q)[..., -1, :, :]
 
     def _axes_origins(self, frames: Tensor) -> tuple[Tensor, Tensor]:
+        """The joint axes and origins (..., dof, 3) in the base frame, from ``fk``'s frames."""
+        k = self._fused.axis_column
+        if k is not None:   # a column of each rotation: a view, no product (the same numbers)
+            return frames[..., :-1, :3, k], frames[..., :-1, :3, 3]
         axes = self._kinematics(frames)[2]
         z = _const_matmul(frames[..., :-1, :3, :3], axes[..., None]).squeeze(-1)   # (..., dof, 3)
         return z, frames[..., :-1, :3, 3]
@@ -656,6 +681,8 @@ class Robot:
         spheres are not in the model) of ``frames`` (..., F, 4, 4): one gather of the frames,
         one product with the homogeneous centres (an elementwise sum over the 4 columns measured
         4x slower)."""
+        if frames.device.type == "cpu" and not (torch.is_grad_enabled() and (frames.requires_grad or local.requires_grad)):
+            return torch.from_numpy(_place_numpy(frames.detach().numpy(), idx.numpy(), local.detach().numpy()))
         hom = torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]    # (S, 4, 1)
         return _const_matmul(frames[..., :3, :].index_select(-3, idx), hom).squeeze(-1)
 
