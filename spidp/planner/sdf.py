@@ -673,6 +673,8 @@ class SDF:
         if not dists:
             return (torch.full(lead, FAR, dtype=dtype), torch.zeros(lead + (3,), dtype=dtype) if gradient else None)
         if not gradient:
+            if len(dists) == 1:
+                return torch.from_numpy(np.ascontiguousarray(dists[0])), None
             shape = np.broadcast_shapes(*(d.shape for d in dists))
             return torch.from_numpy(np.ascontiguousarray(np.min([np.broadcast_to(d, shape) for d in dists], 0))), None
         if len(dists) > 1:
