@@ -9,7 +9,9 @@ from spidp.planner import blocktri, dgpmp2
 from spidp.planner.batch import prepare
 from spidp.planner.blocktri import dense_from_blocks
 from spidp.planner.checker import check_trajectory
+from spidp.planner.collision import _dense_normal, geometry
 from spidp.planner.dgpmp2 import plan
+from spidp.planner.factors import collision_normal
 from spidp.planner.linearize import linearize
 from spidp.planner.problem import PlannerConfig, PlanProblem
 from spidp.planner.robot import Robot
@@ -144,6 +146,26 @@ def test_normal_equations_match_dense_gauss_newton(robot, wall):
     r = residuals(theta[0])
     assert torch.allclose(dense_from_blocks(d, l)[0], jac.T @ jac, rtol=1e-6, atol=1e-3)
     assert torch.allclose(g[0].flatten(), jac.T @ r, rtol=1e-6, atol=1e-4)
+
+
+def test_collision_rows_of_the_touching_waypoints_only(robot, wall):
+    """A small batch forms the waypoints' collision rows only where some hinge is active; their
+    J^T W J and J^T W h are every waypoint's rows to the last bit (zero elsewhere), and none
+    are made where nothing touches."""
+    _, sdf = wall
+    cfg = PlannerConfig()
+    batch = prepare(robot, [PlanProblem(START, goal_q=GOAL, sdf=sdf)], [0], cfg)
+    theta = batch.init
+    z, o, centers, dist, grad, _ = geometry(robot, batch, theta[..., :6], theta, None, cfg)[1]
+    hc = (cfg.epsilon + batch.sphere_layout[2] - dist).clamp_min(0.0) * batch.moving
+    touching = (hc > 0).any(-1)
+    assert 0 < int(touching.sum()) < touching.numel(), "the line should cross the wall at some waypoints"
+    sw = 1.0 / cfg.sigma_obs
+    jtj, jth = _dense_normal(batch, z, o, centers, grad, hc, sw)
+    every = collision_normal(grad, centers, z, o, batch.joint_mask, sw * (hc > 0).to(hc.dtype), sw * hc)
+    assert torch.equal(jtj, every[0]) and torch.equal(jth, every[1])
+    assert not bool(jtj[~touching].any())
+    assert _dense_normal(batch, z, o, centers, grad, torch.zeros_like(hc), sw) == (None, None)
 
 
 def _fd(f, x, eps):

@@ -151,7 +151,7 @@ def support_collision(batch: Batch, q: Tensor, sup: list, ne: NormalEquations, c
     if not ne.normal:
         jtj = jth = None
     elif centers is not None and hc.numel() <= DENSE_ROWS and not (torch.is_grad_enabled() and grad.requires_grad):
-        jtj, jth = collision_normal(grad, centers, z, o, batch.joint_mask, sw * (hc > 0).to(hc.dtype), sw * hc)
+        jtj, jth = _dense_normal(batch, z, o, centers, grad, hc, sw)
     else:   # the rows of active hinges only (a few percent of the waypoint spheres)
         jtj, jth = _active_normal(batch, z, o, centers, picked, grad, hc, sw)
     ne.add_q_normal("collision", hc, w, jtj, jth)
@@ -168,6 +168,25 @@ def support_collision(batch: Batch, q: Tensor, sup: list, ne: NormalEquations, c
 # library calls); above, and always under autograd (what an unrolled iteration keeps), for the
 # active hinges only (less arithmetic: at B = 16, 4 ms -> 0.3 ms).
 DENSE_ROWS = 4096
+
+
+def _dense_normal(batch: Batch, z: Tensor, o: Tensor, centers: Tensor, grad: Tensor, hc: Tensor,
+                  sw: float) -> tuple[Tensor | None, Tensor | None]:
+    """``collision_normal`` of every sphere of the waypoints with an active hinge (a fifth of
+    them in a median linearization of the planner bench); the others' rows are zero, and None,
+    None where no hinge is active."""
+    b, t, _ = hc.shape
+    on = hc > 0
+    rows = on.any(-1).flatten().nonzero().flatten()
+    if rows.numel() == 0:
+        return None, None
+    if rows.numel() == b * t:
+        return collision_normal(grad, centers, z, o, batch.joint_mask, sw * on.to(hc.dtype), sw * hc)
+    jtj, jth = collision_normal(*(x.flatten(0, 1).index_select(0, rows) for x in (grad, centers, z, o)),
+                                batch.joint_mask, sw * on.flatten(0, 1)[rows].to(hc.dtype), sw * hc.flatten(0, 1)[rows])
+    d = z.shape[-2]
+    return (jtj.new_zeros(b * t, d, d).index_copy(0, rows, jtj).reshape(b, t, d, d),
+            jth.new_zeros(b * t, d).index_copy(0, rows, jth).reshape(b, t, d))
 
 
 def _active_normal(batch: Batch, z: Tensor, o: Tensor, centers: Tensor | None, picked: tuple[Tensor, Tensor] | None,
