@@ -88,18 +88,16 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
             at = near.flatten().nonzero().flatten()
             if dense is not None:
                 flat = dense.reshape(-1, 3)[at]
-            else:   # as Robot._place does, for the picked pairs only
+            else:   # the picked pairs only
                 sphere = at % s
-                hom = torch.cat((local, local.new_ones(s, 1)), 1)[sphere, :, None]
-                flat = (every[:n_sup][at // s, idx[sphere]][:, :3, :] @ hom).squeeze(-1)
+                flat = robot._place_each(every[:n_sup][at // s, idx[sphere]], local[sphere])
             picked = (at, flat)
             owner = lambda: at // (t * s)                                    # noqa: E731
         points.append(flat)
         owners.append(owner)
     if interp is not None:
         # each pair's sphere placed by its own frame (a pair's sphere always moves: frame >= 0)
-        frame = every[n_sup:][interp.state, idx[interp.sphere]]                 # (N, 4, 4)
-        centre = (frame[:, :3, :3] @ local[interp.sphere][:, :, None]).squeeze(-1) + frame[:, :3, 3]
+        centre = robot._place_each(every[n_sup:][interp.state, idx[interp.sphere]], local[interp.sphere])
         pair = [z_all[n_sup:], o_all[n_sup:], centre]
         points.append(centre)
         owners.append(lambda: interp.prob[interp.state])
@@ -346,7 +344,7 @@ def _travel(batch: Batch, theta: Tensor, ref: Support, turn: Tensor,
     step = (theta[..., :d] - ref.q).abs()
     if pick is None:
         # a strided o: bmm loops over T
-        c, z, o, mask, r, st = ref.centers, ref.z, ref.o.contiguous(), batch.joint_mask, batch.lever, step[..., None, :]
+        c, z, o, mask, r, st = ref.centers, ref.z, ref.o, batch.joint_mask, batch.lever, step[..., None, :]
     else:   # both ends of each picked interval: (2K, 1, ...), a sphere dim of one
         pb, pi, ps = pick
         pbb, at, pss = pb.repeat(2), torch.cat((pi, pi + 1)), ps.repeat(2)

@@ -413,15 +413,16 @@ def _padded(n: int) -> int:
     return 8 * (lines + 1 - lines % 2)
 
 
-def _place_numpy(frames: np.ndarray, idx: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """``Robot._place`` without autograd on the CPU: the same four products summed in the same
-    order (so the same centres to the last bit), as whole-array numpy operations (half the time
-    of torch's 3x4 by 4x1 matmul per sphere at 32 configurations, 0.85x at 512)."""
-    g = frames[..., idx, :3, :]                       # (..., S, 3, 4)
-    out = g[..., 0] * local[:, None, 0]
-    out += g[..., 1] * local[:, None, 1]
-    out += g[..., 2] * local[:, None, 2]
-    out += g[..., 3]
+def _place_numpy(frames: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """``R local + p`` of frames' top rows ``[R p]`` (..., 3, 4) and points ``local`` (..., 3), for
+    ``Robot._place`` and ``_place_each`` without autograd on the CPU: the four products of their
+    homogeneous product summed in the same order (the same centres to the last bit), as
+    whole-array numpy operations (half the time of torch's 3x4 by 4x1 matmul per sphere at 32
+    configurations, 0.85x at 512)."""
+    out = frames[..., 0] * local[..., None, 0]
+    out += frames[..., 1] * local[..., None, 1]
+    out += frames[..., 2] * local[..., None, 2]
+    out += frames[..., 3]
     return out
 
 
@@ -649,13 +650,15 @@ class Robot:
         return self.fk(q)[..., -1, :, :]
 
     def _axes_origins(self, frames: Tensor) -> tuple[Tensor, Tensor]:
-        """The joint axes and origins (..., dof, 3) in the base frame, from ``fk``'s frames."""
+        """The joint axes and origins (..., dof, 3) in the base frame, from ``fk``'s frames; both
+        contiguous (the frames' columns, strided, made the products with them 2-4x slower)."""
         k = self._fused.axis_column
-        if k is not None:   # a column of each rotation: a view, no product (the same numbers)
-            return frames[..., :-1, :3, k], frames[..., :-1, :3, 3]
-        axes = self._kinematics(frames)[2]
-        z = _const_matmul(frames[..., :-1, :3, :3], axes[..., None]).squeeze(-1)   # (..., dof, 3)
-        return z, frames[..., :-1, :3, 3]
+        if k is not None:   # a column of each rotation, the product's numbers without the product
+            z = frames[..., :-1, :3, k].contiguous()
+        else:
+            axes = self._kinematics(frames)[2]
+            z = _const_matmul(frames[..., :-1, :3, :3], axes[..., None]).squeeze(-1)   # (..., dof, 3)
+        return z, frames[..., :-1, :3, 3].contiguous()
 
     def tcp_jacobian(self, q: Tensor, frames: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """TCP pose and geometric Jacobian (base frame, rows [v; w]): (..., 4, 4), (..., 6, dof);
@@ -682,9 +685,18 @@ class Robot:
         one product with the homogeneous centres (an elementwise sum over the 4 columns measured
         4x slower)."""
         if frames.device.type == "cpu" and not (torch.is_grad_enabled() and (frames.requires_grad or local.requires_grad)):
-            return torch.from_numpy(_place_numpy(frames.detach().numpy(), idx.numpy(), local.detach().numpy()))
+            return torch.from_numpy(_place_numpy(frames.detach().numpy()[..., idx.numpy(), :3, :], local.detach().numpy()))
         hom = torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]    # (S, 4, 1)
         return _const_matmul(frames[..., :3, :].index_select(-3, idx), hom).squeeze(-1)
+
+    @staticmethod
+    def _place_each(frames: Tensor, local: Tensor) -> Tensor:
+        """Centres (P, 3) of points ``local`` (P, 3), each on its own frame of ``frames`` (P, 4, 4):
+        ``_place``'s product per point."""
+        if frames.device.type == "cpu" and not (torch.is_grad_enabled() and (frames.requires_grad or local.requires_grad)):
+            return torch.from_numpy(_place_numpy(frames.detach().numpy()[:, :3, :], local.detach().numpy()))
+        hom = torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]
+        return (frames[:, :3, :] @ hom).squeeze(-1)
 
     def spheres(self, q: Tensor, attachment: Attachment | None = None) -> tuple[Tensor, Tensor]:
         """Sphere centres (..., S, 3) in the base frame and radii (S,); S = robot + attachment."""
