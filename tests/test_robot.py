@@ -331,10 +331,10 @@ def test_fk_without_autograd_any_batch_size(n):
     assert torch.equal(plain[:, :, 3], traced[:, :, 3])        # the exact last rows [0, 0, 0, 1]
 
 
-def test_axes_and_centres_without_autograd_are_the_traced_numbers():
+def test_axes_without_autograd_are_the_traced_numbers():
     """Without autograd the joint axes are a column of each frame (every UR joint turns about its
-    own z) and the sphere centres come from ``_place_numpy``: the traced path's numbers to the last
-    bit, for any leading batch dims and for spheres placed one by one on their own frames."""
+    own z): the traced path's numbers to the last bit, for any leading batch dims; axes, origins
+    and sphere centres are contiguous either way (strided operands slow the products with them)."""
     robot = Robot.ur5()
     q = 3.0 * torch.randn(3, 5, 6, generator=torch.Generator().manual_seed(7), dtype=D)
     with torch.no_grad():
@@ -350,12 +350,7 @@ def test_axes_and_centres_without_autograd_are_the_traced_numbers():
     centres_t = robot._place(traced, idx, local)
     assert centres_t.requires_grad and centres.shape == (3, 5, robot.n_spheres, 3)
     assert torch.equal(centres, centres_t.detach())
-    # the same spheres one by one, each on its own frame (the planner's interpolated states)
-    each = frames.reshape(15, 7, 4, 4)[:, idx].flatten(0, 1)
-    mine = local.repeat(15, 1)
-    with torch.no_grad():
-        assert torch.equal(robot._place_each(each, mine), centres.reshape(-1, 3))
-    assert torch.equal(robot._place_each(each.clone().requires_grad_(True), mine).detach(), centres.reshape(-1, 3))
+    assert all(x.is_contiguous() for x in (z, o, z_t, o_t, centres))
 
 
 def test_axis_column_only_where_every_joint_turns_about_one_unit_vector():

@@ -88,16 +88,18 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
             at = near.flatten().nonzero().flatten()
             if dense is not None:
                 flat = dense.reshape(-1, 3)[at]
-            else:   # the picked pairs only
+            else:   # as Robot._place does, for the picked pairs only
                 sphere = at % s
-                flat = robot._place_each(every[:n_sup][at // s, idx[sphere]], local[sphere])
+                hom = torch.cat((local, local.new_ones(s, 1)), 1)[sphere, :, None]
+                flat = (every[:n_sup][at // s, idx[sphere]][:, :3, :] @ hom).squeeze(-1)
             picked = (at, flat)
             owner = lambda: at // (t * s)                                    # noqa: E731
         points.append(flat)
         owners.append(owner)
     if interp is not None:
         # each pair's sphere placed by its own frame (a pair's sphere always moves: frame >= 0)
-        centre = robot._place_each(every[n_sup:][interp.state, idx[interp.sphere]], local[interp.sphere])
+        frame = every[n_sup:][interp.state, idx[interp.sphere]]                 # (N, 4, 4)
+        centre = (frame[:, :3, :3] @ local[interp.sphere][:, :, None]).squeeze(-1) + frame[:, :3, 3]
         pair = [z_all[n_sup:], o_all[n_sup:], centre]
         points.append(centre)
         owners.append(lambda: interp.prob[interp.state])
@@ -343,7 +345,6 @@ def _travel(batch: Batch, theta: Tensor, ref: Support, turn: Tensor,
     d = theta.shape[-1] // 2
     step = (theta[..., :d] - ref.q).abs()
     if pick is None:
-        # a strided o: bmm loops over T
         c, z, o, mask, r, st = ref.centers, ref.z, ref.o, batch.joint_mask, batch.lever, step[..., None, :]
     else:   # both ends of each picked interval: (2K, 1, ...), a sphere dim of one
         pb, pi, ps = pick

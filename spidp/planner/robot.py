@@ -413,19 +413,6 @@ def _padded(n: int) -> int:
     return 8 * (lines + 1 - lines % 2)
 
 
-def _place_numpy(frames: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """``R local + p`` of frames' top rows ``[R p]`` (..., 3, 4) and points ``local`` (..., 3), for
-    ``Robot._place`` and ``_place_each`` without autograd on the CPU: the four products of their
-    homogeneous product summed in the same order (the same centres to the last bit), as
-    whole-array numpy operations (half the time of torch's 3x4 by 4x1 matmul per sphere at 32
-    configurations, 0.85x at 512)."""
-    out = frames[..., 0] * local[..., None, 0]
-    out += frames[..., 1] * local[..., None, 1]
-    out += frames[..., 2] * local[..., None, 2]
-    out += frames[..., 3]
-    return out
-
-
 class Robot:
     """A serial-chain arm with collision spheres. Build with ``Robot.ur(name)`` or ``Robot.from_urdf``."""
 
@@ -684,19 +671,8 @@ class Robot:
         spheres are not in the model) of ``frames`` (..., F, 4, 4): one gather of the frames,
         one product with the homogeneous centres (an elementwise sum over the 4 columns measured
         4x slower)."""
-        if frames.device.type == "cpu" and not (torch.is_grad_enabled() and (frames.requires_grad or local.requires_grad)):
-            return torch.from_numpy(_place_numpy(frames.detach().numpy()[..., idx.numpy(), :3, :], local.detach().numpy()))
         hom = torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]    # (S, 4, 1)
         return _const_matmul(frames[..., :3, :].index_select(-3, idx), hom).squeeze(-1)
-
-    @staticmethod
-    def _place_each(frames: Tensor, local: Tensor) -> Tensor:
-        """Centres (P, 3) of points ``local`` (P, 3), each on its own frame of ``frames`` (P, 4, 4):
-        ``_place``'s product per point."""
-        if frames.device.type == "cpu" and not (torch.is_grad_enabled() and (frames.requires_grad or local.requires_grad)):
-            return torch.from_numpy(_place_numpy(frames.detach().numpy()[:, :3, :], local.detach().numpy()))
-        hom = torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]
-        return (frames[:, :3, :] @ hom).squeeze(-1)
 
     def spheres(self, q: Tensor, attachment: Attachment | None = None) -> tuple[Tensor, Tensor]:
         """Sphere centres (..., S, 3) in the base frame and radii (S,); S = robot + attachment."""
