@@ -591,7 +591,7 @@ class Robot:
         self._kinematics(q)
         basis_t, end_t = self._kin_cache[(q.dtype, q.device, "numpy")]
         dof = self.dof
-        flat = q.detach().reshape(-1, dof)
+        flat = q.detach().reshape(-1, dof).contiguous()   # sin and cos of strided rows (theta's q half): 2-3x slower
         n = flat.shape[0]
         # [1, sin q, 1 - cos q] per joint (dof, 3, N); the sines and cosines by torch of the same
         # (N, dof) array as in ``fk``'s own path (its vectorized float64 sine is ~3x numpy's on a
