@@ -186,6 +186,15 @@ def test_compare_commits_smoke_compares_head_with_this_tree() -> None:
     for name, fig in out["figures"].items():
         assert fig["base"] > 0 and fig["head"] > 0 and math.isfinite(fig["ratio"]), name
     assert out["figures"]["success_rate"]["base"] == out["figures"]["success_rate"]["head"] == 1.0
+    _assert_paired(out["paired"])
+
+
+def _assert_paired(paired: dict) -> None:
+    """Both workers planned the smoke's problem, forward and implicit fwd+bwd, taking turns."""
+    assert set(paired) == {"forward_ms", "fwd_bwd_implicit_ms"}
+    for name, fig in paired.items():
+        assert fig["pairs"] == 1 and fig["base"] > 0 and fig["head"] > 0, name
+        assert 0 < fig["median_ratio"] < 100 and 0 < fig["sum_ratio"] < 100, name
 
 
 
@@ -195,15 +204,16 @@ def _in_clone(commit: str) -> bool:
 
 @pytest.mark.skipif(not _in_clone("2ad86fe"), reason="2ad86fe is not in this clone (shallow): nothing to run against")
 def test_this_trees_iteration_bench_runs_on_the_issue_base() -> None:
-    # compare_commits times this tree's bench/spidp_iteration.py against the base's package: it
-    # must keep running there (it once imported a module the base does not have)
-    done = subprocess.run([sys.executable, "bench/compare_commits.py", "--smoke", "--base", "2ad86fe", "--no-planner"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    # compare_commits times this tree's bench/spidp_iteration.py and bench/paired_worker.py against
+    # the base's package: they must keep running there (one once imported a module the base lacks)
+    done = subprocess.run([sys.executable, "bench/compare_commits.py", "--smoke", "--base", "2ad86fe", "--no-planner",
+                           "--paired", "1"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["base"].startswith("2ad86fe") and set(out["figures"]) == {"outer_iteration_s", "iteration_forward_s",
                                                                          "iteration_backward_s"}
     assert all(fig["base"] > 0 and fig["head"] > 0 for fig in out["figures"].values())
+    _assert_paired(out["paired"])
 
 
 # UR's description data: development data, not in the repository (bench/sphere_coverage.py default_data_dir)
