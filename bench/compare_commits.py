@@ -243,7 +243,8 @@ def main() -> None:
         for fig, v in pairs.items():
             print(f"{fig:22s} {v['base']:12.4g} {v['head']:12.4g} {v['median_ratio']:12.4f} {v['sum_ratio']:10.4f} "
                   f"{v['pairs']:6d}")
-    print(json.dumps({"base": base_rev, "head": head_rev, "rounds": rounds, "quick": args.quick, "smoke": args.smoke,
+    print(json.dumps({"base": base_rev, "head": head_rev, "rounds": rounds, "paired_rounds": pair_rounds,
+                      "quick": args.quick, "smoke": args.smoke,
                       "load_min": round(min(loads), 2), "load_max": round(max(loads), 2), "figures": summary,
                       "paired": pairs}))
 
