@@ -108,10 +108,11 @@ class Worker:
         env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
         self.tree = tree
         self.n: int | None = None
+        self.err = tempfile.TemporaryFile(mode="w+")   # not a pipe: nobody reads it until the worker fails
         self.proc = subprocess.Popen([sys.executable, str(ROOT / "bench" / "paired_worker.py"),
                                       str(ROOT / "bench" / "data" / "planner_problems.pt"), str(per_scene), scenes],
                                      cwd=tree, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True)
+                                     stderr=self.err, text=True)
 
     def ready(self) -> int:
         """Waits for the worker's problems to load; their count."""
@@ -122,8 +123,9 @@ class Worker:
     def _line(self) -> str:
         line = self.proc.stdout.readline()
         if not line:
-            raise SystemExit(f"paired worker on {self.tree} stopped ({self.proc.wait()}):\n"
-                             f"{self.proc.stderr.read()[-3000:]}")
+            code = self.proc.wait()
+            self.err.seek(0)
+            raise SystemExit(f"paired worker on {self.tree} stopped ({code}):\n{self.err.read()[-3000:]}")
         return line
 
     def ask(self, what: str, arg: int) -> float:
@@ -135,6 +137,7 @@ class Worker:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait()
+        self.err.close()
 
 
 def paired(base: Path, rounds: int, per_scene: int, scenes: str, batch: int, limit: int | None = None) -> dict:
