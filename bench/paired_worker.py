@@ -12,6 +12,7 @@ first scene's problems cycled to SIZE, implicit fwd+bwd). Only the API that the 
 """
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -41,7 +42,12 @@ def fwd_bwd(robot: Robot, problems: list, cfg: PlannerConfig) -> None:
 
 
 def main() -> None:
-    cache, per_scene, scenes = Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3].split(",")
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("problems", type=Path, help="bench/planner.py's problem cache (bench/data/planner_problems.pt)")
+    ap.add_argument("per_scene", type=int, help="problems per scene (a size the cache holds: 3 or 20)")
+    ap.add_argument("scenes", help="comma-separated scenes of examples/scenes")
+    args = ap.parse_args()
+    cache, per_scene, scenes = args.problems, args.per_scene, args.scenes.split(",")
     torch.set_default_dtype(torch.float64)
     robot = Robot.ur("ur5")
     data = torch.load(cache)
