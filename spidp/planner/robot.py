@@ -326,17 +326,17 @@ def _cross(a: Tensor, b: Tensor) -> Tensor:
     return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), dim=-1)
 
 
-def _local_transforms(flat: Tensor, basis: Tensor) -> Tensor:
+def _local_transforms(sin: Tensor, cos: Tensor, basis: Tensor) -> Tensor:
     """Every joint's local transform (dof, N, 4, 4) at once: one product of ``[1, sin q,
-    1 - cos q]`` (``flat`` (N, dof)) with ``_FusedChain.local_basis`` (dof, 3, 16)."""
-    coef = torch.stack((torch.ones_like(flat), torch.sin(flat), 1.0 - torch.cos(flat)), -1).transpose(0, 1)
-    return (coef @ basis).view(flat.shape[-1], -1, 4, 4)
+    1 - cos q]`` (``sin``, ``cos`` (N, dof)) with ``_FusedChain.local_basis`` (dof, 3, 16)."""
+    coef = torch.stack((torch.ones_like(sin), sin, 1.0 - cos), -1).transpose(0, 1)
+    return (coef @ basis).view(sin.shape[-1], -1, 4, 4)
 
 
 def _chain_frames(flat: Tensor, basis: Tensor, end: Tensor) -> list[Tensor]:
     """The joint frames (N, 4, 4) along the chain and the TCP last (``Robot.fk``): the local
     transforms (``_local_transforms``), then one 4x4 product per joint."""
-    joints = _local_transforms(flat, basis).unbind(0)
+    joints = _local_transforms(torch.sin(flat), torch.cos(flat), basis).unbind(0)
     frames = [joints[0]]
     for m in joints[1:]:
         frames.append(frames[-1] @ m)
@@ -364,7 +364,8 @@ class _ChainFrames(torch.autograd.Function):
         (flat,) = ctx.saved_tensors
         basis, end = ctx.basis, ctx.end
         dof = flat.shape[-1]
-        joints = _local_transforms(flat, basis)
+        sin, cos = torch.sin(flat), torch.cos(flat)
+        joints = _local_transforms(sin, cos, basis)
         frames = [joints[0]]
         for j in range(1, dof - 1):
             frames.append(frames[-1] @ joints[j])
@@ -375,7 +376,7 @@ class _ChainFrames(torch.autograd.Function):
             adj = grad[:, j - 1] + adj @ joints[j].mT
         local[0] = adj
         dcoef = torch.stack(local).view(dof, -1, 16) @ basis.mT                # (dof, N, 3)
-        return (dcoef[..., 1] * torch.cos(flat).T + dcoef[..., 2] * torch.sin(flat).T).T, None, None
+        return (dcoef[..., 1] * cos.T + dcoef[..., 2] * sin.T).T, None, None
 
 
 class _ConstMatmul(torch.autograd.Function):
