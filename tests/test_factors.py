@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from spidp.planner.factors import (NormalEquations, collision_error, gp_matrices, gp_prior_error,
-                                   limit_error, pose_error, so3_right_jacobian_inv)
-from spidp.planner.blocktri import dense_from_blocks
+                                   limit_error, pose_error, priors, so3_right_jacobian_inv)
+from spidp.planner.blocktri import dense_from_blocks, lower_band
 from spidp.planner.lie import so3_exp, so3_log
 
 pytestmark = pytest.mark.usefixtures("float64")
@@ -226,3 +226,37 @@ def test_interval_normal_equals_dense_rows_on_both_neighbours():
     assert torch.allclose(g.flatten(1), g_ref, atol=1e-10)
     assert torch.allclose(ne.total_cost(), torch.stack([(0.5 * w * h * h)[interval // (t - 1) == k].sum()
                                                         for k in range(b)]))
+
+
+@pytest.mark.parametrize("terms", [(), ("q",), ("q", "limits"), ("q", "limits", "pair"), ("pair",)])
+def test_lower_band_from_the_terms_is_the_blocks_band_to_the_bit(terms):
+    """``NormalEquations.lower_band`` (the priors' band plus each term, for the iterations
+    without autograd) equals ``blocktri.lower_band`` of ``assemble``'s blocks exactly, for a
+    subset of the priors too; the priors' band is not changed by it."""
+    gen = torch.Generator().manual_seed(3)
+    b, t, n = 3, 6, 2 * DOF
+    phi, qinv = gp_matrices(0.2, torch.tensor([1.0, 0.5, 2.0]))
+    pri = priors(phi.expand(b, n, n), qinv.expand(b, n, n), t, torch.randn(b, 2, n, generator=gen),
+                 torch.rand(b, 2, n, generator=gen) * 1e3)
+    for p, bb in ((pri, b), (pri.subset(torch.tensor([2, 0])), 2)):
+        before = p.band.clone()
+        theta = torch.randn(bb, t, n, generator=gen)
+        ne = NormalEquations(bb, t, DOF, theta)
+        ne.add_priors(theta, p)
+        if "q" in terms:
+            # blocks not symmetric: the band must take the lower triangles
+            ne.add_q_normal("q", torch.zeros(bb, t, 1), 1.0, torch.randn(bb, t, DOF, DOF, generator=gen),
+                            torch.randn(bb, t, DOF, generator=gen))
+        if "limits" in terms:
+            h, jd = limit_error(theta, -torch.ones(n) * 0.5, torch.ones(n) * 0.5)
+            ne.add_diag_factor("limits", h, jd, 7.0)
+        if "pair" in terms:
+            k = 5
+            interval = torch.randint(0, bb * (t - 1), (k,), generator=gen)
+            ne.add_interval_normal("interp", torch.randn(k * 2, generator=gen), torch.ones(k * 2),
+                                   (interval // (t - 1)).repeat_interleave(2), torch.randn(k, DOF, DOF, generator=gen),
+                                   torch.randn(k, DOF, generator=gen), interval, torch.randn(k, 4, generator=gen))
+        d, l, g = ne.assemble()
+        assert torch.equal(torch.from_numpy(ne.lower_band()), lower_band(d, l))
+        assert torch.equal(ne.gradient(), g)
+        assert torch.equal(p.band, before)

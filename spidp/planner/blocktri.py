@@ -12,13 +12,15 @@ Two ways to factor, the same matrix and the same guard:
   LAPACK's banded Cholesky (``pbtrf``/``pbtrs`` through scipy) factors and solves one problem
   per call. A planner system (T = 32, n = 12) takes ~0.1 ms per problem; the block recursion
   below spends ~2 ms of library-call overhead on it at B = 1 (docs/planner.md, "Where the time
-  went").
+  went"). ``factor_band`` takes the band itself: the planner's iterations without autograd make
+  it straight from their terms, never forming the blocks.
 - ``"blocks"`` (any device, the default off CPU): the block recursion in batched torch ops;
   Python loops run over T only, everything inside is batched over problems. The factor
   precomputes ``C_t^-1`` and the coupling products so each solve step is a single ``baddbmm``.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,7 +30,8 @@ from torch import Tensor
 
 from spidp.lang.diagnostics import InfeasibleError
 
-__all__ = ["BlockTriFactor", "factor", "solve", "blocktri_solve", "dense_from_blocks", "damp", "METHODS"]
+__all__ = ["BlockTriFactor", "factor", "factor_band", "lower_band", "band_default", "solve", "blocktri_solve",
+           "dense_from_blocks", "damp", "METHODS"]
 
 METHODS = ("band", "blocks")
 _LAPACK_DTYPES = {torch.float64: np.float64, torch.float32: np.float32}
@@ -86,7 +89,7 @@ def _factor_once(d: Tensor, l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return c_all, g_all, info_total
 
 
-def _lower_band(d: Tensor, l: Tensor) -> Tensor:
+def lower_band(d: Tensor, l: Tensor) -> Tensor:
     """The lower band of the matrix, (B, T n, 2n): row j holds ``A[j + k, j]`` for k < 2n (zero
     past the matrix), i.e. per problem the transpose of LAPACK's lower band storage.
 
@@ -109,41 +112,44 @@ def _lapack(name: str, dtype: torch.dtype):
 _LAPACK: dict = {}
 
 
-def _band_factor(d: Tensor, l: Tensor, lam: list[float], mode: str, max_retries: int, growth: float,
-                 min_damping: float) -> tuple[np.ndarray, Tensor]:
+def _band_factor(band: Callable[[], np.ndarray], b: int, dtype: torch.dtype, lam: list[float], mode: str,
+                 max_retries: int, growth: float, min_damping: float) -> tuple[np.ndarray, Tensor]:
     """LAPACK's banded Cholesky of every problem, raising a problem's damping until it is PD.
 
-    The problems' bands side by side are the band of one block-diagonal matrix (each problem's
-    entries past its end are zero), so one ``pbtrf`` call factors them all. Where a problem needs
-    more damping (or gives a non-finite factor), the problems are factored one by one."""
-    pbtrf = _lapack("pbtrf", d.dtype)
-    b, size = d.shape[0], d.shape[1] * d.shape[2]
-    ab = _lower_band(d, l).numpy().reshape(b * size, -1).T   # (2n, B N), Fortran order (a new array)
+    ``band()`` makes the problems' lower bands (B, N, 2n) (``lower_band``; a new array each call:
+    LAPACK overwrites it). Side by side they are the band of one block-diagonal matrix (each
+    problem's entries past its end are zero), so one ``pbtrf`` call factors them all. Where a
+    problem needs more damping (or gives a non-finite factor), the problems are factored one by one."""
+    pbtrf = _lapack("pbtrf", dtype)
+    first = band()
+    size = first.shape[1]
+    ab = first.reshape(b * size, -1).T   # (2n, B N), Fortran order
     if any(lam):
-        per = np.repeat(np.asarray(lam, dtype=ab.dtype), size)
+        # one damping for all (the planner's case): the same sums as with one entry per problem
+        per = lam[0] if lam.count(lam[0]) == b else np.repeat(np.asarray(lam, dtype=ab.dtype), size)
         ab[0] += per if mode == "identity" else per * ab[0]
     c, info = pbtrf(ab, lower=1, overwrite_ab=1)
     if info == 0 and np.isfinite(c.sum()):
-        return c, torch.tensor(lam, dtype=d.dtype)
-    band = _lower_band(d, l).numpy()                 # (B, N, 2n)
-    finite = bool(np.isfinite(band).all())     # then a factor without error is finite too
+        return c, torch.tensor(lam, dtype=dtype)
+    full = band()                              # (B, N, 2n)
+    finite = bool(np.isfinite(full).all())     # then a factor without error is finite too
     out: list[np.ndarray] = []
     bad: list[int] = []
     for k in range(b):
         for _ in range(max_retries + 1):
-            ab = band[k].T.copy(order="F")          # (2n, N)
+            ab = full[k].T.copy(order="F")          # (2n, N)
             if lam[k]:
                 ab[0] += lam[k] if mode == "identity" else lam[k] * ab[0]
             c, info = pbtrf(ab, lower=1, overwrite_ab=1)
             if info == 0 and (finite or np.isfinite(c).all()):
                 break
             # the first retry damping is relative to the problem's largest diagonal entry
-            top = np.abs(band[k][:, 0]).max()
+            top = np.abs(full[k][:, 0]).max()
             lam[k] = max(lam[k] * growth, min_damping * (1.0 if np.isnan(top) else float(top)))
         else:
             bad.append(k)
         out.append(c)
-    lams = torch.tensor(lam, dtype=d.dtype)
+    lams = torch.tensor(lam, dtype=dtype)
     if bad:
         _not_pd(bad, lams)
     return np.asfortranarray(np.concatenate(out, 1)), lams
@@ -154,6 +160,27 @@ def _not_pd(bad: list[int], lam: Tensor):
         f"planner normal equations are not positive definite for problem(s) {bad} "
         f"even with damping {lam.max().item():.3g}",
         notes=["check the factor weights (sigmas) for zeros or non-finite values"])
+
+
+def band_default(like: Tensor) -> bool:
+    """Whether ``factor`` picks the band method for systems like ``like`` (CPU, float32/64)."""
+    return like.device.type == "cpu" and like.dtype in _LAPACK_DTYPES
+
+
+def factor_band(band: Callable[[], np.ndarray], shape: tuple[int, int, int], dtype: torch.dtype,
+                damping: Tensor | float = 0.0, mode: str = "identity", max_retries: int = 10, growth: float = 10.0,
+                min_damping: float = 1e-8) -> BlockTriFactor:
+    """``factor``'s band method for a system given by its lower band: ``band()`` makes it (B, T n,
+    2n) as ``lower_band`` lays it out, a new array each call (LAPACK overwrites it; a problem
+    that needs more damping has it made again). ``shape`` is (B, T, n). Without autograd: the
+    planner's iterations nobody differentiates build the band straight from their terms
+    (``NormalEquations.lower_band``) instead of forming the blocks first."""
+    if mode not in ("identity", "diag"):
+        raise ValueError(f"unknown damping mode {mode!r} (expected 'identity' or 'diag')")
+    b = shape[0]
+    lams = damping.expand(b).tolist() if isinstance(damping, Tensor) else [float(damping)] * b
+    fac, lam = _band_factor(band, b, dtype, lams, mode, max_retries, growth, min_damping)
+    return BlockTriFactor(shape, lam, band=fac)
 
 
 def factor(d: Tensor, l: Tensor, damping: Tensor | float = 0.0, mode: str = "identity",
@@ -172,14 +199,13 @@ def factor(d: Tensor, l: Tensor, damping: Tensor | float = 0.0, mode: str = "ide
     if mode not in ("identity", "diag"):
         raise ValueError(f"unknown damping mode {mode!r} (expected 'identity' or 'diag')")
     if method is None:
-        method = "band" if d.device.type == "cpu" and d.dtype in _LAPACK_DTYPES else "blocks"
+        method = "band" if band_default(d) else "blocks"
     if method not in METHODS:
         raise ValueError(f"unknown factor method {method!r} (expected one of {', '.join(METHODS)})")
     b, t, n = d.shape[:3]
     if method == "band":
-        lams = damping.expand(b).tolist() if isinstance(damping, Tensor) else [float(damping)] * b
-        band, lam = _band_factor(d, l, lams, mode, max_retries, growth, min_damping)
-        return BlockTriFactor((b, t, n), lam, band=band)
+        return factor_band(lambda: lower_band(d, l).numpy(), (b, t, n), d.dtype, damping, mode, max_retries, growth,
+                           min_damping)
     lam = torch.as_tensor(damping, dtype=d.dtype, device=d.device).expand(b).clone()
     # The first retry damping is relative to the problem's largest diagonal entry.
     floor = min_damping * torch.diagonal(d, dim1=-2, dim2=-1).abs().flatten(1).amax(1).nan_to_num(1.0)

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from spidp.lang.diagnostics import ConfigError
 from .batch import Batch, prepare, robot_like, subset, validate
-from .blocktri import _BlockTriSolve, damp, factor, solve
+from .blocktri import _BlockTriSolve, band_default, damp, factor, factor_band, solve
 from .collision import Support, interp_check
 from .lie import so3_log
 from .linearize import linearize
@@ -184,13 +184,7 @@ def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, phase: int,
     off = None if phase > 0 else torch.zeros(b, dtype=torch.bool, device=dev)
     for j in range(cfg.j_max):
         ne, coll, clear, _, prior = linearize(robot, sub, theta, cfg, prior=prior, interp_on=off)
-        dd, ll, g = ne.assemble()
-        with torch.no_grad():
-            fac = factor(dd, ll, cfg.damping, cfg.damping_mode)
-        if theta.requires_grad or dd.requires_grad or g.requires_grad:
-            x = _BlockTriSolve.apply(damp(dd, fac.damping, cfg.damping_mode), ll, g, fac)
-        else:
-            x = solve(fac, g)
+        x = _newton(ne, theta, cfg)
         theta = theta - stop.rate()[:, None, None] * x       # the step is -x
         with torch.no_grad():
             stop.update(j, ne.total_cost(), coll, clear, torch.linalg.vector_norm(x, math.inf, dim=(1, 2)))
@@ -211,6 +205,21 @@ def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, phase: int,
         off = None if phase > 0 else off[rows]
     now = (theta, *stop.outputs())
     return tuple(_scatter(out, live, now)) if out is not None else now
+
+
+def _newton(ne, theta: Tensor, cfg: PlannerConfig) -> Tensor:
+    """x of the Gauss-Newton step -x: the damped system of ``ne`` solved, differentiably where
+    autograd records. Without it on the CPU the band goes to LAPACK as the terms make it
+    (``NormalEquations.lower_band``), the same numbers without the blocks."""
+    if not torch.is_grad_enabled() and band_default(theta):
+        fac = factor_band(ne.lower_band, (ne.b, ne.t, theta.shape[-1]), theta.dtype, cfg.damping, cfg.damping_mode)
+        return solve(fac, ne.gradient())
+    dd, ll, g = ne.assemble()
+    with torch.no_grad():
+        fac = factor(dd, ll, cfg.damping, cfg.damping_mode)
+    if theta.requires_grad or dd.requires_grad or g.requires_grad:
+        return _BlockTriSolve.apply(damp(dd, fac.damping, cfg.damping_mode), ll, g, fac)
+    return solve(fac, g)
 
 
 def _scatter(out: list, live: Tensor, vals: tuple) -> list:

@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cache
+
+import numpy as np
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .blocktri import lower_band
 from .lie import hat, so3_log
 
 __all__ = [
@@ -304,9 +308,11 @@ class Priors:
     target: Tensor   # (B, 2, n) the targets of x_0 and x_{T-1}
     weight: Tensor   # (B, 2, n) their inverse variances
     ends: Tensor     # (T, 2) 0/1: places rows 0 and 1 of a (B, 2, n) term at waypoints 0 and T-1
+    band: Tensor     # (B, T, n, 2n) dd and l as ``blocktri.lower_band`` lays them out
 
     def subset(self, k: Tensor) -> "Priors":
-        return Priors(*(x[k] for x in (self.dd, self.l, self.phi_t, self.qinv, self.target, self.weight)), self.ends)
+        return Priors(*(x[k] for x in (self.dd, self.l, self.phi_t, self.qinv, self.target, self.weight)), self.ends,
+                      self.band[k])
 
 
 def priors(phi: Tensor, qinv: Tensor, t: int, target: Tensor, weight: Tensor) -> Priors:
@@ -318,8 +324,25 @@ def priors(phi: Tensor, qinv: Tensor, t: int, target: Tensor, weight: Tensor) ->
     ends = weight.new_zeros(t, 2)
     ends[0, 0] = ends[-1, 1] = 1.0
     dd = F.pad(pqp, (0, 0, 0, 0, 0, 1)) + F.pad(q, (0, 0, 0, 0, 1, 0)) + torch.diag_embed(ends @ weight)
-    return Priors(dd, -(qinv @ phi)[:, None].expand(b, t - 1, n, n).contiguous(), phi.mT.contiguous(), qinv, target,
-                  weight, ends)
+    l = -(qinv @ phi)[:, None].expand(b, t - 1, n, n).contiguous()
+    return Priors(dd, l, phi.mT.contiguous(), qinv, target, weight, ends, lower_band(dd, l).reshape(b, t, n, 2 * n))
+
+
+@cache
+def _band_slots(d: int) -> tuple[np.ndarray, ...]:
+    """Where the terms of ``NormalEquations`` go in a waypoint's band rows (n, 2n) flattened, row c
+    holding ``A[tn + c + k, tn + c]`` at k (``blocktri.lower_band``), and where they come from:
+    the lower triangle of a q block (d, d); of a pair term (2n, 2n) on [x_i, x_{i+1}], the lower
+    triangle of its [x_i, x_i] block and all of its [x_{i+1}, x_i] block (both at waypoint i),
+    then the lower triangle of its [x_{i+1}, x_{i+1}] block (at waypoint i + 1)."""
+    n = 2 * d
+    r, c = np.tril_indices(d)
+    q_at, q_from = c * 2 * n + (r - c), r * d + c
+    r, c = np.tril_indices(n)
+    rl, cl = np.divmod(np.arange(n * n), n)
+    pair_at = np.concatenate((c * 2 * n + (r - c), cl * 2 * n + n + rl - cl))
+    pair_from = np.concatenate((r * 2 * n + c, (n + rl) * 2 * n + cl))
+    return q_at, q_from, pair_at, pair_from, c * 2 * n + (r - c), (n + r) * 2 * n + n + c
 
 
 @dataclass
@@ -454,10 +477,9 @@ class NormalEquations:
         b, t, d = self.b, self.t, self.dof
         n = 2 * d
         if self.priors is not None:
-            dd, l, g = self.priors.dd, self.priors.l, self.gprior
+            dd, l = self.priors.dd, self.priors.l
         else:
             dd = self.like.new_zeros(b, t, n, n)
-            g = self.like.new_zeros(b, t, n)
             l = self.like.new_zeros(b, t - 1, n, n)
         if self.gp is not None:
             h, phi, qinv = self.gp
@@ -465,20 +487,57 @@ class NormalEquations:
             dd = dd + F.pad(pqp.expand(b, t - 1, n, n), (0, 0, 0, 0, 0, 1)) \
                 + F.pad(qinv.expand(b, t - 1, n, n), (0, 0, 0, 0, 1, 0))
             l = l - (qinv @ phi).expand(b, t - 1, n, n)
-            qh = _vecmat(h, qinv)
-            g = g + F.pad(_vecmat(qh, phi), (0, 0, 0, 1)) - F.pad(qh, (0, 0, 1, 0))
         if isinstance(self.dq, Tensor):
             dd = dd + F.pad(self.dq, (0, d, 0, d))
-            g = g + F.pad(self.gq, (0, d))
         if isinstance(self.diag, Tensor):
             dd = dd + torch.diag_embed(self.diag)
-            g = g + self.gdiag
         if isinstance(self.pair, Tensor):   # (B, T-1, 2n, 2n) over [x_i, x_{i+1}]
-            pair, gpair = _dense_grad(self.pair), _dense_grad(self.gpair)
+            pair = _dense_grad(self.pair)
             dd = dd + F.pad(pair[..., :n, :n], (0, 0, 0, 0, 0, 1)) + F.pad(pair[..., n:, n:], (0, 0, 0, 0, 1, 0))
             l = l + pair[..., n:, :n]
+        return dd, l, self.gradient()
+
+    def gradient(self) -> Tensor:
+        """The gradient g (B, T, n) of the system (``assemble``'s third part)."""
+        b, t, d = self.b, self.t, self.dof
+        n = 2 * d
+        g = self.gprior if self.priors is not None else self.like.new_zeros(b, t, n)
+        if self.gp is not None:
+            h, phi, qinv = self.gp
+            qh = _vecmat(h, qinv)
+            g = g + F.pad(_vecmat(qh, phi), (0, 0, 0, 1)) - F.pad(qh, (0, 0, 1, 0))
+        if isinstance(self.gq, Tensor):
+            g = g + F.pad(self.gq, (0, d))
+        if isinstance(self.gdiag, Tensor):
+            g = g + self.gdiag
+        if isinstance(self.gpair, Tensor):
+            gpair = _dense_grad(self.gpair)
             g = g + F.pad(gpair[..., :n], (0, 0, 0, 1)) + F.pad(gpair[..., n:], (0, 0, 1, 0))
-        return dd, l, g
+        return g
+
+    def lower_band(self) -> np.ndarray:
+        """D and L of ``assemble`` as ``blocktri.lower_band`` lays them out, (B, T n, 2n), a new
+        array, made without the blocks: the priors' band (made once per plan) plus this iterate's
+        terms, each entry summed in ``assemble``'s order, so the numbers are the same to the bit.
+        For iterations without autograd on the CPU (``blocktri.factor_band``); three numpy
+        additions where the blocks and their band took ~20 torch calls (the band copy of a
+        batch of 16 alone 0.35 ms)."""
+        b, t, d = self.b, self.t, self.dof
+        n = 2 * d
+        if self.priors is None or self.gp is not None:   # tests' systems: through the blocks
+            dd, l, _ = self.assemble()
+            return lower_band(dd, l).numpy()
+        ab = self.priors.band.numpy().reshape(b, t, 2 * n * n).copy()
+        q_at, q_from, pair_at, pair_from, next_at, next_from = _band_slots(d)
+        if isinstance(self.dq, Tensor):
+            ab[..., q_at] += self.dq.numpy().reshape(b, t, d * d)[..., q_from]
+        if isinstance(self.diag, Tensor):
+            ab.reshape(b, t, n, 2 * n)[..., 0] += self.diag.numpy()
+        if isinstance(self.pair, Tensor):
+            pair = self.pair.numpy().reshape(b, t - 1, 4 * n * n)
+            ab[:, :-1, pair_at] += pair[..., pair_from]     # [x_i, x_i] and [x_{i+1}, x_i] at waypoint i
+            ab[:, 1:, next_at] += pair[..., next_from]      # [x_{i+1}, x_{i+1}] at waypoint i + 1
+        return ab.reshape(b, t * n, 2 * n)
 
     def total_cost(self) -> Tensor:
         return sum(self.costs.values())  # type: ignore[return-value]
