@@ -21,7 +21,7 @@ from torch import Tensor
 
 from spidp.lang.diagnostics import ConfigError
 from .batch import Batch, prepare, robot_like, subset, validate
-from .blocktri import _BlockTriSolve, band_default, damp, factor, factor_band, solve
+from .blocktri import BlockTriFactor, _BlockTriSolve, band_default, damp, factor, factor_band, solve
 from .collision import Support, interp_check
 from .lie import so3_log
 from .linearize import linearize
@@ -207,13 +207,21 @@ def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, phase: int,
     return tuple(_scatter(out, live, now)) if out is not None else now
 
 
+def _factor(ne, like: Tensor, cfg: PlannerConfig) -> BlockTriFactor:
+    """The factor of ``ne``'s damped system, a constant to autograd. On the CPU the band goes to
+    LAPACK as the terms make it (``NormalEquations.lower_band``): the same numbers, without the
+    blocks."""
+    if band_default(like):
+        return factor_band(ne.lower_band, (ne.b, ne.t, like.shape[-1]), like.dtype, cfg.damping, cfg.damping_mode)
+    dd, ll = ne.blocks()
+    return factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
+
+
 def _newton(ne, theta: Tensor, cfg: PlannerConfig) -> Tensor:
-    """x of the Gauss-Newton step -x: the damped system of ``ne`` solved, differentiably where
-    autograd records. Without it on the CPU the band goes to LAPACK as the terms make it
-    (``NormalEquations.lower_band``), the same numbers without the blocks."""
-    if not torch.is_grad_enabled() and band_default(theta):
-        fac = factor_band(ne.lower_band, (ne.b, ne.t, theta.shape[-1]), theta.dtype, cfg.damping, cfg.damping_mode)
-        return solve(fac, ne.gradient())
+    """x of the Gauss-Newton step -x: the damped system of ``ne`` solved, differentiably in its
+    blocks where autograd records (unrolled)."""
+    if not torch.is_grad_enabled():
+        return solve(_factor(ne, theta, cfg), ne.gradient())
     dd, ll, g = ne.assemble()
     with torch.no_grad():
         fac = factor(dd, ll, cfg.damping, cfg.damping_mode)
@@ -241,9 +249,7 @@ def _attach_implicit(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, int
     ``at``: the waypoints' ``Support`` at theta* (``_evaluate``), the linearization's prior.
     """
     ne = linearize(robot, batch, theta, cfg, prior=at, interp_on=interp_on).ne
-    dd, ll, g = ne.assemble()
-    fac = factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
-    s = -_BlockTriSolve.apply(damp(dd.detach(), fac.damping, cfg.damping_mode), ll.detach(), g, fac)
+    s = -solve(_factor(ne, theta, cfg), ne.gradient())     # differentiable in the residual only
     return theta + (s - s.detach())
 
 

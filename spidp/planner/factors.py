@@ -474,6 +474,10 @@ class NormalEquations:
 
     def assemble(self) -> tuple[Tensor, Tensor, Tensor]:
         """The block-tridiagonal system: D (B, T, n, n), L (B, T-1, n, n) and gradient g (B, T, n)."""
+        return *self.blocks(), self.gradient()
+
+    def blocks(self) -> tuple[Tensor, Tensor]:
+        """D (B, T, n, n) and L (B, T-1, n, n) of the system."""
         b, t, d = self.b, self.t, self.dof
         n = 2 * d
         if self.priors is not None:
@@ -495,7 +499,7 @@ class NormalEquations:
             pair = _dense_grad(self.pair)
             dd = dd + F.pad(pair[..., :n, :n], (0, 0, 0, 0, 0, 1)) + F.pad(pair[..., n:, n:], (0, 0, 0, 0, 1, 0))
             l = l + pair[..., n:, :n]
-        return dd, l, self.gradient()
+        return dd, l
 
     def gradient(self) -> Tensor:
         """The gradient g (B, T, n) of the system (``assemble``'s third part)."""
@@ -519,22 +523,22 @@ class NormalEquations:
         """D and L of ``assemble`` as ``blocktri.lower_band`` lays them out, (B, T n, 2n), a new
         array, made without the blocks: the priors' band (made once per plan) plus this iterate's
         terms, each entry summed in ``assemble``'s order, so the numbers are the same to the bit.
-        For iterations without autograd on the CPU (``blocktri.factor_band``); three numpy
+        For factors without autograd on the CPU (``blocktri.factor_band``): three numpy
         additions where the blocks and their band took ~20 torch calls (the band copy of a
-        batch of 16 alone 0.35 ms)."""
+        batch of 16 alone 0.35 ms). The numbers only: no gradient flows through it."""
         b, t, d = self.b, self.t, self.dof
         n = 2 * d
         if self.priors is None or self.gp is not None:   # tests' systems: through the blocks
-            dd, l, _ = self.assemble()
-            return lower_band(dd, l).numpy()
-        ab = self.priors.band.numpy().reshape(b, t, 2 * n * n).copy()
+            dd, l = self.blocks()
+            return lower_band(dd.detach(), l.detach()).numpy()
+        ab = self.priors.band.detach().numpy().reshape(b, t, 2 * n * n).copy()
         q_at, q_from, pair_at, pair_from, next_at, next_from = _band_slots(d)
         if isinstance(self.dq, Tensor):
-            ab[..., q_at] += self.dq.numpy().reshape(b, t, d * d)[..., q_from]
+            ab[..., q_at] += self.dq.detach().numpy().reshape(b, t, d * d)[..., q_from]
         if isinstance(self.diag, Tensor):
-            ab.reshape(b, t, n, 2 * n)[..., 0] += self.diag.numpy()
+            ab.reshape(b, t, n, 2 * n)[..., 0] += self.diag.detach().numpy()
         if isinstance(self.pair, Tensor):
-            pair = self.pair.numpy().reshape(b, t - 1, 4 * n * n)
+            pair = self.pair.detach().numpy().reshape(b, t - 1, 4 * n * n)
             ab[:, :-1, pair_at] += pair[..., pair_from]     # [x_i, x_i] and [x_{i+1}, x_i] at waypoint i
             ab[:, 1:, next_at] += pair[..., next_from]      # [x_{i+1}, x_{i+1}] at waypoint i + 1
         return ab.reshape(b, t * n, 2 * n)
