@@ -174,6 +174,24 @@ def test_numpy_lookup_equals_the_torch_lookup(tmp_path, closed, method, dtype):
     assert none is None and torch.equal(d_only, d_np)          # distances only: the same numbers
 
 
+@pytest.mark.parametrize("method", ["trilinear", "gradmean26"])
+def test_a_large_lookup_in_slices_gives_the_numbers_of_one(tmp_path, monkeypatch, method):
+    """Numpy lookups of more than ``sdf.SLICE`` points run in even slices: the same numbers, bit
+    for bit, with and without gradients, static and movable grids."""
+    import spidp.planner.sdf as sdf_module
+    obstacles = primitives(movable=True)
+    sdf = SDF.build(Scene("slices", obstacles, BOUNDS, RES), cache_dir=tmp_path)
+    p = torch.cat((near_points(obstacles, 50, seed=5), torch.tensor(OUTSIDE, dtype=torch.float64))).reshape(5, -1, 3)
+    poses = {"ball": make_pose((0.1, 0.1, 0.5))}
+    whole = sdf.query(p, method, obstacle_poses=poses), sdf.query(p, method, obstacle_poses=poses, gradient=False)
+    monkeypatch.setattr(sdf_module, "SLICE", 7)       # slices of a few points, the last one shorter
+    sliced = sdf.query(p, method, obstacle_poses=poses), sdf.query(p, method, obstacle_poses=poses, gradient=False)
+    assert p.shape[0] * p.shape[1] > 7
+    assert torch.equal(whole[0][0], sliced[0][0]) and torch.equal(whole[0][1], sliced[0][1])
+    assert torch.equal(whole[1][0], sliced[1][0]) and sliced[1][1] is None
+    assert sliced[0][1].is_contiguous() and sliced[0][0].shape == p.shape[:-1]
+
+
 def test_mesh_field_matches_analytic_box(tmp_path):
     mesh = trimesh.creation.box([0.3, 0.2, 0.16])
     rot = rotvec_to_matrix([0.2, -0.1, 0.5])

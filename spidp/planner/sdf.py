@@ -455,6 +455,31 @@ def _interpolate_np(t: dict, p: np.ndarray, method: str, gradient: bool = True) 
     return np.where(beyond, far, value), np.where(beyond[:, None], far_grad, grad)
 
 
+# A numpy lookup of more points than this runs in even slices of at most this many: each of its
+# ~40 passes then works on arrays that stay in the cache (and that malloc need not map fresh, page
+# faults on every first touch). The batch of 16's 27136 points with gradients, alone: 6.3 -> 2.1
+# ms; its whole fwd+bwd in one process, 40 alternations: 136.1 -> 134.0 ms. The numbers are the
+# same: every point is looked up on its own.
+SLICE = 6144
+
+
+def _interpolate_sliced(t: dict, p: np.ndarray, method: str, gradient: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """``_interpolate_np`` of the points ``p`` (N, 3) in even slices of at most ``SLICE``."""
+    n = p.shape[0]
+    if n <= SLICE:
+        return _interpolate_np(t, p, method, gradient)
+    step = -(-n // -(-n // SLICE))
+    value = np.empty(n, dtype=p.dtype)
+    grad = np.empty((n, 3), dtype=p.dtype) if gradient else None
+    for lo in range(0, n, step):
+        hi = min(lo + step, n)
+        v, g = _interpolate_np(t, p[lo:hi], method, gradient)
+        value[lo:hi] = v
+        if gradient:
+            grad[lo:hi] = g
+    return value, grad
+
+
 class SDF:
     """Batched, differentiable signed-distance queries for one scene."""
 
@@ -652,13 +677,13 @@ class SDF:
 
     def _query_np(self, points: torch.Tensor, method: str, poses: dict,
                   gradient: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``query`` without autograd on the CPU, through ``_interpolate_np``."""
+        """``query`` without autograd on the CPU, through ``_interpolate_np`` (``_interpolate_sliced``)."""
         lead, dtype = points.shape[:-1], points.dtype
         pts = points.detach().reshape(-1, 3).numpy()
         need26 = method == "gradmean26"
         dists, grads = [], []
         if self.static is not None:
-            d, g = _interpolate_np(self.static.tensors(dtype, points.device, need26), pts, method, gradient)
+            d, g = _interpolate_sliced(self.static.tensors(dtype, points.device, need26), pts, method, gradient)
             dists.append(d.reshape(lead))
             grads.append(g.reshape(lead + (3,)) if gradient else None)
         for name, (grid, default) in self.movable.items():
@@ -667,7 +692,8 @@ class SDF:
             pose = pose.reshape(pose.shape[:-2] + (1,) * max(extra, 0) + (4, 4))
             rot, trans = pose[..., :3, :3], pose[..., :3, 3]
             local = ((points.detach().numpy() - trans)[..., None, :] @ rot)[..., 0, :]
-            d, g = _interpolate_np(grid.tensors(dtype, points.device, need26), local.reshape(-1, 3), method, gradient)
+            d, g = _interpolate_sliced(grid.tensors(dtype, points.device, need26), local.reshape(-1, 3), method,
+                                      gradient)
             dists.append(d.reshape(local.shape[:-1]))
             grads.append((rot @ g.reshape(local.shape)[..., None])[..., 0] if gradient else None)
         if not dists:
