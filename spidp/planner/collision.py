@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from .batch import Batch, sdf_query, subset
-from .factors import NormalEquations, collision_normal, gp_interpolation, gp_speed_bound
+from .factors import NormalEquations, collision_normal, gp_interpolation, gp_speed_bound, per_problem
 from .problem import PlannerConfig
 
 __all__ = ["Support", "Interp", "geometry", "support_collision", "lowered", "states_for", "active_only",
@@ -79,7 +79,7 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
     if q is not None:
         s = idx.shape[0]
         frames = every[:n_sup].reshape(b, t, *every.shape[1:])
-        dense = robot._place(frames, idx, local) if centers or near is None else None    # (B, T, S, 3)
+        dense = robot._place_homogeneous(frames, idx, batch.hom) if centers or near is None else None   # (B, T, S, 3)
         sup = [z_all[:n_sup].reshape(b, t, -1, 3), o_all[:n_sup].reshape(b, t, -1, 3), dense]
         owner = lambda: torch.arange(b, device=dev).repeat_interleave(t * s)  # noqa: E731
         if near is None:
@@ -90,8 +90,7 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
                 flat = dense.reshape(-1, 3)[at]
             else:   # as Robot._place does, for the picked pairs only
                 sphere = at % s
-                hom = torch.cat((local, local.new_ones(s, 1)), 1)[sphere, :, None]
-                flat = (every[:n_sup][at // s, idx[sphere]][:, :3, :] @ hom).squeeze(-1)
+                flat = (every[:n_sup][at // s, idx[sphere]][:, :3, :] @ batch.hom[sphere]).squeeze(-1)
             picked = (at, flat)
             owner = lambda: at // (t * s)                                    # noqa: E731
         points.append(flat)
@@ -155,11 +154,11 @@ def support_collision(batch: Batch, q: Tensor, sup: list, ne: NormalEquations, c
     else:   # the rows of active hinges only (a few percent of the waypoint spheres)
         jtj, jth = _active_normal(batch, z, o, centers, picked, grad, hc, sw)
     ne.add_q_normal("collision", hc, w, jtj, jth)
-    coll = hc.flatten(1).sum(1)
+    coll = per_problem(hc)
     gap = torch.where(batch.watched, dist.detach() - radii, math.inf)   # +inf for problems without an SDF
     if near is not None:
         gap = torch.where(near, gap, lower)
-    clearance = gap.flatten(1).amin(1)
+    clearance = per_problem(gap, "amin")
     return coll, clearance, Support(q.detach(), gap, centers.detach() if centers is not None else None, z.detach(),
                                     o.detach())
 

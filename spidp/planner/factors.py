@@ -25,6 +25,7 @@ from .lie import hat, so3_log
 __all__ = [
     "gp_matrices", "gp_prior_error", "gp_interpolation", "gp_speed_bound", "so3_right_jacobian_inv", "pose_error",
     "collision_error", "limit_error", "sphere_jacobian", "collision_normal", "NormalEquations", "Priors", "priors",
+    "per_problem",
 ]
 
 
@@ -286,6 +287,15 @@ def collision_normal(g: Tensor, c: Tensor, z: Tensor, o: Tensor, mask: Tensor, s
     return xt @ xt.mT, (xt @ v[..., None]).squeeze(-1)
 
 
+def per_problem(x: Tensor, reduce: str = "sum") -> Tensor:
+    """The sum (or ``"amin"``) of each problem's entries of a contiguous x (B, ...) -> (B,): one
+    reduction over the trailing dims, the same numbers as flattening them first, one call less."""
+    if x.ndim < 2:   # torch reads no dims as all of them
+        raise ValueError(f"expected (B, ...) with trailing dims, got shape {tuple(x.shape)}")
+    dims = tuple(range(1, x.ndim))
+    return x.sum(dims) if reduce == "sum" else x.amin(dims)
+
+
 def _pad_time(x: Tensor, t: int, at: int | None) -> Tensor:
     """Place a single-waypoint term (B, 1, ...) at waypoint ``at`` (0 or -1) of T; None: as is."""
     if at is None:
@@ -379,7 +389,7 @@ class NormalEquations:
             self.residuals.append((sw * h).flatten(1))
         if not self.cost_graph and torch.is_grad_enabled():
             h = h.detach()
-        c = 0.5 * (w * h * h).flatten(1).sum(1)
+        c = 0.5 * per_problem(w * h * h)
         self.costs[name] = self.costs[name] + c if name in self.costs else c
 
     def add_gp(self, h: Tensor, phi: Tensor, qinv: Tensor) -> None:
@@ -409,7 +419,7 @@ class NormalEquations:
         if not self.cost_graph and torch.is_grad_enabled():
             qh, h, we, ends = qh.detach(), h.detach(), we.detach(), ends.detach()
         cost = 0.5 * (we * ends).sum(-1)
-        self.costs["gp"] = 0.5 * (qh * h).flatten(1).sum(1)
+        self.costs["gp"] = 0.5 * per_problem(qh * h)
         self.costs["start"], self.costs["goal"] = cost[:, 0], cost[:, 1]
 
     def add_q_factor(self, name: str, h: Tensor, jac: Tensor, w: Tensor, at: int | None = None) -> None:
@@ -461,6 +471,12 @@ class NormalEquations:
         if not self.cost_graph and torch.is_grad_enabled():
             h = h.detach()
         cost = self.like.new_zeros(b).index_put((problem,), 0.5 * w * h * h, accumulate=True)
+        self.costs[name] = self.costs[name] + cost if name in self.costs else cost
+
+    def add_inactive(self, name: str) -> None:
+        """A factor whose error is zero at this iterate (B,): its cost is 0 and it adds nothing to the
+        system (adding its zeros would change no number)."""
+        cost = self.like.new_zeros(self.b)
         self.costs[name] = self.costs[name] + cost if name in self.costs else cost
 
     def add_diag_factor(self, name: str, h: Tensor, jdiag: Tensor, w: Tensor | float, at: int | None = None) -> None:

@@ -49,8 +49,12 @@ def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_resid
         e, je = pose_error(pose, jac, batch.goal_pose)
         w = (batch.has_pose / cfg.sigma_goal_pose**2)[:, None, None].expand(b, 1, 6)
         ne.add_q_factor("goal_pose", e[:, None], je[:, None], w, at=-1)
-    h, jd = limit_error(theta, *batch.limits)
-    ne.add_diag_factor("limits", h, jd, 1.0 / cfg.sigma_limit**2)
+    lo, hi = batch.limits
+    if bool(((theta < lo) | (theta > hi)).any()):
+        h, jd = limit_error(theta, lo, hi)
+        ne.add_diag_factor("limits", h, jd, 1.0 / cfg.sigma_limit**2)
+    else:   # within every limit (nearly every iterate): the factor adds zeros, so none are made
+        ne.add_inactive("limits")
     coll = theta.new_zeros(b)
     clearance = theta.new_full((b,), math.inf)
     spacing = theta.new_zeros(b)

@@ -406,6 +406,11 @@ def _const_matmul(x: Tensor, k: Tensor) -> Tensor:
 _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])  # of every homogeneous transform
 
 
+def homogeneous(local: Tensor) -> Tensor:
+    """Points (S, 3) as homogeneous columns (S, 4, 1): ``Robot._place``'s operand."""
+    return torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]
+
+
 def _padded(n: int) -> int:
     """A row length of at least ``n`` doubles that is an odd number of 64-byte lines: the
     transposing copy out of ``Robot._fk_numpy``'s rows then spreads them over the cache sets (rows
@@ -672,7 +677,10 @@ class Robot:
         spheres are not in the model) of ``frames`` (..., F, 4, 4): one gather of the frames,
         one product with the homogeneous centres (an elementwise sum over the 4 columns measured
         4x slower)."""
-        hom = torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]    # (S, 4, 1)
+        return self._place_homogeneous(frames, idx, homogeneous(local))
+
+    def _place_homogeneous(self, frames: Tensor, idx: Tensor, hom: Tensor) -> Tensor:
+        """``_place`` with the centres as ``homogeneous`` columns (S, 4, 1), for callers that keep them."""
         return _const_matmul(frames[..., :3, :].index_select(-3, idx), hom).squeeze(-1)
 
     def spheres(self, q: Tensor, attachment: Attachment | None = None) -> tuple[Tensor, Tensor]:
