@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from spidp.lang.diagnostics import InfeasibleError
-from spidp.planner.blocktri import METHODS, blocktri_solve, dense_from_blocks, factor, solve
+from spidp.planner.blocktri import (METHODS, blocktri_solve, dense_from_blocks, factor, factor_band, interleaved,
+                                    lower_band, solve)
 
 B, T, N = 3, 7, 4
 
@@ -42,6 +43,39 @@ def test_solve_matches_dense(method):
     x = solve(fac, rhs)
     ref = torch.linalg.solve(dense_from_blocks(d, l), rhs.reshape(B, T * N)).reshape(B, T, N)
     assert torch.allclose(x, ref, atol=1e-10, rtol=1e-10)
+
+
+def gp_like_system(seed: int = 0):
+    """A system shaped as the planner's without pair terms: per waypoint [q, qd] (N = 2 dof),
+    the q block dense, and neighbours coupled joint by joint (q_j, qd_j with q_j, qd_j)."""
+    g = torch.Generator().manual_seed(seed)
+    d, l, rhs = random_system(seed)
+    dof = N // 2
+    same_joint = (torch.arange(N)[:, None] % dof == torch.arange(N)[None, :] % dof).to(d)
+    q_block = torch.zeros(N, N, dtype=d.dtype)
+    q_block[:dof, :dof] = 1
+    l = l * same_joint
+    d = d * torch.maximum(same_joint, q_block) + 3 * N * torch.eye(N, dtype=d.dtype)
+    return d, l, torch.randn(B, T, N, 2, generator=g, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("width", ["all", "used"])
+def test_band_factor_in_interleaved_order(width):
+    """``factor_band`` on the band of the blocks with each waypoint's variables interleaved
+    (q_1, qd_1, ...), all 2N diagonals or only the N + 2 that the joint-by-joint coupling fills:
+    the dense solution, in the variables' own order."""
+    d, l, rhs = gp_like_system(4)
+    o = torch.as_tensor(interleaved(N))
+    band = lower_band(d[..., o, :][..., o], l[..., o, :][..., o])
+    assert not band[..., N + 2:].any() and band[..., N + 1].any()
+    keep = 2 * N if width == "all" else N + 2
+    fac = factor_band(lambda: band[..., :keep].contiguous().numpy().copy(), (B, T, N), d.dtype, 0.0,
+                      order=interleaved(N))
+    assert fac.band.shape[0] == keep
+    x = solve(fac, rhs)
+    ref = torch.linalg.solve(dense_from_blocks(d, l), rhs.reshape(B, T * N, 2)).reshape(B, T, N, 2)
+    assert torch.allclose(x, ref, atol=1e-10, rtol=1e-10)
+    assert interleaved(12).tolist() == [0, 6, 1, 7, 2, 8, 3, 9, 4, 10, 5, 11]
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from spidp.planner.factors import (NormalEquations, collision_error, gp_matrices, gp_prior_error,
-                                   limit_error, pose_error, priors, so3_right_jacobian_inv)
+                                   limit_error, ordered, pose_error, priors, so3_right_jacobian_inv)
 from spidp.planner.blocktri import dense_from_blocks, lower_band
 from spidp.planner.lie import so3_exp, so3_log
 
@@ -231,8 +231,9 @@ def test_interval_normal_equals_dense_rows_on_both_neighbours():
 @pytest.mark.parametrize("terms", [(), ("q",), ("q", "limits"), ("q", "limits", "pair"), ("pair",)])
 def test_lower_band_from_the_terms_is_the_blocks_band_to_the_bit(terms):
     """``NormalEquations.lower_band`` (the priors' band plus each term, for the iterations
-    without autograd) equals ``blocktri.lower_band`` of ``assemble``'s blocks exactly, for a
-    subset of the priors too; the priors' band is not changed by it."""
+    without autograd) equals ``blocktri.lower_band`` of ``assemble``'s blocks in its
+    interleaved order exactly, for a subset of the priors too, with only the diagonals that can
+    be nonzero (the GP prior's n + 2, all 2n with pair terms); the priors' band is not changed."""
     gen = torch.Generator().manual_seed(3)
     b, t, n = 3, 6, 2 * DOF
     phi, qinv = gp_matrices(0.2, torch.tensor([1.0, 0.5, 2.0]))
@@ -257,6 +258,9 @@ def test_lower_band_from_the_terms_is_the_blocks_band_to_the_bit(terms):
                                    (interval // (t - 1)).repeat_interleave(2), torch.randn(k, DOF, DOF, generator=gen),
                                    torch.randn(k, DOF, generator=gen), interval, torch.randn(k, 4, generator=gen))
         d, l, g = ne.assemble()
-        assert torch.equal(torch.from_numpy(ne.lower_band()), lower_band(d, l))
+        band, full = torch.from_numpy(ne.lower_band()), lower_band(*ordered(d, l))
+        w = band.shape[-1]            # only the diagonals that can be nonzero: all with pair terms
+        assert w == (2 * n if "pair" in terms else n + 2)
+        assert torch.equal(band, full[..., :w]) and not full[..., w:].any()
         assert torch.equal(ne.gradient(), g)
         assert torch.equal(p.band, before)

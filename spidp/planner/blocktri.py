@@ -30,8 +30,8 @@ from torch import Tensor
 
 from spidp.lang.diagnostics import InfeasibleError
 
-__all__ = ["BlockTriFactor", "factor", "factor_band", "lower_band", "band_default", "solve", "blocktri_solve",
-           "dense_from_blocks", "damp", "METHODS"]
+__all__ = ["BlockTriFactor", "factor", "factor_band", "interleaved", "lower_band", "band_default", "solve",
+           "blocktri_solve", "dense_from_blocks", "damp", "METHODS"]
 
 METHODS = ("band", "blocks")
 _LAPACK_DTYPES = {torch.float64: np.float64, torch.float32: np.float32}
@@ -54,7 +54,8 @@ class BlockTriFactor:
     cinv: Tensor | None = None    # (B, T, n, n)  lower-triangular inverses of the diagonal Cholesky blocks
     m_fwd: Tensor | None = None   # (B, T-1, n, n)
     m_bwd: Tensor | None = None   # (B, T-1, n, n)
-    band: np.ndarray | None = None   # (2n, B T n), Fortran order: LAPACK's factor, problems side by side
+    band: np.ndarray | None = None   # (kd + 1, B T n), Fortran order: LAPACK's factor, problems side by side
+    order: np.ndarray | None = None  # (n,) the band's order of each waypoint's variables (None: as given)
 
 
 def damp(d: Tensor, lam: Tensor, mode: str = "identity") -> Tensor:
@@ -116,14 +117,15 @@ def _band_factor(band: Callable[[], np.ndarray], b: int, dtype: torch.dtype, lam
                  max_retries: int, growth: float, min_damping: float) -> tuple[np.ndarray, Tensor]:
     """LAPACK's banded Cholesky of every problem, raising a problem's damping until it is PD.
 
-    ``band()`` makes the problems' lower bands (B, N, 2n) (``lower_band``; a new array each call:
-    LAPACK overwrites it). Side by side they are the band of one block-diagonal matrix (each
-    problem's entries past its end are zero), so one ``pbtrf`` call factors them all. Where a
-    problem needs more damping (or gives a non-finite factor), the problems are factored one by one."""
+    ``band()`` makes the problems' lower bands (B, N, kd + 1) (``lower_band``, or fewer of its
+    diagonals where the rest are zero; a new array each call: LAPACK overwrites it). Side by side
+    they are the band of one block-diagonal matrix (each problem's entries past its end are
+    zero), so one ``pbtrf`` call factors them all. Where a problem needs more damping (or gives
+    a non-finite factor), the problems are factored one by one."""
     pbtrf = _lapack("pbtrf", dtype)
     first = band()
     size = first.shape[1]
-    ab = first.reshape(b * size, -1).T   # (2n, B N), Fortran order
+    ab = first.reshape(b * size, -1).T   # (kd + 1, B N), Fortran order
     if any(lam):
         # one damping for all (the planner's case): the same sums as with one entry per problem
         per = lam[0] if lam.count(lam[0]) == b else np.repeat(np.asarray(lam, dtype=ab.dtype), size)
@@ -137,7 +139,7 @@ def _band_factor(band: Callable[[], np.ndarray], b: int, dtype: torch.dtype, lam
     bad: list[int] = []
     for k in range(b):
         for _ in range(max_retries + 1):
-            ab = full[k].T.copy(order="F")          # (2n, N)
+            ab = full[k].T.copy(order="F")          # (kd + 1, N)
             if lam[k]:
                 ab[0] += lam[k] if mode == "identity" else lam[k] * ab[0]
             c, info = pbtrf(ab, lower=1, overwrite_ab=1)
@@ -167,20 +169,31 @@ def band_default(like: Tensor) -> bool:
     return like.device.type == "cpu" and like.dtype in _LAPACK_DTYPES
 
 
+def interleaved(n: int) -> np.ndarray:
+    """A waypoint's n = 2 dof variables [q, qd] in the order q_1, qd_1, q_2, qd_2, ...: entry i
+    is the variable at position i. The GP prior couples neighbouring waypoints joint by joint, so
+    in this order the planner's band is n + 1 wide where it is 2n - 1 in the given one (per joint
+    1 apart instead of dof), until factors on interpolated states couple all of both waypoints."""
+    d = n // 2
+    return np.stack((np.arange(d), d + np.arange(d)), 1).reshape(-1)
+
+
 def factor_band(band: Callable[[], np.ndarray], shape: tuple[int, int, int], dtype: torch.dtype,
                 damping: Tensor | float = 0.0, mode: str = "identity", max_retries: int = 10, growth: float = 10.0,
-                min_damping: float = 1e-8) -> BlockTriFactor:
+                min_damping: float = 1e-8, order: np.ndarray | None = None) -> BlockTriFactor:
     """``factor``'s band method for a system given by its lower band: ``band()`` makes it (B, T n,
-    2n) as ``lower_band`` lays it out, a new array each call (LAPACK overwrites it; a problem
-    that needs more damping has it made again). ``shape`` is (B, T, n). Without autograd: the
-    planner's iterations nobody differentiates build the band straight from their terms
+    kd + 1) as ``lower_band`` lays it out (kd + 1 = 2n) or its first kd + 1 diagonals where the
+    others are zero (LAPACK's work grows with kd^2), a new array each call (LAPACK overwrites it;
+    a problem that needs more damping has it made again), with each waypoint's variables in
+    ``order`` (``interleaved``; None: as they are). ``shape`` is (B, T, n). Without autograd:
+    the planner's iterations nobody differentiates build the band straight from their terms
     (``NormalEquations.lower_band``) instead of forming the blocks first."""
     if mode not in ("identity", "diag"):
         raise ValueError(f"unknown damping mode {mode!r} (expected 'identity' or 'diag')")
     b = shape[0]
     lams = damping.expand(b).tolist() if isinstance(damping, Tensor) else [float(damping)] * b
     fac, lam = _band_factor(band, b, dtype, lams, mode, max_retries, growth, min_damping)
-    return BlockTriFactor(shape, lam, band=fac)
+    return BlockTriFactor(shape, lam, band=fac, order=order)
 
 
 def factor(d: Tensor, l: Tensor, damping: Tensor | float = 0.0, mode: str = "identity",
@@ -227,10 +240,18 @@ def factor(d: Tensor, l: Tensor, damping: Tensor | float = 0.0, mode: str = "ide
 
 
 def _band_solve(f: BlockTriFactor, r: Tensor) -> Tensor:
-    """One pbtrs call on r (B, T, n, k), every problem at once."""
+    """One pbtrs call on r (B, T, n, k), every problem at once (in the factor's ``order``)."""
     pbtrs = _lapack("pbtrs", r.dtype)
-    x, _ = pbtrs(f.band, r.detach().reshape(-1, r.shape[-1]).numpy(), lower=1)
-    return torch.from_numpy(x).reshape(r.shape)
+    rhs = r.detach().numpy()
+    if f.order is not None:
+        rhs = rhs[:, :, f.order]
+    x, _ = pbtrs(f.band, rhs.reshape(-1, r.shape[-1]), lower=1)
+    x = x.reshape(r.shape)
+    if f.order is not None:
+        out = np.empty_like(x)
+        out[:, :, f.order] = x
+        x = out
+    return torch.from_numpy(x)
 
 
 def solve(f: BlockTriFactor, rhs: Tensor) -> Tensor:
@@ -266,7 +287,7 @@ def _save_factor(ctx, fac: BlockTriFactor, *tensors: Tensor) -> None:
     long as the result (11 MB for an unrolled batch of 16); a retained graph keeps it."""
     parts = [getattr(fac, k) for k in _FACTOR_TENSORS]
     parts.append(torch.from_numpy(fac.band) if fac.band is not None else None)
-    ctx.shape, ctx.present = fac.shape, [p is not None for p in parts]
+    ctx.shape, ctx.order, ctx.present = fac.shape, fac.order, [p is not None for p in parts]
     ctx.save_for_backward(*tensors, *(p for p in parts if p is not None))
 
 
@@ -276,7 +297,8 @@ def _saved_factor(ctx) -> tuple[BlockTriFactor, list[Tensor]]:
     head = len(saved) - sum(ctx.present)
     rest = iter(saved[head:])
     *parts, band = (next(rest) if here else None for here in ctx.present)
-    return BlockTriFactor(ctx.shape, *parts, band=band.numpy() if band is not None else None), list(saved[:head])
+    return (BlockTriFactor(ctx.shape, *parts, band=band.numpy() if band is not None else None, order=ctx.order),
+            list(saved[:head]))
 
 
 class _RhsSolve(torch.autograd.Function):

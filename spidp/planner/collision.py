@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from .batch import Batch, sdf_query, subset
-from .factors import NormalEquations, collision_normal, gp_interpolation, gp_speed_bound, per_problem
+from .factors import NormalEquations, collision_normal, constant, gp_interpolation, gp_speed_bound, per_problem
 from .problem import PlannerConfig
 
 __all__ = ["Support", "Interp", "geometry", "support_collision", "lowered", "states_for", "active_only",
@@ -78,9 +78,11 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
     points, owners = [], []
     if q is not None:
         s = idx.shape[0]
-        frames = every[:n_sup].reshape(b, t, *every.shape[1:])
+        # the waypoints' rows (all of them without interpolated states)
+        f_w, z_w, o_w = (every, z_all, o_all) if interp is None else (every[:n_sup], z_all[:n_sup], o_all[:n_sup])
+        frames = f_w.reshape(b, t, *every.shape[1:])
         dense = robot._place_homogeneous(frames, idx, batch.hom) if centers or near is None else None   # (B, T, S, 3)
-        sup = [z_all[:n_sup].reshape(b, t, -1, 3), o_all[:n_sup].reshape(b, t, -1, 3), dense]
+        sup = [z_w.reshape(b, t, -1, 3), o_w.reshape(b, t, -1, 3), dense]
         owner = lambda: torch.arange(b, device=dev).repeat_interleave(t * s)  # noqa: E731
         if near is None:
             flat = dense.reshape(-1, 3)
@@ -116,7 +118,7 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
             dist = dist.index_put((m,), dd)
             grad = grad.index_put((m,), gg) if gradient else None
     n0 = points[0].shape[0]
-    dist_s, grad_s = dist[:n0], grad[:n0] if gradient else None
+    dist_s, grad_s = (dist, grad) if len(points) == 1 else (dist[:n0], grad[:n0] if gradient else None)
     if sup is not None:
         shape = (b, t, idx.shape[0])
         if picked is not None:
@@ -155,12 +157,12 @@ def support_collision(batch: Batch, q: Tensor, sup: list, ne: NormalEquations, c
         jtj, jth = _active_normal(batch, z, o, centers, picked, grad, hc, sw)
     ne.add_q_normal("collision", hc, w, jtj, jth)
     coll = per_problem(hc)
-    gap = torch.where(batch.watched, dist.detach() - radii, math.inf)   # +inf for problems without an SDF
+    gap = torch.where(batch.watched, constant(dist) - radii, math.inf)   # +inf for problems without an SDF
     if near is not None:
         gap = torch.where(near, gap, lower)
     clearance = per_problem(gap, "amin")
-    return coll, clearance, Support(q.detach(), gap, centers.detach() if centers is not None else None, z.detach(),
-                                    o.detach())
+    return coll, clearance, Support(constant(q), gap, constant(centers) if centers is not None else None, constant(z),
+                                    constant(o))
 
 
 # Up to this many waypoint spheres (B T S), the collision rows are formed for all of them (fewer
@@ -194,7 +196,7 @@ def _active_normal(batch: Batch, z: Tensor, o: Tensor, centers: Tensor | None, p
     hinge; None, None where none is active. Centres from ``centers`` (B, T, S, 3) or, without
     them, from ``picked`` (the looked-up pairs' flat indices, ascending, and their centres)."""
     b, t, s = hc.shape
-    act = hc.detach().flatten().nonzero().flatten()
+    act = constant(hc).flatten().nonzero().flatten()
     if act.numel() == 0:
         return None, None
     if centers is not None:
@@ -393,9 +395,9 @@ def interp_collision(batch: Batch, interp: Interp, pair: list, ne: NormalEquatio
     radii = batch.sphere_layout[2][interp.sphere]
     hc = (cfg.epsilon + radii - dist).clamp_min(0.0)                           # (N,)
     prob = interp.prob[interp.state]
-    coll = hc.new_zeros(b).index_add(0, prob, hc.detach())
-    clear = hc.new_full((b,), math.inf).scatter_reduce(0, prob, dist.detach() - radii, reduce="amin")
-    on = (hc.detach() > 0).nonzero().flatten() if ne is not None else None
+    coll = hc.new_zeros(b).index_add(0, prob, constant(hc))
+    clear = hc.new_full((b,), math.inf).scatter_reduce(0, prob, constant(dist) - radii, reduce="amin")
+    on = (constant(hc) > 0).nonzero().flatten() if ne is not None else None
     if on is None or on.numel() == 0:
         return coll, clear
     sw = (interp.share[interp.state[on]] / cfg.sigma_obs**2).sqrt()

@@ -19,13 +19,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .blocktri import lower_band
+from .blocktri import interleaved, lower_band
 from .lie import hat, so3_log
 
 __all__ = [
     "gp_matrices", "gp_prior_error", "gp_interpolation", "gp_speed_bound", "so3_right_jacobian_inv", "pose_error",
     "collision_error", "limit_error", "sphere_jacobian", "collision_normal", "NormalEquations", "Priors", "priors",
-    "per_problem",
+    "per_problem", "constant",
 ]
 
 
@@ -277,14 +277,27 @@ def collision_normal(g: Tensor, c: Tensor, z: Tensor, o: Tensor, mask: Tensor, s
     """``(X^T X, X^T v)`` (..., dof, dof), (..., dof) with ``X = scale[..., None] * mask * J`` and J
     = ``sphere_jacobian(g, c, z, o)`` (..., S, dof); mask (S, dof) and scale (..., S) are constants
     (no gradient), v (..., S). For the collision factor: scale = sqrt(w) * active, v = sqrt(w) h."""
-    g, c = torch.broadcast_tensors(g, c)
-    z, o = torch.broadcast_tensors(z, o)
+    if g.shape != c.shape:
+        g, c = torch.broadcast_tensors(g, c)
+    if z.shape != o.shape:
+        z, o = torch.broadcast_tensors(z, o)
     if torch.is_grad_enabled() and any(x.requires_grad for x in (g, c, z, o, v)):
         return _CollisionNormal.apply(g, c, z, o, mask.detach(), scale.detach(), v)
     # X^T (dof, S) per waypoint: the weights then broadcast along rows, not along the last dim
     p, q = _sphere_jac_parts(g, c, z, o)
     xt = (q @ p.mT) * (mask.mT * scale[..., None, :])
     return xt @ xt.mT, (xt @ v[..., None]).squeeze(-1)
+
+
+def constant(x: Tensor) -> Tensor:
+    """``x.detach()``, without the call where nothing records x (no-grad and inference iterations)."""
+    return x.detach() if x.requires_grad else x
+
+
+def _plus(acc: Tensor | float, x: Tensor) -> Tensor:
+    """``acc + x`` for an accumulator that starts as the number 0.0: its first term is taken as it
+    is (0.0 + x is x, up to the sign of a zero, which no later sum here can see)."""
+    return x if isinstance(acc, float) and acc == 0.0 else acc + x
 
 
 def per_problem(x: Tensor, reduce: str = "sum") -> Tensor:
@@ -318,11 +331,12 @@ class Priors:
     target: Tensor   # (B, 2, n) the targets of x_0 and x_{T-1}
     weight: Tensor   # (B, 2, n) their inverse variances
     ends: Tensor     # (T, 2) 0/1: places rows 0 and 1 of a (B, 2, n) term at waypoints 0 and T-1
-    band: Tensor     # (B, T, n, 2n) dd and l as ``blocktri.lower_band`` lays them out
+    band: Tensor     # (B, T, n, 2n) dd and l as ``blocktri.lower_band`` lays them out, interleaved (``ordered``)
+    width: int       # 1 + the band's last diagonal with a nonzero entry
 
     def subset(self, k: Tensor) -> "Priors":
         return Priors(*(x[k] for x in (self.dd, self.l, self.phi_t, self.qinv, self.target, self.weight)), self.ends,
-                      self.band[k])
+                      self.band[k], self.width)
 
 
 def priors(phi: Tensor, qinv: Tensor, t: int, target: Tensor, weight: Tensor) -> Priors:
@@ -335,24 +349,39 @@ def priors(phi: Tensor, qinv: Tensor, t: int, target: Tensor, weight: Tensor) ->
     ends[0, 0] = ends[-1, 1] = 1.0
     dd = F.pad(pqp, (0, 0, 0, 0, 0, 1)) + F.pad(q, (0, 0, 0, 0, 1, 0)) + torch.diag_embed(ends @ weight)
     l = -(qinv @ phi)[:, None].expand(b, t - 1, n, n).contiguous()
-    return Priors(dd, l, phi.mT.contiguous(), qinv, target, weight, ends, lower_band(dd, l).reshape(b, t, n, 2 * n))
+    band = lower_band(*ordered(dd, l)).reshape(b, t, n, 2 * n)
+    used = band.detach().flatten(0, 2).any(0).nonzero()
+    return Priors(dd, l, phi.mT.contiguous(), qinv, target, weight, ends, band, int(used.max()) + 1 if used.numel() else 1)
+
+
+def ordered(dd: Tensor, l: Tensor) -> tuple[Tensor, Tensor]:
+    """The blocks with each waypoint's variables in ``blocktri.interleaved`` order, the order of
+    ``NormalEquations.lower_band`` (and of ``Priors.band``)."""
+    o = torch.as_tensor(interleaved(dd.shape[-1]), device=dd.device)
+    return dd[..., o, :][..., o], l[..., o, :][..., o]
 
 
 @cache
-def _band_slots(d: int) -> tuple[np.ndarray, ...]:
-    """Where the terms of ``NormalEquations`` go in a waypoint's band rows (n, 2n) flattened, row c
-    holding ``A[tn + c + k, tn + c]`` at k (``blocktri.lower_band``), and where they come from:
-    the lower triangle of a q block (d, d); of a pair term (2n, 2n) on [x_i, x_{i+1}], the lower
-    triangle of its [x_i, x_i] block and all of its [x_{i+1}, x_i] block (both at waypoint i),
-    then the lower triangle of its [x_{i+1}, x_{i+1}] block (at waypoint i + 1)."""
+def _band_slots(d: int, w: int) -> tuple[np.ndarray, ...]:
+    """Where the terms of ``NormalEquations`` go in a waypoint's band rows (n, w) flattened, row c
+    holding ``A[tn + c + k, tn + c]`` at k < w (``blocktri.lower_band``'s first w diagonals)
+    with the variables in ``interleaved`` order o (position i holds variable o[i]), and where they
+    come from: the lower triangle of a q block (d, d) (w >= 2d - 1); at w = 2n, of a pair
+    term (2n, 2n) on [x_i, x_{i+1}], the lower triangle of its [x_i, x_i] block and all of its
+    [x_{i+1}, x_i] block (both at waypoint i), then the lower triangle of its [x_{i+1}, x_{i+1}]
+    block (at waypoint i + 1)."""
     n = 2 * d
-    r, c = np.tril_indices(d)
-    q_at, q_from = c * 2 * n + (r - c), r * d + c
-    r, c = np.tril_indices(n)
-    rl, cl = np.divmod(np.arange(n * n), n)
-    pair_at = np.concatenate((c * 2 * n + (r - c), cl * 2 * n + n + rl - cl))
-    pair_from = np.concatenate((r * 2 * n + c, (n + rl) * 2 * n + cl))
-    return q_at, q_from, pair_at, pair_from, c * 2 * n + (r - c), (n + r) * 2 * n + n + c
+    o = interleaved(n)
+    r, c = np.tril_indices(n)                       # positions R >= C in the ordered block
+    lower = c * w + (r - c)
+    q = (o[r] < d) & (o[c] < d)
+    q_at, q_from = lower[q], o[r][q] * d + o[c][q]
+    if w < 2 * n:
+        return q_at, q_from
+    rl, cl = np.divmod(np.arange(n * n), n)          # every position of the [x_{i+1}, x_i] block
+    pair_at = np.concatenate((lower, cl * w + n + rl - cl))
+    pair_from = np.concatenate((o[r] * 2 * n + o[c], (n + o[rl]) * 2 * n + o[cl]))
+    return q_at, q_from, pair_at, pair_from, lower, (n + o[r]) * 2 * n + n + o[c]
 
 
 @dataclass
@@ -432,8 +461,8 @@ class NormalEquations:
         if self.normal:
             sw = w.sqrt()
             x = sw[..., None] * jac
-            self.dq = self.dq + _pad_time(_dense_grad(_gram(x)), self.t, at)
-            self.gq = self.gq + _pad_time(_dense_grad((x.mT @ (sw * h)[..., None]).squeeze(-1)), self.t, at)
+            self.dq = _plus(self.dq, _pad_time(_dense_grad(_gram(x)), self.t, at))
+            self.gq = _plus(self.gq, _pad_time(_dense_grad((x.mT @ (sw * h)[..., None]).squeeze(-1)), self.t, at))
         self._cost(name, h, w)
 
     def add_q_normal(self, name: str, h: Tensor, w: Tensor | float, jtwj: Tensor | None, jtwh: Tensor | None) -> None:
@@ -441,8 +470,8 @@ class NormalEquations:
         ``J^T W h`` (B, T, d) (e.g. from ``collision_normal``; None: all zero); h, w (B, T, m) for
         the cost (w may be one number)."""
         if jtwj is not None and self.normal:
-            self.dq = self.dq + _dense_grad(jtwj)
-            self.gq = self.gq + _dense_grad(jtwh)
+            self.dq = _plus(self.dq, _dense_grad(jtwj))
+            self.gq = _plus(self.gq, _dense_grad(jtwh))
         self._cost(name, h, w)
 
     def add_interval_normal(self, name: str, h: Tensor, w: Tensor, problem: Tensor, jtwj: Tensor, jtwh: Tensor,
@@ -464,8 +493,8 @@ class NormalEquations:
                                                                         accumulate=True)
         gpair = self.like.new_zeros(b * (t - 1), 4 * d).index_put(
             (interval,), (coef[:, :, None] * jtwh[:, None, :]).reshape(p, 4 * d), accumulate=True)
-        self.pair = self.pair + pair.reshape(b, t - 1, 4 * d, 4 * d)
-        self.gpair = self.gpair + gpair.reshape(b, t - 1, 4 * d)
+        self.pair = _plus(self.pair, pair.reshape(b, t - 1, 4 * d, 4 * d))
+        self.gpair = _plus(self.gpair, gpair.reshape(b, t - 1, 4 * d))
         if self.keep_residuals:   # zero rows for the other problems leave J^T J and J^T r unchanged
             self.residuals.append((w.sqrt() * h)[None] * (problem[None, :] == torch.arange(b, device=h.device)[:, None]))
         if not self.cost_graph and torch.is_grad_enabled():
@@ -484,8 +513,8 @@ class NormalEquations:
         one number."""
         if self.normal:
             wj = w * jdiag
-            self.diag = self.diag + _pad_time(wj * jdiag, self.t, at)
-            self.gdiag = self.gdiag + _pad_time(wj * h, self.t, at)
+            self.diag = _plus(self.diag, _pad_time(wj * jdiag, self.t, at))
+            self.gdiag = _plus(self.gdiag, _pad_time(wj * h, self.t, at))
         self._cost(name, h, w)
 
     def assemble(self) -> tuple[Tensor, Tensor, Tensor]:
@@ -535,29 +564,40 @@ class NormalEquations:
             g = g + F.pad(gpair[..., :n], (0, 0, 0, 1)) + F.pad(gpair[..., n:], (0, 0, 1, 0))
         return g
 
+    @property
+    def band_order(self) -> np.ndarray:
+        """The order of each waypoint's variables in ``lower_band`` (``blocktri.interleaved``)."""
+        return interleaved(2 * self.dof)
+
     def lower_band(self) -> np.ndarray:
-        """D and L of ``assemble`` as ``blocktri.lower_band`` lays them out, (B, T n, 2n), a new
-        array, made without the blocks: the priors' band (made once per plan) plus this iterate's
-        terms, each entry summed in ``assemble``'s order, so the numbers are the same to the bit.
-        For factors without autograd on the CPU (``blocktri.factor_band``): three numpy
-        additions where the blocks and their band took ~20 torch calls (the band copy of a
-        batch of 16 alone 0.35 ms). The numbers only: no gradient flows through it."""
+        """D and L of ``assemble`` with each waypoint's variables in ``band_order``, as
+        ``blocktri.lower_band`` lays them out, (B, T n, w), a new array, made without the blocks:
+        the priors' band (made once per plan) plus this iterate's terms, each entry summed in
+        ``assemble``'s order, so the numbers are those of the ordered blocks to the bit. For
+        factors without autograd on the CPU (``blocktri.factor_band``): three numpy additions
+        where the blocks and their band took ~20 torch calls (the band copy of a batch of 16
+        alone 0.35 ms). Only the w diagonals that can be nonzero: all 2n with factors on
+        interpolated states, else those of the priors and q blocks (n + 2 of 2n for the GP
+        prior). The numbers only: no gradient flows through it."""
         b, t, d = self.b, self.t, self.dof
         n = 2 * d
         if self.priors is None or self.gp is not None:   # tests' systems: through the blocks
             dd, l = self.blocks()
-            return lower_band(dd.detach(), l.detach()).numpy()
-        ab = self.priors.band.detach().numpy().reshape(b, t, 2 * n * n).copy()
-        q_at, q_from, pair_at, pair_from, next_at, next_from = _band_slots(d)
+            return lower_band(*ordered(dd.detach(), l.detach())).numpy()
+        paired = isinstance(self.pair, Tensor)
+        w = 2 * n if paired else max(self.priors.width, 2 * d - 1)   # a q block reaches diagonal 2 (d - 1)
+        ab = np.array(constant(self.priors.band).numpy()[..., :w]).reshape(b, t, n * w)   # a copy, also at w = 2n
+        slots = _band_slots(d, w)
         if isinstance(self.dq, Tensor):
-            ab[..., q_at] += self.dq.detach().numpy().reshape(b, t, d * d)[..., q_from]
+            ab[..., slots[0]] += constant(self.dq).numpy().reshape(b, t, d * d)[..., slots[1]]
         if isinstance(self.diag, Tensor):
-            ab.reshape(b, t, n, 2 * n)[..., 0] += self.diag.detach().numpy()
-        if isinstance(self.pair, Tensor):
-            pair = self.pair.detach().numpy().reshape(b, t - 1, 4 * n * n)
+            ab.reshape(b, t, n, w)[..., 0] += constant(self.diag).numpy()[..., self.band_order]
+        if paired:
+            pair_at, pair_from, next_at, next_from = slots[2:]
+            pair = constant(self.pair).numpy().reshape(b, t - 1, 4 * n * n)
             ab[:, :-1, pair_at] += pair[..., pair_from]     # [x_i, x_i] and [x_{i+1}, x_i] at waypoint i
             ab[:, 1:, next_at] += pair[..., next_from]      # [x_{i+1}, x_{i+1}] at waypoint i + 1
-        return ab.reshape(b, t * n, 2 * n)
+        return ab.reshape(b, t * n, w)
 
     def total_cost(self) -> Tensor:
         return sum(self.costs.values())  # type: ignore[return-value]

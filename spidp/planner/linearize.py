@@ -10,7 +10,7 @@ from torch import Tensor
 from .batch import Batch
 from .collision import DENSE_ROWS, Support, active_only, geometry, interp_collision, lowered, states_for, \
     support_collision
-from .factors import NormalEquations, limit_error, pose_error
+from .factors import NormalEquations, constant, limit_error, pose_error
 from .problem import PlannerConfig
 
 __all__ = ["Linearization", "linearize"]
@@ -63,9 +63,9 @@ def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_resid
         interp = found = lower = near = None
         choose = interp_on is None or bool(interp_on.any())
         if prior is not None:
-            lower = lowered(batch, theta.detach(), prior)
+            lower = lowered(batch, constant(theta), prior)
             if choose:
-                interp, spacing = states_for(batch, theta.detach(), lower, prior, cfg, interp_on)
+                interp, spacing = states_for(batch, constant(theta), lower, prior, cfg, interp_on)
                 interp, found = active_only(robot, batch, theta, interp, cfg)
             near = lower < cfg.epsilon if prune else None
         # in a phase without interpolated states the support's centres are never used: a large
@@ -74,7 +74,7 @@ def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_resid
         frames, sup, pair = geometry(robot, batch, q, theta, interp, cfg, near, centers=dense, gradient=normal)
         coll, clearance, support = support_collision(batch, q, sup, ne, cfg, near, lower)
         if prior is None and choose:
-            interp, spacing = states_for(batch, theta.detach(), support.gap, support, cfg, interp_on)
+            interp, spacing = states_for(batch, constant(theta), support.gap, support, cfg, interp_on)
             interp, found = active_only(robot, batch, theta, interp, cfg)
             pair = geometry(robot, batch, None, theta, interp, cfg, gradient=normal)[2] if interp is not None else None
         if interp is not None:
