@@ -49,6 +49,8 @@ class Batch:
     priors: Priors | None = None      # the GP, start and goal priors' blocks (factors.priors)
     watched: Tensor | None = None     # (B, 1, S) bool: moving spheres of problems with an SDF
     limits: tuple[Tensor, Tensor] = ()  # (n,) lower and upper bounds of the state [q, qd]
+    any_pose: bool = False            # some problem has a pose goal (``has_pose``), as a number for the host
+    any_demo: bool = False            # some problem has a demonstration (``has_demo``)
 
 
 def robot_like(robot, device, dtype):
@@ -117,6 +119,7 @@ def prepare(robot, probs: list, idx: list[int], cfg: PlannerConfig) -> Batch:
                   probs[0].attachment, moving, init, sphere_layout=layout, hom=hom, joint_mask=joint_mask,
                   lever=lever, inputs=inputs)
     batch.warm = torch.tensor([p.init is not None for p in probs], device=dev)
+    batch.any_pose, batch.any_demo = any(p.goal_pose is not None for p in probs), any(p.demo is not None for p in probs)
     zeros = start.new_zeros(len(probs), d)
     target = torch.stack((torch.cat((start, zeros), -1), torch.cat((goal_q, zeros), -1)), 1)
     weight = torch.stack((torch.full_like(target[:, 0], 1.0 / cfg.sigma_start**2),
@@ -274,4 +277,5 @@ def subset(batch: Batch, keep: list[int]) -> Batch:
                   batch.qinv[k], batch.dt[k], [g for g in groups if g[2]], batch.has_sdf[k], batch.attachment,
                   batch.moving, batch.init[k], sphere_layout=batch.sphere_layout, hom=batch.hom,
                   joint_mask=batch.joint_mask, lever=batch.lever, warm=batch.warm[k], inputs=batch.inputs, priors=batch.priors.subset(k),
-                  limits=batch.limits, watched=batch.watched[k])
+                  limits=batch.limits, watched=batch.watched[k], any_pose=bool(batch.has_pose[k].any()),
+                  any_demo=bool(batch.has_demo[k].any()))

@@ -261,7 +261,7 @@ def _results(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, iters: Tens
     d = theta.shape[-1] // 2
     with torch.no_grad():
         q_end = theta[:, -1, :d].detach()
-        if bool(batch.has_pose.any()):
+        if batch.any_pose:
             pose = robot.tcp_pose(q_end)
             pos_err = (pose[:, :3, 3] - batch.goal_pose[:, :3, 3]).norm(dim=-1)
             rot_err = so3_log(batch.goal_pose[:, :3, :3].mT @ pose[:, :3, :3]).norm(dim=-1)

@@ -44,7 +44,7 @@ def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_resid
     q = theta[..., :d]
     ne = NormalEquations(b, t, d, theta, keep_residuals=keep_residuals, normal=normal, cost_graph=False)
     ne.add_priors(theta, batch.priors)
-    if bool(batch.has_pose.any()):
+    if batch.any_pose:
         pose, jac = robot.tcp_jacobian(q[:, -1])
         e, je = pose_error(pose, jac, batch.goal_pose)
         w = (batch.has_pose / cfg.sigma_goal_pose**2)[:, None, None].expand(b, 1, 6)
@@ -82,7 +82,7 @@ def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_resid
             found = found or found_here
         if found is not None:
             coll, clearance = coll + found[0], torch.minimum(clearance, found[1])
-    if bool(batch.has_demo.any()):
+    if batch.any_demo:
         if frames is None:
             pose, jac = robot.tcp_jacobian(q)
         else:  # reuse the frames of the collision factor
