@@ -13,7 +13,10 @@ Two ways to factor, the same matrix and the same guard:
   per call. A planner system (T = 32, n = 12) takes ~0.1 ms per problem; the block recursion
   below spends ~2 ms of library-call overhead on it at B = 1 (docs/planner.md, "Where the time
   went"). ``factor_band`` takes the band itself: the planner's iterations without autograd make
-  it straight from their terms, never forming the blocks.
+  it straight from their terms, never forming the blocks, with each waypoint's variables
+  ``interleaved`` (q_1, qd_1, q_2, ...) and only the diagonals that can be nonzero: 14 of 24
+  without factors on interpolated states, where the GP prior couples neighbours joint by joint
+  (``pbtrf`` at a batch of 16: 2.2 -> 0.9 ms).
 - ``"blocks"`` (any device, the default off CPU): the block recursion in batched torch ops;
   Python loops run over T only, everything inside is batched over problems. The factor
   precomputes ``C_t^-1`` and the coupling products so each solve step is a single ``baddbmm``.
