@@ -350,7 +350,7 @@ def priors(phi: Tensor, qinv: Tensor, t: int, target: Tensor, weight: Tensor) ->
     dd = F.pad(pqp, (0, 0, 0, 0, 0, 1)) + F.pad(q, (0, 0, 0, 0, 1, 0)) + torch.diag_embed(ends @ weight)
     l = -(qinv @ phi)[:, None].expand(b, t - 1, n, n).contiguous()
     band = lower_band(*ordered(dd, l)).reshape(b, t, n, 2 * n)
-    used = band.detach().flatten(0, 2).any(0).nonzero()
+    used = band.detach().flatten(0, 2).abs().amax(0).nonzero()     # the diagonals with a nonzero entry
     return Priors(dd, l, phi.mT.contiguous(), qinv, target, weight, ends, band, int(used.max()) + 1 if used.numel() else 1)
 
 
@@ -358,7 +358,7 @@ def ordered(dd: Tensor, l: Tensor) -> tuple[Tensor, Tensor]:
     """The blocks with each waypoint's variables in ``blocktri.interleaved`` order, the order of
     ``NormalEquations.lower_band`` (and of ``Priors.band``)."""
     o = torch.as_tensor(interleaved(dd.shape[-1]), device=dd.device)
-    return dd[..., o, :][..., o], l[..., o, :][..., o]
+    return dd.index_select(-2, o).index_select(-1, o), l.index_select(-2, o).index_select(-1, o)
 
 
 @cache
