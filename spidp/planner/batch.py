@@ -49,7 +49,7 @@ class Batch:
     priors: Priors | None = None      # the GP, start and goal priors' blocks (factors.priors)
     watched: Tensor | None = None     # (B, 1, S) bool: moving spheres of problems with an SDF
     limits: tuple[Tensor, Tensor] = ()  # (n,) lower and upper bounds of the state [q, qd]
-    any_pose: bool = False            # some problem has a pose goal (``has_pose``), as a number for the host
+    any_pose: bool = False            # some problem has a pose goal (``has_pose``; read once, on the host)
     any_demo: bool = False            # some problem has a demonstration (``has_demo``)
 
 
@@ -276,6 +276,7 @@ def subset(batch: Batch, keep: list[int]) -> Batch:
                   batch.goal_pose[k], batch.has_pose[k], batch.demo[k], batch.has_demo[k], batch.phi[k],
                   batch.qinv[k], batch.dt[k], [g for g in groups if g[2]], batch.has_sdf[k], batch.attachment,
                   batch.moving, batch.init[k], sphere_layout=batch.sphere_layout, hom=batch.hom,
-                  joint_mask=batch.joint_mask, lever=batch.lever, warm=batch.warm[k], inputs=batch.inputs, priors=batch.priors.subset(k),
+                  joint_mask=batch.joint_mask, lever=batch.lever, warm=batch.warm[k], inputs=batch.inputs,
+                  priors=batch.priors.subset(k),
                   limits=batch.limits, watched=batch.watched[k], any_pose=bool(batch.has_pose[k].any()),
                   any_demo=bool(batch.has_demo[k].any()))

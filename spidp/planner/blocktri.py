@@ -136,7 +136,7 @@ def _band_factor(band: Callable[[], np.ndarray], b: int, dtype: torch.dtype, lam
     c, info = pbtrf(ab, lower=1, overwrite_ab=1)
     if info == 0 and np.isfinite(c.sum()):
         return c, torch.tensor(lam, dtype=dtype)
-    full = band()                              # (B, N, 2n)
+    full = band()                              # (B, N, kd + 1)
     finite = bool(np.isfinite(full).all())     # then a factor without error is finite too
     out: list[np.ndarray] = []
     bad: list[int] = []
@@ -175,8 +175,9 @@ def band_default(like: Tensor) -> bool:
 def interleaved(n: int) -> np.ndarray:
     """A waypoint's n = 2 dof variables [q, qd] in the order q_1, qd_1, q_2, qd_2, ...: entry i
     is the variable at position i. The GP prior couples neighbouring waypoints joint by joint, so
-    in this order the planner's band is n + 1 wide where it is 2n - 1 in the given one (per joint
-    1 apart instead of dof), until factors on interpolated states couple all of both waypoints."""
+    in this order the planner's half-bandwidth is n + 1 where it is 2n - 1 in the given one (a
+    joint's q and qd 1 apart instead of dof), until factors on interpolated states couple all of
+    both waypoints."""
     d = n // 2
     return np.stack((np.arange(d), d + np.arange(d)), 1).reshape(-1)
 

@@ -210,8 +210,9 @@ def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, phase: int,
 def _factor(ne, like: Tensor, cfg: PlannerConfig) -> BlockTriFactor:
     """The factor of ``ne``'s damped system, a constant to autograd. On the CPU the band goes to
     LAPACK as the terms make it (``NormalEquations.lower_band``), without the blocks, and with
-    each waypoint's variables interleaved, joint by joint: n + 1 wide where no factor couples
-    all of two waypoints, against 2n - 1 (the factor ~2.5x faster at n = 12)."""
+    each waypoint's variables interleaved, joint by joint: half-bandwidth n + 1 where no factor
+    couples all of two waypoints, against 2n - 1 (``pbtrf`` 1.4x faster for one plan, 2.4x for a
+    batch of 16)."""
     if band_default(like):
         return factor_band(ne.lower_band, (ne.b, ne.t, like.shape[-1]), like.dtype, cfg.damping, cfg.damping_mode,
                            order=ne.band_order)

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from functools import cache
 
 import numpy as np
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -351,7 +350,8 @@ def priors(phi: Tensor, qinv: Tensor, t: int, target: Tensor, weight: Tensor) ->
     l = -(qinv @ phi)[:, None].expand(b, t - 1, n, n).contiguous()
     band = lower_band(*ordered(dd, l)).reshape(b, t, n, 2 * n)
     used = band.detach().flatten(0, 2).abs().amax(0).nonzero()     # the diagonals with a nonzero entry
-    return Priors(dd, l, phi.mT.contiguous(), qinv, target, weight, ends, band, int(used.max()) + 1 if used.numel() else 1)
+    width = int(used.max()) + 1 if used.numel() else 1
+    return Priors(dd, l, phi.mT.contiguous(), qinv, target, weight, ends, band, width)
 
 
 def ordered(dd: Tensor, l: Tensor) -> tuple[Tensor, Tensor]:

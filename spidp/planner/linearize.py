@@ -53,7 +53,7 @@ def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_resid
     if bool(((theta < lo) | (theta > hi)).any()):
         h, jd = limit_error(theta, lo, hi)
         ne.add_diag_factor("limits", h, jd, 1.0 / cfg.sigma_limit**2)
-    else:   # within every limit (nearly every iterate): the factor adds zeros, so none are made
+    else:   # within every limit (a quarter of the bench's linearizations): the factor adds zeros, none are made
         ne.add_inactive("limits")
     coll = theta.new_zeros(b)
     clearance = theta.new_full((b,), math.inf)

@@ -463,7 +463,8 @@ def _interpolate_np(t: dict, p: np.ndarray, method: str, gradient: bool = True) 
 SLICE = 6144
 
 
-def _interpolate_sliced(t: dict, p: np.ndarray, method: str, gradient: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+def _interpolate_sliced(t: dict, p: np.ndarray, method: str,
+                        gradient: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """``_interpolate_np`` of the points ``p`` (N, 3) in even slices of at most ``SLICE``."""
     n = p.shape[0]
     if n <= SLICE:
