@@ -49,6 +49,21 @@ def test_free_space_is_the_gp_mean_line(robot):
     assert res.converged and res.iterations <= 2 and res.goal_error["joint"] < 1e-6
 
 
+def test_a_float32_plan_is_the_float64_plan_in_float32(robot, wall):
+    """Problems given in float32 are planned in float32 (LAPACK's single-precision band factor):
+    float32 results, collision-free around the wall, the float64 plan's path within 1e-3 rad, and
+    a gradient that flows."""
+    scene, sdf = wall
+    ref = plan(robot, [PlanProblem(START, goal_q=GOAL, sdf=sdf)])[0]
+    goal = GOAL.float().requires_grad_(True)
+    res = plan(robot, [PlanProblem(START.float(), goal_q=goal, sdf=sdf)])[0]
+    assert res.q.dtype == torch.float32 and res.collision_free
+    assert check_trajectory(robot, scene, res.q.detach().double()).collision_free
+    assert (res.q.detach().double() - ref.q).abs().max() < 1e-3
+    res.q.sum().backward()
+    assert goal.grad is not None and torch.isfinite(goal.grad).all() and goal.grad.abs().sum() > 0
+
+
 @pytest.mark.parametrize("cfg", [PlannerConfig(), PlannerConfig.paper()], ids=["default", "paper"])
 def test_plan_goes_around_a_wall(robot, wall, cfg):
     scene, sdf = wall
