@@ -321,10 +321,12 @@ def _pad_time(x: Tensor, t: int, at: int | None) -> Tensor:
 class Priors:
     """The GP prior and the start and goal priors of a batch (B problems, T waypoints): their
     blocks of ``H^T W H`` do not depend on the trajectory, so they are made once (``priors``) and
-    a linearization adds only their residuals, costs and gradient (``add_priors``)."""
+    a linearization adds only their residuals, costs and gradient (``add_priors``). The blocks
+    are the same at every waypoint but the first and the last, so three diagonal blocks and one
+    sub-diagonal block per problem hold them all."""
 
-    dd: Tensor       # (B, T, n, n) diagonal blocks
-    l: Tensor        # (B, T-1, n, n) sub-diagonal blocks
+    kinds: Tensor    # (B, 3, n, n) the diagonal blocks of waypoint 0, of the waypoints between, of T-1
+    coupling: Tensor  # (B, n, n) every sub-diagonal block
     phi_t: Tensor    # (B, n, n) the GP transition, transposed
     qinv: Tensor     # (B, n, n) its inverse process covariance
     target: Tensor   # (B, 2, n) the targets of x_0 and x_{T-1}
@@ -333,25 +335,44 @@ class Priors:
     band: Tensor     # (B, T, n, 2n) dd and l as ``blocktri.lower_band`` lays them out, interleaved (``ordered``)
     width: int       # 1 + the band's last diagonal with a nonzero entry
 
+    @property
+    def dd(self) -> Tensor:
+        """The diagonal blocks (B, T, n, n)."""
+        return _per_waypoint(self.kinds, self.ends.shape[0])
+
+    @property
+    def l(self) -> Tensor:  # noqa: E743
+        """The sub-diagonal blocks (B, T-1, n, n)."""
+        b, n = self.coupling.shape[0], self.coupling.shape[-1]
+        return self.coupling[:, None].expand(b, self.ends.shape[0] - 1, n, n).contiguous()
+
     def subset(self, k: Tensor) -> "Priors":
-        return Priors(*(x[k] for x in (self.dd, self.l, self.phi_t, self.qinv, self.target, self.weight)), self.ends,
-                      self.band[k], self.width)
+        return Priors(*(x[k] for x in (self.kinds, self.coupling, self.phi_t, self.qinv, self.target, self.weight)),
+                      self.ends, self.band[k], self.width)
+
+
+def _per_waypoint(kinds: Tensor, t: int) -> Tensor:
+    """(B, 3, ...) rows for waypoint 0, the waypoints between and waypoint T-1 as (B, T, ...)."""
+    mid = kinds[:, 1:2].expand(kinds.shape[0], t - 2, *kinds.shape[2:])
+    return torch.cat((kinds[:, :1], mid, kinds[:, 2:]), 1)
 
 
 def priors(phi: Tensor, qinv: Tensor, t: int, target: Tensor, weight: Tensor) -> Priors:
     """``Priors`` of GP transitions ``phi`` and ``qinv`` (B, n, n) over T waypoints and diagonal
-    start/goal priors (targets and weights (B, 2, n), at waypoints 0 and T-1)."""
+    start/goal priors (targets and weights (B, 2, n), at waypoints 0 and T-1). Waypoint 0 has the
+    prior towards waypoint 1 and the start's weight, T-1 the prior from T-2 and the goal's, the
+    waypoints between both priors."""
     b, n = phi.shape[0], phi.shape[-1]
-    pqp = (phi.mT @ qinv @ phi)[:, None].expand(b, t - 1, n, n)
-    q = qinv[:, None].expand(b, t - 1, n, n)
+    pqp = phi.mT @ qinv @ phi
+    kinds = torch.stack((pqp + torch.diag_embed(weight[:, 0]), pqp + qinv, qinv + torch.diag_embed(weight[:, 1])), 1)
+    coupling = -(qinv @ phi)
     ends = weight.new_zeros(t, 2)
     ends[0, 0] = ends[-1, 1] = 1.0
-    dd = F.pad(pqp, (0, 0, 0, 0, 0, 1)) + F.pad(q, (0, 0, 0, 0, 1, 0)) + torch.diag_embed(ends @ weight)
-    l = -(qinv @ phi)[:, None].expand(b, t - 1, n, n).contiguous()
-    band = lower_band(*ordered(dd, l)).reshape(b, t, n, 2 * n)
-    used = band.detach().flatten(0, 2).abs().amax(0).nonzero()     # the diagonals with a nonzero entry
+    # the band of the three kinds of waypoint (the last has no coupling), then one per waypoint
+    three = lower_band(*ordered(kinds, coupling[:, None].expand(b, 2, n, n))).reshape(b, 3, n, 2 * n)
+    used = three.detach().flatten(0, 2).abs().amax(0).nonzero()     # the diagonals with a nonzero entry
     width = int(used.max()) + 1 if used.numel() else 1
-    return Priors(dd, l, phi.mT.contiguous(), qinv, target, weight, ends, band, width)
+    return Priors(kinds, coupling, phi.mT.contiguous(), qinv, target, weight, ends, _per_waypoint(three, t), width)
 
 
 def ordered(dd: Tensor, l: Tensor) -> tuple[Tensor, Tensor]:
