@@ -69,7 +69,7 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
     """
     b, t = theta.shape[:2]
     dev = theta.device
-    idx, local, _ = batch.sphere_layout
+    idx = batch.sphere_layout[0]
     parts = ([q.flatten(0, 1)] if q is not None else []) + ([interp.q(theta)] if interp is not None else [])
     every = robot.fk(torch.cat(parts) if len(parts) > 1 else parts[0])
     z_all, o_all = robot._axes_origins(every)
@@ -90,17 +90,16 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
             at = near.flatten().nonzero().flatten()
             if dense is not None:
                 flat = dense.reshape(-1, 3)[at]
-            else:   # as Robot._place does, for the picked pairs only
+            else:   # the picked pairs only
                 sphere = at % s
-                flat = (every[:n_sup][at // s, idx[sphere]][:, :3, :] @ batch.hom[sphere]).squeeze(-1)
+                flat = _on_own_frames(every[:n_sup][at // s, idx[sphere]], batch.hom[sphere])
             picked = (at, flat)
             owner = lambda: at // (t * s)                                    # noqa: E731
         points.append(flat)
         owners.append(owner)
     if interp is not None:
         # each pair's sphere placed by its own frame (a pair's sphere always moves: frame >= 0)
-        frame = every[n_sup:][interp.state, idx[interp.sphere]]                 # (N, 4, 4)
-        centre = (frame[:, :3, :3] @ local[interp.sphere][:, :, None]).squeeze(-1) + frame[:, :3, 3]
+        centre = _on_own_frames(every[n_sup:][interp.state, idx[interp.sphere]], batch.hom[interp.sphere])
         pair = [z_all[n_sup:], o_all[n_sup:], centre]
         points.append(centre)
         owners.append(lambda: interp.prob[interp.state])
@@ -130,6 +129,12 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
         n = centre.shape[0]
         pair += [dist[-n:], grad[-n:] if gradient else None]
     return frames, sup, pair
+
+
+def _on_own_frames(frames: Tensor, hom: Tensor) -> Tensor:
+    """Centres (N, 3) of the homogeneous points ``hom`` (N, 4, 1), each on its own frame of
+    ``frames`` (N, 4, 4): ``Robot._place``'s product, pair by pair (the same numbers)."""
+    return (frames[:, :3, :] @ hom).squeeze(-1)
 
 
 def support_collision(batch: Batch, q: Tensor, sup: list, ne: NormalEquations, cfg: PlannerConfig,
