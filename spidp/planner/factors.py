@@ -433,6 +433,10 @@ class NormalEquations:
     cost_graph: bool = True        # False: the costs are plain numbers to autograd (the planner
     # stops on them but never differentiates them; an unrolled iteration then keeps nothing for them)
 
+    def _add_cost(self, name: str, c: Tensor) -> None:
+        """Adds a factor's cost (B,) under ``name`` (factors of one name sum)."""
+        self.costs[name] = self.costs[name] + c if name in self.costs else c
+
     def _cost(self, name: str, h: Tensor, w: Tensor | float) -> None:
         if self.keep_residuals:
             sw = w.expand_as(h).sqrt() if isinstance(w, Tensor) else math.sqrt(w)
@@ -440,7 +444,7 @@ class NormalEquations:
         if not self.cost_graph and torch.is_grad_enabled():
             h = h.detach()
         c = 0.5 * per_problem(w * h * h)
-        self.costs[name] = self.costs[name] + c if name in self.costs else c
+        self._add_cost(name, c)
 
     def add_gp(self, h: Tensor, phi: Tensor, qinv: Tensor) -> None:
         """GP prior between neighbours: d(h_t)/dx_t = Phi, d(h_t)/dx_{t+1} = -I, weight Q^-1."""
@@ -521,13 +525,12 @@ class NormalEquations:
         if not self.cost_graph and torch.is_grad_enabled():
             h = h.detach()
         cost = self.like.new_zeros(b).index_put((problem,), 0.5 * w * h * h, accumulate=True)
-        self.costs[name] = self.costs[name] + cost if name in self.costs else cost
+        self._add_cost(name, cost)
 
     def add_inactive(self, name: str) -> None:
         """A factor whose error is zero at this iterate (B,): its cost is 0 and it adds nothing to the
         system (adding its zeros would change no number)."""
-        cost = self.like.new_zeros(self.b)
-        self.costs[name] = self.costs[name] + cost if name in self.costs else cost
+        self._add_cost(name, self.like.new_zeros(self.b))
 
     def add_diag_factor(self, name: str, h: Tensor, jdiag: Tensor, w: Tensor | float, at: int | None = None) -> None:
         """A factor with a diagonal Jacobian on the full state: h, jdiag, w (B, T', n); w may be
