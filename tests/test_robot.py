@@ -379,8 +379,10 @@ def _autograd_frames(robot: Robot, q: torch.Tensor) -> torch.Tensor:
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_fk_backward_that_saves_only_q_equals_autograd(dtype):
     """Under autograd, FK, sphere centres and joint axes save little for the backward
-    (``_ChainFrames``: q only; ``_ConstMatmul``: the constant factor); their numbers are the plain
-    products' bit for bit and their gradients autograd's, with a TCP offset, any leading shape."""
+    (``_ChainFrames``: q only; ``_ConstMatmul`` and ``place``: the frames and a constant factor);
+    their numbers are the plain products' (bit for bit but the centres, which sum the same four
+    products in one matrix product with zeros) and their gradients autograd's, with a TCP
+    offset, any leading shape."""
     robot = Robot.ur5(tcp_offset=torch.tensor([[0.0, -1, 0, 0.02], [1, 0, 0, 0], [0, 0, 1, 0.15], [0, 0, 0, 1]],
                                               dtype=torch.float64)).to(dtype=dtype)
     gen = torch.Generator().manual_seed(7)
@@ -393,7 +395,7 @@ def test_fk_backward_that_saves_only_q_equals_autograd(dtype):
     centers, plain_c = robot._place(frames, idx, local), (plain.index_select(-3, idx)[..., :3, :] @ hom).squeeze(-1)
     axes = robot._kinematics(q)[2]
     z, plain_z = robot._axes_origins(frames)[0], (plain[..., :-1, :3, :3] @ axes[..., None]).squeeze(-1)
-    assert torch.equal(centers, plain_c) and torch.equal(z, plain_z)
+    assert torch.allclose(centers, plain_c, rtol=0, atol=4 * torch.finfo(dtype).eps) and torch.equal(z, plain_z)
     w = [torch.randn(x.shape, generator=gen, dtype=torch.float64).to(dtype) for x in (frames, centers, z)]
     (g,) = torch.autograd.grad((frames * w[0]).sum() + (centers * w[1]).sum() + (z * w[2]).sum(), mine)
     (g_ref,) = torch.autograd.grad((plain * w[0]).sum() + (plain_c * w[1]).sum() + (plain_z * w[2]).sum(), ref)

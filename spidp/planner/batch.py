@@ -13,7 +13,7 @@ from .checker import fixed_spheres
 from .demonstrations import as_poses, resample_poses
 from .factors import Priors, gp_matrices, priors
 from .problem import PlannerConfig
-from .robot import IK_RETRY, homogeneous
+from .robot import IK_RETRY, homogeneous, place, placement
 from .sdf import SDF
 
 __all__ = ["Batch", "prepare", "validate", "subset", "robot_like", "lever_bounds", "moving_spheres", "sdf_query"]
@@ -42,6 +42,7 @@ class Batch:
     init: Tensor           # (B, T, n)
     sphere_layout: tuple[Tensor, Tensor, Tensor] = ()  # (frame index, local centre, radius) per sphere
     hom: Tensor | None = None         # (S, 4, 1) the local centres as homogeneous columns (robot.homogeneous)
+    place: Tensor | None = None       # (F 4, S) the spheres' placement matrix (robot.placement)
     joint_mask: Tensor | None = None  # (S, dof) 1 where joint j moves sphere s
     lever: Tensor | None = None       # (S, dof) bound on sphere s's distance from joint axis j
     warm: Tensor | None = None        # (B,) bool: the problem has an ``init`` (warm start)
@@ -113,10 +114,10 @@ def prepare(robot, probs: list, idx: list[int], cfg: PlannerConfig) -> Batch:
     init = torch.stack([p.init.to(line) if p.init is not None else line[k] for k, p in enumerate(probs)])
     inputs = [x for p in probs for x in (p.start, p.goal_q, p.goal_pose, p.demo) if x is not None and x.requires_grad]
     inputs += [v for p in probs if p.obstacle_poses for v in p.obstacle_poses.values() if v.requires_grad]
-    layout, hom, joint_mask, lever, moving = _sphere_model(robot, probs[0].attachment, start)
+    layout, hom, m, joint_mask, lever, moving = _sphere_model(robot, probs[0].attachment, start)
     batch = Batch(idx, t, start, goal_q, has_pose.new_tensor([p.goal_q is not None for p in probs]), goal_pose,
                   has_pose, demo, has_demo, phi[:, None], qinv[:, None], dt, list(sdf_groups.values()), has_sdf,
-                  probs[0].attachment, moving, init, sphere_layout=layout, hom=hom, joint_mask=joint_mask,
+                  probs[0].attachment, moving, init, sphere_layout=layout, hom=hom, place=m, joint_mask=joint_mask,
                   lever=lever, inputs=inputs)
     batch.warm = torch.tensor([p.init is not None for p in probs], device=dev)
     batch.any_pose, batch.any_demo = any(p.goal_pose is not None for p in probs), any(p.demo is not None for p in probs)
@@ -135,18 +136,19 @@ def prepare(robot, probs: list, idx: list[int], cfg: PlannerConfig) -> Batch:
 
 
 def _sphere_model(robot, attachment, like: Tensor) -> tuple[tuple[Tensor, Tensor, Tensor], Tensor, Tensor, Tensor,
-                                                              Tensor]:
+                                                              Tensor, Tensor]:
     """The spheres of ``robot`` with ``attachment`` as the planner uses them: layout (frame
-    index, local centre, radius), the centres as homogeneous columns, joint mask (S, dof; 1 where
-    joint j moves sphere s), lever bounds and moving mask; made once per robot, attachment, dtype
-    and device (kept on the robot)."""
+    index, local centre, radius), the centres as homogeneous columns, their placement matrix
+    (``robot.placement``), joint mask (S, dof; 1 where joint j moves sphere s), lever bounds and
+    moving mask; made once per robot, attachment, dtype and device (kept on the robot)."""
     cache = robot.__dict__.setdefault("_dgpmp2_spheres", [])   # [(attachment, device, dtype, model)]
     for att, dev, dtype, model in cache:
         if att is attachment and dev == like.device and dtype == like.dtype:
             return model
     layout = robot._all_spheres(attachment, like)
     joint_mask = (torch.arange(robot.dof, device=like.device)[None, :] <= layout[0][:, None]).to(like.dtype)
-    model = (layout, homogeneous(layout[1]), joint_mask, lever_bounds(robot, attachment, layout, like),
+    model = (layout, homogeneous(layout[1]), placement(layout[0], layout[1], robot.dof + 1), joint_mask,
+             lever_bounds(robot, attachment, layout, like),
              moving_spheres(robot, attachment, like))
     cache[:] = cache[-7:] + [(attachment, like.device, like.dtype, model)]
     return model
@@ -227,7 +229,7 @@ def _solve_ik(robot, probs, idx, goal_pose: Tensor, start: Tensor, cfg: PlannerC
 def _sphere_clearance(robot, batch: Batch, q: Tensor, cfg: PlannerConfig) -> tuple[Tensor, Tensor]:
     """SDF distance minus radius (B, T', S) for q (B, T', dof); +inf where a problem has no SDF."""
     idx, _, radii = batch.sphere_layout
-    centers = robot._place_homogeneous(robot.fk(q), idx, batch.hom)     # Robot.spheres with the batch's layout
+    centers = place(robot.fk(q), batch.place)     # Robot.spheres with the batch's layout
     dist = torch.full(centers.shape[:-1], math.inf, dtype=q.dtype, device=q.device)
     for sdf, poses, members in batch.sdf_groups:
         m = torch.tensor(members, device=q.device)
@@ -275,7 +277,7 @@ def subset(batch: Batch, keep: list[int]) -> Batch:
     return Batch([batch.idx[i] for i in keep], batch.t, batch.start[k], batch.goal_q[k], batch.has_goal_q[k],
                   batch.goal_pose[k], batch.has_pose[k], batch.demo[k], batch.has_demo[k], batch.phi[k],
                   batch.qinv[k], batch.dt[k], [g for g in groups if g[2]], batch.has_sdf[k], batch.attachment,
-                  batch.moving, batch.init[k], sphere_layout=batch.sphere_layout, hom=batch.hom,
+                  batch.moving, batch.init[k], sphere_layout=batch.sphere_layout, hom=batch.hom, place=batch.place,
                   joint_mask=batch.joint_mask, lever=batch.lever, warm=batch.warm[k], inputs=batch.inputs,
                   priors=batch.priors.subset(k),
                   limits=batch.limits, watched=batch.watched[k], any_pose=bool(batch.has_pose[k].any()),

@@ -12,6 +12,7 @@ from torch import Tensor
 from .batch import Batch, sdf_query, subset
 from .factors import NormalEquations, collision_normal, constant, gp_interpolation, gp_speed_bound, per_problem
 from .problem import PlannerConfig
+from .robot import place
 
 __all__ = ["Support", "Interp", "geometry", "support_collision", "lowered", "states_for", "active_only",
            "interp_collision", "interp_check", "LIPSCHITZ", "DENSE_ROWS"]
@@ -81,7 +82,7 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
         # the waypoints' rows (all of them without interpolated states)
         f_w, z_w, o_w = (every, z_all, o_all) if interp is None else (every[:n_sup], z_all[:n_sup], o_all[:n_sup])
         frames = f_w.reshape(b, t, *every.shape[1:])
-        dense = robot._place_homogeneous(frames, idx, batch.hom) if centers or near is None else None   # (B, T, S, 3)
+        dense = place(frames, batch.place) if centers or near is None else None   # (B, T, S, 3)
         sup = [z_w.reshape(b, t, -1, 3), o_w.reshape(b, t, -1, 3), dense]
         owner = lambda: torch.arange(b, device=dev).repeat_interleave(t * s)  # noqa: E731
         if near is None:
@@ -133,7 +134,8 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
 
 def _on_own_frames(frames: Tensor, hom: Tensor) -> Tensor:
     """Centres (N, 3) of the homogeneous points ``hom`` (N, 4, 1), each on its own frame of
-    ``frames`` (N, 4, 4): ``Robot._place``'s product, pair by pair (the same numbers)."""
+    ``frames`` (N, 4, 4), pair by pair: ``robot.place``'s centres up to rounding (it sums the same
+    four products in one matrix product)."""
     return (frames[:, :3, :] @ hom).squeeze(-1)
 
 

@@ -407,8 +407,27 @@ _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])  # of every homogeneous transform
 
 
 def homogeneous(local: Tensor) -> Tensor:
-    """Points (S, 3) as homogeneous columns (S, 4, 1): ``Robot._place``'s operand."""
+    """Points (S, 3) as homogeneous columns (S, 4, 1)."""
     return torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]
+
+
+def placement(idx: Tensor, local: Tensor, n_frames: int) -> Tensor:
+    """The (F 4, S) matrix whose column s holds sphere s's homogeneous centre (``local`` (S, 3))
+    in the four rows of its frame ``idx[s]`` (>= 0) and zeros elsewhere: ``place``'s operand."""
+    s = idx.shape[0]
+    m = local.new_zeros(n_frames, 4, s)
+    m[idx, :, torch.arange(s, device=idx.device)] = homogeneous(local)[..., 0]
+    return m.reshape(n_frames * 4, s)
+
+
+def place(frames: Tensor, m: Tensor) -> Tensor:
+    """Sphere centres (..., S, 3) on ``frames`` (..., F, 4, 4) with their ``placement`` matrix m:
+    every centre of every configuration in one product, the frames' top rows (..., 3, F 4) @ m
+    (against a gather of each sphere's frame and a 3x4 @ 4x1 product per sphere: 0.5x the time
+    for one plan's 32 waypoints, 0.4x for 16 plans'). Contiguous: strided centres slow the
+    products with them."""
+    a = frames[..., :3, :].transpose(-3, -2).reshape(-1, m.shape[0])
+    return (a @ m).reshape(*frames.shape[:-3], 3, m.shape[1]).transpose(-1, -2).contiguous()
 
 
 def _padded(n: int) -> int:
@@ -674,14 +693,8 @@ class Robot:
 
     def _place(self, frames: Tensor, idx: Tensor, local: Tensor) -> Tensor:
         """Centres (..., S, 3) of spheres ``local`` (S, 3) on frames ``idx`` (S,; >= 0: base-fixed
-        spheres are not in the model) of ``frames`` (..., F, 4, 4): one gather of the frames,
-        one product with the homogeneous centres (an elementwise sum over the 4 columns measured
-        4x slower)."""
-        return self._place_homogeneous(frames, idx, homogeneous(local))
-
-    def _place_homogeneous(self, frames: Tensor, idx: Tensor, hom: Tensor) -> Tensor:
-        """``_place`` with the centres as ``homogeneous`` columns (S, 4, 1), for callers that keep them."""
-        return _const_matmul(frames[..., :3, :].index_select(-3, idx), hom).squeeze(-1)
+        spheres are not in the model) of ``frames`` (..., F, 4, 4) (``place``)."""
+        return place(frames, placement(idx, local, frames.shape[-3]))
 
     def spheres(self, q: Tensor, attachment: Attachment | None = None) -> tuple[Tensor, Tensor]:
         """Sphere centres (..., S, 3) in the base frame and radii (S,); S = robot + attachment."""
