@@ -429,8 +429,10 @@ def _interpolate_np(t: dict, p: np.ndarray, method: str, gradient: bool = True) 
         far = np.sqrt(np.maximum(out2 + value * value, np.finfo(p.dtype).tiny))
         return np.where((out2 > 0) & (value >= 0), far, value), None
     if method == "trilinear":
-        dzy = dz[0::2] + wy * (dz[1::2] - dz[0::2])
-        rows = np.stack((cz[0::2] + wy * dy, dy, dzy))         # (3, 2, N): value, d/dy, d/dz over x
+        rows = np.empty((3, 2, p.shape[0]), dtype=p.dtype)     # value, d/dy, d/dz over x (np.stack's
+        np.add(cz[0::2], wy * dy, out=rows[0])                 # Python costs more than a small lookup's
+        rows[1] = dy                                           # arithmetic)
+        np.add(dz[0::2], wy * (dz[1::2] - dz[0::2]), out=rows[2])
         x0 = rows[:, 0]
         dx = rows[:, 1] - x0
         along = x0 + wx * dx
@@ -680,7 +682,7 @@ class SDF:
                   gradient: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``query`` without autograd on the CPU, through ``_interpolate_np`` (``_interpolate_sliced``)."""
         lead, dtype = points.shape[:-1], points.dtype
-        pts = points.detach().reshape(-1, 3).numpy()
+        pts = (points.detach() if points.requires_grad else points).numpy().reshape(-1, 3)
         need26 = method == "gradmean26"
         dists, grads = [], []
         if self.static is not None:
