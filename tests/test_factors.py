@@ -233,14 +233,14 @@ def test_lower_band_from_the_terms_is_the_blocks_band_to_the_bit(terms):
     """``NormalEquations.lower_band`` (the priors' band plus each term, for the iterations
     without autograd) equals ``blocktri.lower_band`` of ``assemble``'s blocks in its
     interleaved order exactly, for a subset of the priors too, with only the diagonals that can
-    be nonzero (the GP prior's n + 2, all 2n with pair terms); the priors' band is not changed."""
+    be nonzero (the GP prior's n + 2, all 2n with pair terms); the priors' bands are not changed."""
     gen = torch.Generator().manual_seed(3)
     b, t, n = 3, 6, 2 * DOF
     phi, qinv = gp_matrices(0.2, torch.tensor([1.0, 0.5, 2.0]))
     pri = priors(phi.expand(b, n, n), qinv.expand(b, n, n), t, torch.randn(b, 2, n, generator=gen),
                  torch.rand(b, 2, n, generator=gen) * 1e3)
     for p, bb in ((pri, b), (pri.subset(torch.tensor([2, 0])), 2)):
-        before = p.band.clone()
+        before = p.bands.clone()
         theta = torch.randn(bb, t, n, generator=gen)
         ne = NormalEquations(bb, t, DOF, theta)
         ne.add_priors(theta, p)
@@ -263,4 +263,4 @@ def test_lower_band_from_the_terms_is_the_blocks_band_to_the_bit(terms):
         assert w == (2 * n if "pair" in terms else n + 2)
         assert torch.equal(band, full[..., :w]) and not full[..., w:].any()
         assert torch.equal(ne.gradient(), g)
-        assert torch.equal(p.band, before)
+        assert torch.equal(p.bands, before)

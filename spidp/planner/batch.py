@@ -270,15 +270,18 @@ def sdf_query(sdf, points: Tensor, poses: dict | None, cfg: PlannerConfig,
 
 
 def subset(batch: Batch, keep: list[int]) -> Batch:
-    """The problems ``keep`` (positions in ``batch``) as a batch of their own."""
+    """The problems ``keep`` (positions in ``batch``) as a batch of their own (``index_select``:
+    about half the time of indexing with a tensor, ~25 times per batch)."""
     k = torch.tensor(keep, device=batch.start.device)
     pos = {old: new for new, old in enumerate(keep)}
     groups = [(sdf, poses, [pos[m] for m in members if m in pos]) for sdf, poses, members in batch.sdf_groups]
-    return Batch([batch.idx[i] for i in keep], batch.t, batch.start[k], batch.goal_q[k], batch.has_goal_q[k],
-                  batch.goal_pose[k], batch.has_pose[k], batch.demo[k], batch.has_demo[k], batch.phi[k],
-                  batch.qinv[k], batch.dt[k], [g for g in groups if g[2]], batch.has_sdf[k], batch.attachment,
-                  batch.moving, batch.init[k], sphere_layout=batch.sphere_layout, hom=batch.hom, place=batch.place,
-                  joint_mask=batch.joint_mask, lever=batch.lever, warm=batch.warm[k], inputs=batch.inputs,
+    at = lambda x: x.index_select(0, k)  # noqa: E731
+    return Batch([batch.idx[i] for i in keep], batch.t, at(batch.start), at(batch.goal_q), at(batch.has_goal_q),
+                  at(batch.goal_pose), at(batch.has_pose), at(batch.demo), at(batch.has_demo), at(batch.phi),
+                  at(batch.qinv), at(batch.dt), [g for g in groups if g[2]], at(batch.has_sdf), batch.attachment,
+                  batch.moving, at(batch.init), sphere_layout=batch.sphere_layout, hom=batch.hom, place=batch.place,
+                  joint_mask=batch.joint_mask, lever=batch.lever, warm=at(batch.warm), inputs=batch.inputs,
                   priors=batch.priors.subset(k),
-                  limits=batch.limits, watched=batch.watched[k], any_pose=bool(batch.has_pose[k].any()),
-                  any_demo=bool(batch.has_demo[k].any()))
+                  limits=batch.limits, watched=at(batch.watched),
+                  any_pose=batch.any_pose and bool(batch.has_pose[k].any()),
+                  any_demo=batch.any_demo and bool(batch.has_demo[k].any()))

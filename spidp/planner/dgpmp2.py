@@ -198,9 +198,10 @@ def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, phase: int,
         if not keep:
             return tuple(out)
         rows = torch.tensor(keep, device=dev)
-        theta, live = theta[rows], live[rows]
+        theta, live = theta.index_select(0, rows), live.index_select(0, rows)
         stop.keep(keep)
-        prior = Support(*(x[rows] if x is not None else None for x in prior)) if prior is not None else None
+        prior = Support(*(x.index_select(0, rows) if x is not None else None for x in prior)) \
+            if prior is not None else None
         sub = subset(sub, keep)
         off = None if phase > 0 else off[rows]
     now = (theta, *stop.outputs())

@@ -332,7 +332,8 @@ class Priors:
     target: Tensor   # (B, 2, n) the targets of x_0 and x_{T-1}
     weight: Tensor   # (B, 2, n) their inverse variances
     ends: Tensor     # (T, 2) 0/1: places rows 0 and 1 of a (B, 2, n) term at waypoints 0 and T-1
-    band: Tensor     # (B, T, n, 2n) dd and l as ``blocktri.lower_band`` lays them out, interleaved (``ordered``)
+    bands: Tensor    # (B, 3, n, 2n) the band rows (``blocktri.lower_band``'s, interleaved: ``ordered``) of the
+    # three kinds of waypoint, as ``kinds``; ``NormalEquations.lower_band`` spreads them over the waypoints
     width: int       # 1 + the band's last diagonal with a nonzero entry
 
     @property
@@ -347,8 +348,9 @@ class Priors:
         return self.coupling[:, None].expand(b, self.ends.shape[0] - 1, n, n).contiguous()
 
     def subset(self, k: Tensor) -> "Priors":
-        return Priors(*(x[k] for x in (self.kinds, self.coupling, self.phi_t, self.qinv, self.target, self.weight)),
-                      self.ends, self.band[k], self.width)
+        return Priors(*(x.index_select(0, k) for x in (self.kinds, self.coupling, self.phi_t, self.qinv, self.target,
+                                                        self.weight)),
+                      self.ends, self.bands.index_select(0, k), self.width)
 
 
 def _per_waypoint(kinds: Tensor, t: int) -> Tensor:
@@ -372,12 +374,12 @@ def priors(phi: Tensor, qinv: Tensor, t: int, target: Tensor, weight: Tensor) ->
     three = lower_band(*ordered(kinds, coupling[:, None].expand(b, 2, n, n))).reshape(b, 3, n, 2 * n)
     used = three.detach().flatten(0, 2).abs().amax(0).nonzero()     # the diagonals with a nonzero entry
     width = int(used.max()) + 1 if used.numel() else 1
-    return Priors(kinds, coupling, phi.mT.contiguous(), qinv, target, weight, ends, _per_waypoint(three, t), width)
+    return Priors(kinds, coupling, phi.mT.contiguous(), qinv, target, weight, ends, three, width)
 
 
 def ordered(dd: Tensor, l: Tensor) -> tuple[Tensor, Tensor]:
     """The blocks with each waypoint's variables in ``blocktri.interleaved`` order, the order of
-    ``NormalEquations.lower_band`` (and of ``Priors.band``)."""
+    ``NormalEquations.lower_band`` (and of ``Priors.bands``)."""
     o = torch.as_tensor(interleaved(dd.shape[-1]), device=dd.device)
     return dd.index_select(-2, o).index_select(-1, o), l.index_select(-2, o).index_select(-1, o)
 
@@ -596,7 +598,8 @@ class NormalEquations:
     def lower_band(self) -> np.ndarray:
         """D and L of ``assemble`` with each waypoint's variables in ``band_order``, as
         ``blocktri.lower_band`` lays them out, (B, T n, w), a new array, made without the blocks:
-        the priors' band (made once per plan) plus this iterate's terms, each entry summed in
+        the priors' band (its three kinds of waypoint made once per plan, spread over the
+        waypoints here) plus this iterate's terms, each entry summed in
         ``assemble``'s order, so the numbers are those of the ordered blocks to the bit. For
         factors without autograd on the CPU (``blocktri.factor_band``): three numpy additions
         where the blocks and their band took ~20 torch calls (the band copy of a batch of 16
@@ -610,7 +613,10 @@ class NormalEquations:
             return lower_band(*ordered(dd.detach(), l.detach())).numpy()
         paired = isinstance(self.pair, Tensor)
         w = 2 * n if paired else max(self.priors.width, 2 * d - 1)   # a q block reaches diagonal 2 (d - 1)
-        ab = np.array(constant(self.priors.band).numpy()[..., :w]).reshape(b, t, n * w)   # a copy, also at w = 2n
+        three = constant(self.priors.bands).numpy()[..., :w]
+        ab = np.empty((b, t, n, w), dtype=three.dtype)
+        ab[:, 0], ab[:, 1:-1], ab[:, -1] = three[:, 0], three[:, 1:2], three[:, 2]
+        ab = ab.reshape(b, t, n * w)
         slots = _band_slots(d, w)
         if isinstance(self.dq, Tensor):
             ab[..., slots[0]] += constant(self.dq).numpy().reshape(b, t, d * d)[..., slots[1]]
