@@ -230,11 +230,15 @@ def _sphere_clearance(robot, batch: Batch, q: Tensor, cfg: PlannerConfig) -> tup
     """SDF distance minus radius (B, T', S) for q (B, T', dof); +inf where a problem has no SDF."""
     idx, _, radii = batch.sphere_layout
     centers = place(robot.fk(q), batch.place)     # Robot.spheres with the batch's layout
-    dist = torch.full(centers.shape[:-1], math.inf, dtype=q.dtype, device=q.device)
-    for sdf, poses, members in batch.sdf_groups:
-        m = torch.tensor(members, device=q.device)
-        dd, _ = sdf_query(sdf, centers[m], poses, cfg, gradient=False)
-        dist = dist.index_copy(0, m, dd)
+    groups = batch.sdf_groups
+    if len(groups) == 1 and len(groups[0][2]) == q.shape[0]:   # one scene for every problem
+        dist = sdf_query(groups[0][0], centers, groups[0][1], cfg, gradient=False)[0]
+    else:
+        dist = torch.full(centers.shape[:-1], math.inf, dtype=q.dtype, device=q.device)
+        for sdf, poses, members in groups:
+            m = torch.tensor(members, device=q.device)
+            dd, _ = sdf_query(sdf, centers[m], poses, cfg, gradient=False)
+            dist = dist.index_copy(0, m, dd)
     return torch.where(batch.moving > 0, dist - radii, math.inf), radii
 
 

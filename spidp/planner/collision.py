@@ -249,7 +249,7 @@ def lowered(batch: Batch, theta: Tensor, ref: Support) -> Tensor:
     """The waypoint clearances (B, T, S) of ``ref`` lowered by how far the step from ``ref.q`` to
     ``theta`` can have moved each sphere (``_choose_states``)."""
     step = (theta[..., :theta.shape[-1] // 2] - ref.q).abs()
-    return ref.gap - LIPSCHITZ * (step @ batch.lever.mT) if bool(step.any()) else ref.gap
+    return ref.gap - LIPSCHITZ * (step @ batch.lever.mT)   # ref.gap itself where theta is ref.q (0 subtracted)
 
 
 @torch.no_grad()
