@@ -353,6 +353,21 @@ def test_axes_without_autograd_are_the_traced_numbers():
     assert all(x.is_contiguous() for x in (z, o, z_t, o_t, centres))
 
 
+@pytest.mark.parametrize("grad", [False, True])
+def test_fk_axes_are_fk_and_its_axes(grad):
+    """``Robot.fk_axes`` (the numpy path copies the axes and origins out of its own rows) gives
+    ``fk`` and ``_axes_origins`` of its frames to the last bit, contiguous, any leading shape,
+    with autograd too."""
+    robot = Robot.ur5()
+    q = 3.0 * torch.randn(2, 5, 6, generator=torch.Generator().manual_seed(3), dtype=D).requires_grad_(grad)
+    frames, z, o = robot.fk_axes(q)
+    ref = robot.fk(q)
+    z_ref, o_ref = robot._axes_origins(ref)
+    assert frames.requires_grad == grad and z.requires_grad == grad
+    assert torch.equal(frames, ref) and torch.equal(z, z_ref) and torch.equal(o, o_ref)
+    assert z.shape == o.shape == (2, 5, 6, 3) and z.is_contiguous() and o.is_contiguous()
+
+
 def test_axis_column_only_where_every_joint_turns_about_one_unit_vector():
     eye = torch.eye(4, dtype=D).expand(2, 4, 4)
     chain = lambda *axes: _FusedChain(eye, torch.tensor(axes, dtype=D), torch.eye(4, dtype=D), {}, {})  # noqa: E731

@@ -72,8 +72,7 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
     dev = theta.device
     idx = batch.sphere_layout[0]
     parts = ([q.flatten(0, 1)] if q is not None else []) + ([interp.q(theta)] if interp is not None else [])
-    every = robot.fk(torch.cat(parts) if len(parts) > 1 else parts[0])
-    z_all, o_all = robot._axes_origins(every)
+    every, z_all, o_all = robot.fk_axes(torch.cat(parts) if len(parts) > 1 else parts[0])
     n_sup = b * t if q is not None else 0
     frames = sup = pair = picked = None
     points, owners = [], []

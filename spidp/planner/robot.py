@@ -606,13 +606,26 @@ class Robot:
         return consts
 
     def _fk_numpy(self, q: Tensor) -> Tensor:
+        """``fk`` in numpy (``_fk_rows``), as (..., dof+1, 4, 4)."""
+        return self._fk_frames(self._fk_rows(q), q)
+
+    def _fk_frames(self, rows: np.ndarray, q: Tensor) -> Tensor:
+        """``fk``'s frames (..., dof+1, 4, 4) from ``_fk_rows``' rows, in one transposing copy."""
+        dof, n = self.dof, rows.shape[-1]
+        out = np.empty((n, dof + 1, 4, 4), dtype=rows.dtype)
+        out[:, :, 3] = _LAST_ROW
+        np.copyto(out[:, :, :3], rows.transpose(3, 0, 1, 2))
+        out = torch.from_numpy(out)
+        return out if q.dim() == 2 else out.reshape(*q.shape[:-1], dof + 1, 4, 4)
+
+    def _fk_rows(self, q: Tensor) -> np.ndarray:
         """``fk`` in numpy, for configurations without autograd on the CPU: the products of
         ``_chain_frames`` (in the same order: the same frames to the last bit here) in a transposed
         layout, every matrix entry a row of the N configurations, so each product along the chain
         is one einsum over contiguous rows (numpy's stacked 4x4 matmul makes a BLAS call per
-        matrix, ~140 ns each); one transposing copy at the end gives ``fk``'s (..., dof+1, 4, 4).
-        Against those matmuls: 0.6x the time at 256 configurations, 0.9x at 64, 1.2x at 16 (an
-        einsum's call costs more than a tiny matmul's)."""
+        matrix, ~140 ns each): rows 0-2 of every frame, (dof+1, 3, 4, N). Against
+        those matmuls: 0.6x the time at 256 configurations, 0.9x at 64, 1.2x at 16 (an einsum's
+        call costs more than a tiny matmul's)."""
         self._kinematics(q)
         basis_t, end_t = self._kin_cache[(q.dtype, q.device, "numpy")]
         dof = self.dof
@@ -631,11 +644,24 @@ class Robot:
         for j in range(1, dof):
             np.einsum("rkn,kcn->rcn", frames[j - 1], local[j], out=frames[j])
         np.matmul(end_t, frames[dof - 1], out=frames[dof])
-        out = np.empty((n, dof + 1, 4, 4), dtype=basis_t.dtype)
-        out[:, :, 3] = _LAST_ROW
-        np.copyto(out[:, :, :3], frames.transpose(3, 0, 1, 2))
-        out = torch.from_numpy(out)
-        return out if q.dim() == 2 else out.reshape(*q.shape[:-1], dof + 1, 4, 4)
+        return frames
+
+    def _numpy_fk(self, q: Tensor) -> bool:
+        """Whether ``fk`` of ``q`` runs in numpy (``_fk_rows``)."""
+        return q.device.type == "cpu" and q.dtype in (torch.float64, torch.float32) and not (
+            torch.is_grad_enabled() and q.requires_grad) and self.tcp_offset.device.type == "cpu" \
+            and not self.tcp_offset.requires_grad
+
+    def fk_axes(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``fk(q)`` and its frames' ``_axes_origins``: where FK runs in numpy, the axes and origins
+        are copied out of its rows (two strided torch copies fewer, the same numbers)."""
+        if self._fused.axis_column is None or not self._numpy_fk(q):
+            frames = self.fk(q)
+            return (frames, *self._axes_origins(frames))
+        rows = self._fk_rows(q)
+        lead = q.shape[:-1] + (self.dof, 3)
+        z, o = (np.ascontiguousarray(rows[:-1, :, k].transpose(2, 0, 1)) for k in (self._fused.axis_column, 3))
+        return self._fk_frames(rows, q), torch.from_numpy(z).reshape(lead), torch.from_numpy(o).reshape(lead)
 
     def fk(self, q: Tensor) -> Tensor:
         """Joint frames (after each joint's rotation) and the TCP last: (..., dof) -> (..., dof+1, 4, 4).
@@ -645,9 +671,7 @@ class Robot:
         differentiated in q by ``_ChainFrames``, which saves only q for its backward."""
         if q.shape[-1] != self.dof:
             raise ValueError(f"expected {self.dof} joint values, got shape {tuple(q.shape)}")
-        if q.device.type == "cpu" and q.dtype in (torch.float64, torch.float32) and not (
-                torch.is_grad_enabled() and q.requires_grad) and self.tcp_offset.device.type == "cpu" \
-                and not self.tcp_offset.requires_grad:
+        if self._numpy_fk(q):
             return self._fk_numpy(q)
         basis, end, _ = self._kinematics(q)
         flat = q.reshape(-1, self.dof)
