@@ -89,17 +89,19 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
         else:
             at = near.flatten().nonzero().flatten()
             if dense is not None:
-                flat = dense.reshape(-1, 3)[at]
+                flat = dense.reshape(-1, 3).index_select(0, at)
             else:   # the picked pairs only
                 sphere = at % s
-                flat = _on_own_frames(every[:n_sup][at // s, idx[sphere]], batch.hom[sphere])
+                flat = _on_own_frames(_frames_of(every[:n_sup], at // s, idx.index_select(0, sphere)),
+                                      batch.hom.index_select(0, sphere))
             picked = (at, flat)
             owner = lambda: at // (t * s)                                    # noqa: E731
         points.append(flat)
         owners.append(owner)
     if interp is not None:
         # each pair's sphere placed by its own frame (a pair's sphere always moves: frame >= 0)
-        centre = _on_own_frames(every[n_sup:][interp.state, idx[interp.sphere]], batch.hom[interp.sphere])
+        centre = _on_own_frames(_frames_of(every[n_sup:], interp.state, idx.index_select(0, interp.sphere)),
+                                batch.hom.index_select(0, interp.sphere))
         pair = [z_all[n_sup:], o_all[n_sup:], centre]
         points.append(centre)
         owners.append(lambda: interp.prob[interp.state])
@@ -122,13 +124,19 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
         shape = (b, t, idx.shape[0])
         if picked is not None:
             # index_put: autograd keeps only the indices (index_copy keeps the source too)
-            dist_s = dist_s.new_full((b * t * shape[2],), 1e3).index_put((picked[0],), dist_s)
-            grad_s = grad_s.new_zeros(b * t * shape[2], 3).index_put((picked[0],), grad_s) if gradient else None
+            dist_s = dist_s.new_full((b * t * shape[2],), 1e3).index_copy(0, picked[0], dist_s)
+            grad_s = grad_s.new_zeros(b * t * shape[2], 3).index_copy(0, picked[0], grad_s) if gradient else None
         sup += [dist_s.reshape(shape), grad_s.reshape(shape + (3,)) if gradient else None, picked]
     if pair is not None:
         n = centre.shape[0]
         pair += [dist[-n:], grad[-n:] if gradient else None]
     return frames, sup, pair
+
+
+def _frames_of(frames: Tensor, state: Tensor, frame: Tensor) -> Tensor:
+    """``frames[state, frame]`` (K, 4, 4) of ``frames`` (N, F, 4, 4), as one ``index_select`` of
+    the flattened frames (at a batch of 16's ~5000 pairs 0.6x the time of the two-index gather)."""
+    return frames.reshape(-1, 4, 4).index_select(0, state * frames.shape[1] + frame)
 
 
 def _on_own_frames(frames: Tensor, hom: Tensor) -> Tensor:
@@ -190,7 +198,8 @@ def _dense_normal(batch: Batch, z: Tensor, o: Tensor, centers: Tensor, grad: Ten
     if rows.numel() == b * t:
         return collision_normal(grad, centers, z, o, batch.joint_mask, sw * on.to(hc.dtype), sw * hc)
     jtj, jth = collision_normal(*(x.flatten(0, 1).index_select(0, rows) for x in (grad, centers, z, o)),
-                                batch.joint_mask, sw * on.flatten(0, 1)[rows].to(hc.dtype), sw * hc.flatten(0, 1)[rows])
+                                batch.joint_mask, sw * on.flatten(0, 1).index_select(0, rows).to(hc.dtype),
+                                sw * hc.flatten(0, 1).index_select(0, rows))
     d = z.shape[-2]
     return (jtj.new_zeros(b * t, d, d).index_copy(0, rows, jtj).reshape(b, t, d, d),
             jth.new_zeros(b * t, d).index_copy(0, rows, jth).reshape(b, t, d))
@@ -206,15 +215,16 @@ def _active_normal(batch: Batch, z: Tensor, o: Tensor, centers: Tensor | None, p
     if act.numel() == 0:
         return None, None
     if centers is not None:
-        c = centers.reshape(-1, 3)[act]
+        c = centers.reshape(-1, 3).index_select(0, act)
     else:                               # an active hinge was looked up: act is within picked
-        c = picked[1][torch.searchsorted(picked[0], act)]
+        c = picked[1].index_select(0, torch.searchsorted(picked[0], act))
     d = z.shape[-2]
-    h = hc.flatten()[act]
-    owners, jtj, jth = _pair_normal(grad.reshape(-1, 3)[act], c, torch.full_like(h, sw), h,
-                                    batch.joint_mask[act % s], act // s, z.reshape(-1, d, 3), o.reshape(-1, d, 3))
-    full = jtj.new_zeros(b * t, d, d).index_put((owners,), jtj).reshape(b, t, d, d)
-    return full, jth.new_zeros(b * t, d).index_put((owners,), jth).reshape(b, t, d)
+    h = hc.flatten().index_select(0, act)
+    owners, jtj, jth = _pair_normal(grad.reshape(-1, 3).index_select(0, act), c, torch.full_like(h, sw), h,
+                                    batch.joint_mask.index_select(0, act % s), act // s, z.reshape(-1, d, 3),
+                                    o.reshape(-1, d, 3))
+    full = jtj.new_zeros(b * t, d, d).index_copy(0, owners, jtj).reshape(b, t, d, d)
+    return full, jth.new_zeros(b * t, d).index_copy(0, owners, jth).reshape(b, t, d)
 
 
 def _axis_distances(c: Tensor, z: Tensor, o: Tensor) -> Tensor:
@@ -355,9 +365,13 @@ def _travel(batch: Batch, theta: Tensor, ref: Support, turn: Tensor,
         c, z, o, mask, r, st = ref.centers, ref.z, ref.o, batch.joint_mask, batch.lever, step[..., None, :]
     else:   # both ends of each picked interval: (2K, 1, ...), a sphere dim of one
         pb, pi, ps = pick
-        pbb, at, pss = pb.repeat(2), torch.cat((pi, pi + 1)), ps.repeat(2)
-        c, z, o = ref.centers[pbb, at, pss][:, None], ref.z[pbb, at], ref.o[pbb, at]
-        mask, r, st = batch.joint_mask[pss][:, None], batch.lever[pss][:, None], step[pbb, at][:, None]
+        t, s = theta.shape[1], ref.gap.shape[-1]
+        pbb, pss = pb.repeat(2), ps.repeat(2)
+        at = pbb * t + torch.cat((pi, pi + 1))         # flat (problem, waypoint) indices: index_select
+        c = ref.centers.reshape(-1, 3).index_select(0, at * s + pss)[:, None]
+        z, o = (x.reshape(-1, d, 3).index_select(0, at) for x in (ref.z, ref.o))
+        mask, r = (x.index_select(0, pss)[:, None] for x in (batch.joint_mask, batch.lever))
+        st = step.reshape(-1, d).index_select(0, at)[:, None]
     lever = _axis_distances(c, z, o) * mask
     if bool(step.any()):
         lever = lever + _after(r * st)
@@ -365,7 +379,8 @@ def _travel(batch: Batch, theta: Tensor, ref: Support, turn: Tensor,
         lo, hi, r, v = lever[:, :-1], lever[:, 1:], batch.lever, turn[..., None, :]
     else:
         k = pb.shape[0]
-        lo, hi, r, v = lever[:k], lever[k:], batch.lever[ps][:, None], turn[pb, pi][:, None]
+        lo, hi = lever[:k], lever[k:]
+        r, v = batch.lever.index_select(0, ps)[:, None], turn.reshape(-1, d).index_select(0, pb * (t - 1) + pi)[:, None]
     lever = torch.minimum(torch.minimum(lo, hi) + _after(r * v), r)
     travel = (lever @ v.mT)[..., 0]
     return travel if pick is None else travel[:, 0]
@@ -428,7 +443,8 @@ def _pair_normal(g: Tensor, c: Tensor, sw: Tensor, h: Tensor, mask: Tensor, owne
     # the pairs' operands in one (owners, width, 8 + dof) layout: g, c, sqrt(w), sqrt(w) h, mask
     rows = torch.cat((g, c, sw[:, None], (sw * h)[:, None], mask), -1)
     lay = rows.new_zeros(owners.shape[0], int(counts.max()), 8 + d).index_put((row, slot), rows)
-    jtj, jth = collision_normal(lay[..., :3], lay[..., 3:6], z[owners], o[owners], lay[..., 8:], lay[..., 6], lay[..., 7])
+    jtj, jth = collision_normal(lay[..., :3], lay[..., 3:6], z.index_select(0, owners), o.index_select(0, owners),
+                                lay[..., 8:], lay[..., 6], lay[..., 7])
     return owners, jtj, jth
 
 
