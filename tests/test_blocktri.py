@@ -65,7 +65,7 @@ def test_band_factor_in_interleaved_order(width):
     (q_1, qd_1, ...), all 2N diagonals or only the N + 2 that the joint-by-joint coupling fills:
     the dense solution, in the variables' own order."""
     d, l, rhs = gp_like_system(4)
-    o = torch.as_tensor(interleaved(N))
+    o = torch.tensor(interleaved(N))
     band = lower_band(d[..., o, :][..., o], l[..., o, :][..., o])
     assert not band[..., N + 2:].any() and band[..., N + 1].any()
     keep = 2 * N if width == "all" else N + 2

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 import torch
@@ -135,7 +136,7 @@ def _band_factor(band: Callable[[], np.ndarray], b: int, dtype: torch.dtype, lam
         ab[0] += per if mode == "identity" else per * ab[0]
     c, info = pbtrf(ab, lower=1, overwrite_ab=1)
     if info == 0 and np.isfinite(c.sum()):
-        return c, torch.tensor(lam, dtype=dtype)
+        return c, torch.from_numpy(np.array(lam, dtype=_LAPACK_DTYPES[dtype]))   # (torch.tensor of a list: 3x)
     full = band()                              # (B, N, kd + 1)
     finite = bool(np.isfinite(full).all())     # then a factor without error is finite too
     out: list[np.ndarray] = []
@@ -172,14 +173,17 @@ def band_default(like: Tensor) -> bool:
     return like.device.type == "cpu" and like.dtype in _LAPACK_DTYPES
 
 
+@cache
 def interleaved(n: int) -> np.ndarray:
     """A waypoint's n = 2 dof variables [q, qd] in the order q_1, qd_1, q_2, qd_2, ...: entry i
     is the variable at position i. The GP prior couples neighbouring waypoints joint by joint, so
     in this order the planner's half-bandwidth is n + 1 where it is 2n - 1 in the given one (a
     joint's q and qd 1 apart instead of dof), until factors on interpolated states couple all of
-    both waypoints."""
+    both waypoints. Made once per n and read-only (two uses per iteration took ~30 us)."""
     d = n // 2
-    return np.stack((np.arange(d), d + np.arange(d)), 1).reshape(-1)
+    order = np.stack((np.arange(d), d + np.arange(d)), 1).reshape(-1)
+    order.setflags(write=False)
+    return order
 
 
 def factor_band(band: Callable[[], np.ndarray], shape: tuple[int, int, int], dtype: torch.dtype,

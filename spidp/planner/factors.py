@@ -380,7 +380,7 @@ def priors(phi: Tensor, qinv: Tensor, t: int, target: Tensor, weight: Tensor) ->
 def ordered(dd: Tensor, l: Tensor) -> tuple[Tensor, Tensor]:
     """The blocks with each waypoint's variables in ``blocktri.interleaved`` order, the order of
     ``NormalEquations.lower_band`` (and of ``Priors.bands``)."""
-    o = torch.as_tensor(interleaved(dd.shape[-1]), device=dd.device)
+    o = torch.tensor(interleaved(dd.shape[-1]), device=dd.device)
     return dd.index_select(-2, o).index_select(-1, o), l.index_select(-2, o).index_select(-1, o)
 
 
