@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -52,7 +53,7 @@ class HostStopping:
         self.active = [True] * b
 
     def rate(self) -> Tensor:
-        return torch.tensor(self.r, dtype=self.like.dtype, device=self.like.device)
+        return torch.from_numpy(np.array(self.r))   # float64 on the CPU (``stopping``); torch.tensor of a list: 3x
 
     def update(self, j: int, cost: Tensor, coll: Tensor, clear: Tensor, full: Tensor) -> None:
         cfg = self.cfg
