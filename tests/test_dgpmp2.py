@@ -486,3 +486,22 @@ def test_no_grad_plans_leave_no_inference_tensors_behind(tmp_path):
         q_used, g_used = grads(*used, mode)
         q_new, g_new = grads(*objects(), mode)
         assert torch.equal(q_used, q_new) and torch.equal(g_used, g_new), mode
+
+
+def test_helpers_without_grad_record_nothing_and_skip_the_context_in_inference_mode():
+    """``modes.without_grad``: under grad mode the helper runs in no-grad mode (its results hold
+    no graph); in inference mode (the planner's iterations) it runs as it is; the undecorated
+    function stays reachable (``__wrapped__``)."""
+    from spidp.planner.modes import without_grad
+    seen = []
+
+    @without_grad
+    def double(x):
+        seen.append(torch.is_grad_enabled())
+        return 2 * x
+
+    x = torch.ones(3, requires_grad=True)
+    assert not double(x).requires_grad and seen == [False]
+    with torch.inference_mode():
+        assert torch.equal(double(torch.ones(3)), torch.full((3,), 2.0)) and seen == [False, False]
+    assert double.__wrapped__(x).requires_grad

@@ -11,6 +11,7 @@ from torch import Tensor
 
 from .batch import Batch, sdf_query, subset
 from .factors import NormalEquations, collision_normal, constant, gp_interpolation, gp_speed_bound, per_problem
+from .modes import without_grad
 from .problem import PlannerConfig
 from .robot import place
 
@@ -253,7 +254,7 @@ def _after(x: Tensor) -> Tensor:
     return x @ later
 
 
-@torch.no_grad()
+@without_grad
 def lowered(batch: Batch, theta: Tensor, ref: Support) -> Tensor:
     """The waypoint clearances (B, T, S) of ``ref`` lowered by how far the step from ``ref.q`` to
     ``theta`` can have moved each sphere (``_choose_states``)."""
@@ -261,7 +262,7 @@ def lowered(batch: Batch, theta: Tensor, ref: Support) -> Tensor:
     return ref.gap - LIPSCHITZ * (step @ batch.lever.mT)   # ref.gap itself where theta is ref.q (0 subtracted)
 
 
-@torch.no_grad()
+@without_grad
 def states_for(batch: Batch, theta: Tensor, gap: Tensor, ref: Support, cfg: PlannerConfig,
                 on: Tensor | None = None) -> tuple[Interp | None, Tensor]:
     """``_choose_states`` for the problems ``on`` (B,) only (None: all; the others get no states
@@ -289,7 +290,7 @@ def states_for(batch: Batch, theta: Tensor, gap: Tensor, ref: Support, cfg: Plan
 _TIE = 1e-9
 
 
-@torch.no_grad()
+@without_grad
 def _choose_states(batch: Batch, theta: Tensor, gap: Tensor, ref: Support,
                    cfg: PlannerConfig) -> tuple[Interp | None, Tensor]:
     """The interpolated states and (state, sphere) pairs for ``theta`` and the spacing (B,), from
@@ -448,7 +449,7 @@ def _pair_normal(g: Tensor, c: Tensor, sw: Tensor, h: Tensor, mask: Tensor, owne
     return owners, jtj, jth
 
 
-@torch.no_grad()
+@without_grad
 def interp_check(robot, batch: Batch, theta: Tensor, ref: Support, cfg: PlannerConfig,
                   which: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """The interpolated collision factors at ``theta`` for the problems ``which`` (None: all),

@@ -28,6 +28,7 @@ from .linearize import linearize
 from .nested import map_tensors
 from .problem import PlannerConfig, PlanResult
 from .stopping import stopping
+from .modes import without_grad
 from .threads import cpu_threads
 
 __all__ = ["plan"]
@@ -152,7 +153,7 @@ def _merge(acc: Support | None, rows: Tensor, sup: Support | None, b: int) -> Su
     return Support(*(a.index_copy(0, rows, x) for a, x in zip(acc, sup)))
 
 
-@torch.no_grad()
+@without_grad
 def _evaluate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig) -> _End:
     """All factors at ``theta`` with the waypoints looked up exactly, then the interpolated
     states (every problem's, chosen from those waypoints) checked without their normal equations."""
