@@ -488,10 +488,11 @@ def test_no_grad_plans_leave_no_inference_tensors_behind(tmp_path):
         assert torch.equal(q_used, q_new) and torch.equal(g_used, g_new), mode
 
 
-def test_helpers_without_grad_record_nothing_and_skip_the_context_in_inference_mode():
+def test_helpers_without_grad_record_nothing():
     """``modes.without_grad``: under grad mode the helper runs in no-grad mode (its results hold
     no graph); in inference mode (the planner's iterations) it runs as it is; the undecorated
-    function stays reachable (``__wrapped__``)."""
+    function stays reachable (``__wrapped__``). ``modes.no_grad_here`` does the same for a block,
+    and leaves grad mode as it found it."""
     from spidp.planner.modes import without_grad
     seen = []
 
@@ -505,3 +506,9 @@ def test_helpers_without_grad_record_nothing_and_skip_the_context_in_inference_m
     with torch.inference_mode():
         assert torch.equal(double(torch.ones(3)), torch.full((3,), 2.0)) and seen == [False, False]
     assert double.__wrapped__(x).requires_grad
+    from spidp.planner.modes import no_grad_here
+    with no_grad_here():
+        assert not (2 * x).requires_grad
+    with torch.no_grad(), no_grad_here():
+        assert not torch.is_grad_enabled()
+    assert torch.is_grad_enabled()

@@ -12,6 +12,7 @@ from spidp.lang.diagnostics import ConfigError, InfeasibleError
 from .checker import fixed_spheres
 from .demonstrations import as_poses, resample_poses
 from .factors import Priors, gp_matrices, priors
+from .modes import no_grad_here
 from .problem import PlannerConfig
 from .robot import IK_RETRY, homogeneous, place, placement
 from .sdf import SDF
@@ -245,7 +246,7 @@ def _sphere_clearance(robot, batch: Batch, q: Tensor, cfg: PlannerConfig) -> tup
 def _check_endpoints(robot, batch: Batch, cfg: PlannerConfig) -> None:
     if not batch.sdf_groups:
         return
-    with torch.no_grad():
+    with no_grad_here():
         both, _ = _sphere_clearance(robot, batch, torch.stack((batch.start, batch.goal_q), 1), cfg)
         worst = both.amin(-1).tolist()                                  # (B, 2) in one host read
     for k, which in ((k, w) for k, row in enumerate(worst) for w in (0, 1) if row[w] < 0):

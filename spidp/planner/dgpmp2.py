@@ -28,7 +28,7 @@ from .linearize import linearize
 from .nested import map_tensors
 from .problem import PlannerConfig, PlanResult
 from .stopping import stopping
-from .modes import without_grad
+from .modes import no_grad_here, without_grad
 from .threads import cpu_threads
 
 __all__ = ["plan"]
@@ -187,7 +187,7 @@ def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, phase: int,
         ne, coll, clear, _, prior = linearize(robot, sub, theta, cfg, prior=prior, interp_on=off)
         x = _newton(ne, theta, cfg)
         theta = theta - stop.rate()[:, None, None] * x       # the step is -x
-        with torch.no_grad():
+        with no_grad_here():
             stop.update(j, ne.total_cost(), coll, clear, torch.linalg.vector_norm(x, math.inf, dim=(1, 2)))
         if (j + 1) % stop.check_every:
             continue
@@ -262,7 +262,7 @@ def _results(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, iters: Tens
              last_step: Tensor, costs: dict[str, Tensor], clearance: Tensor, spacing: Tensor) -> list[PlanResult]:
     """The plans, with the costs, clearances and spacings ``_evaluate`` gave where they ended."""
     d = theta.shape[-1] // 2
-    with torch.no_grad():
+    with no_grad_here():
         q_end = theta[:, -1, :d].detach()
         if batch.any_pose:
             pose = robot.tcp_pose(q_end)

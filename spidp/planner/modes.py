@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 
 import torch
 
-__all__ = ["without_grad"]
+__all__ = ["without_grad", "no_grad_here"]
 
 
 def without_grad(f: Callable) -> Callable:
@@ -20,3 +21,9 @@ def without_grad(f: Callable) -> Callable:
                 return f(*args, **kwargs)
         return f(*args, **kwargs)
     return run
+
+
+def no_grad_here() -> AbstractContextManager:
+    """``torch.no_grad()`` where grad mode is on, else a context that does nothing (as cheap as
+    ``without_grad``'s test, for a block inside the iterations)."""
+    return torch.no_grad() if torch.is_grad_enabled() else nullcontext()
