@@ -93,18 +93,20 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
             rows = which.nonzero().flatten()
             if rows.numel() == 0:
                 continue
-            sub = batch if rows.numel() == b else subset(batch, rows.tolist())
-            start = Support(*(x[rows] for x in ends)) if phase == 1 and ends is not None else None
-            th, it, why, step, cost = _iterate(robot, sub, theta[rows], cfg, phase, start)
-            theta, iters, reason, last_step = (theta.index_put((rows,), th), iters.index_add(0, rows, it),
-                                               reason.index_copy(0, rows, why), last_step.index_copy(0, rows, step))
+            whole = rows.numel() == b   # (a single plan's phases): the phase's results as they are
+            sub = batch if whole else subset(batch, rows.tolist())
+            start = (ends if whole else Support(*(x[rows] for x in ends))) if phase == 1 and ends is not None else None
+            th, it, why, step, cost = _iterate(robot, sub, theta if whole else theta[rows], cfg, phase, start)
+            theta = th if whole else theta.index_put((rows,), th)
+            iters = iters + it if whole else iters.index_add(0, rows, it)
+            reason, last_step = _put(reason, rows, why, whole), _put(last_step, rows, step, whole)
             th = th.detach()   # theta holds the graph; a restart below can then drop it
-            interp_on = interp_on.index_fill(0, rows, phase > 0)
+            interp_on = torch.full_like(interp_on, phase > 0) if whole else interp_on.index_fill(0, rows, phase > 0)
             end = _evaluate(robot, sub, th, cfg)   # the waypoints and the interpolated states
             for name, c in end.costs.items():
-                costs[name] = costs.get(name, c.new_zeros(b)).index_copy(0, rows, c)
-            clearance, spacing = clearance.index_copy(0, rows, end.clearance), spacing.index_copy(0, rows, end.spacing)
-            ends = _merge(ends, rows, end.support, b)
+                costs[name] = _put(costs.get(name, c.new_zeros(b)), rows, c, whole)
+            clearance, spacing = _put(clearance, rows, end.clearance, whole), _put(spacing, rows, end.spacing, whole)
+            ends = end.support if whole else _merge(ends, rows, end.support, b)
             if not two_phase or phase == 2 or not sub.sdf_groups:
                 continue
             if phase == 0:
@@ -142,6 +144,12 @@ class _End(NamedTuple):
     between: Tensor
     spacing: Tensor
     support: Support | None
+
+
+def _put(acc: Tensor, rows: Tensor, x: Tensor, whole: bool) -> Tensor:
+    """``acc`` (B, ...) with its rows ``rows`` replaced by ``x``; ``x`` itself where they are all
+    of them (``whole``: a single plan's phase, ~25 copies fewer)."""
+    return x if whole else acc.index_copy(0, rows, x)
 
 
 def _merge(acc: Support | None, rows: Tensor, sup: Support | None, b: int) -> Support | None:
