@@ -109,6 +109,29 @@ def test_limit_error_jacobian_only_for_violations():
     assert torch.allclose(torch.diag(jd), fd, atol=1e-8)
 
 
+def test_limit_factor_is_the_diagonal_factor_of_the_limit_error():
+    """``add_limit_factor`` (the linearization's limits: h = x - clamp(x), Jacobian diagonal
+    h != 0) adds the numbers ``add_diag_factor`` adds with ``limit_error``'s h and Jacobian,
+    bit for bit, and the same gradient in x."""
+    gen = torch.Generator().manual_seed(5)
+    b, t, n = 2, 5, 2 * DOF
+    lo, hi = -torch.rand(n, generator=gen), torch.rand(n, generator=gen)
+    x = 1.5 * torch.randn(b, t, n, generator=gen)
+    x[0, 1, :2] = hi[:2]                                  # on a limit: no violation there
+    mine, ref = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    a, r = NormalEquations(b, t, DOF, x), NormalEquations(b, t, DOF, x)
+    h = mine - torch.clamp(mine, lo, hi)
+    a.add_limit_factor("limits", h, 7.0)
+    hr, jd = limit_error(ref, lo, hi)
+    r.add_diag_factor("limits", hr, jd, 7.0)
+    assert 0 < int((jd > 0).sum()) < jd.numel()
+    assert torch.equal(h, hr) and torch.equal(a.diag, r.diag) and torch.equal(a.gdiag, r.gdiag)
+    assert torch.equal(a.costs["limits"], r.costs["limits"])
+    (g,) = torch.autograd.grad(a.gdiag.sum() + a.costs["limits"].sum(), mine)
+    (g_ref,) = torch.autograd.grad(r.gdiag.sum() + r.costs["limits"].sum(), ref)
+    assert torch.allclose(g, g_ref, rtol=1e-14, atol=0)
+
+
 def test_normal_equations_equal_autograd_hessian_for_linear_factors():
     """GP + start + goal + limits are linear (piecewise): GN system == exact Hessian/gradient."""
     torch.manual_seed(1)

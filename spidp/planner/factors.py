@@ -543,6 +543,15 @@ class NormalEquations:
             self.gdiag = _plus(self.gdiag, _pad_time(wj * h, self.t, at))
         self._cost(name, h, w)
 
+    def add_limit_factor(self, name: str, h: Tensor, w: float) -> None:
+        """``add_diag_factor`` of a limit violation h (B, T, n) (``limit_error``), whose Jacobian
+        diagonal is h != 0: with jd 0 or 1, w jd jd is w jd and w jd h is w h, the same numbers in
+        fewer calls."""
+        if self.normal:
+            self.diag = _plus(self.diag, w * (h != 0).to(h.dtype))
+            self.gdiag = _plus(self.gdiag, w * h)
+        self._cost(name, h, w)
+
     def assemble(self) -> tuple[Tensor, Tensor, Tensor]:
         """The block-tridiagonal system: D (B, T, n, n), L (B, T-1, n, n) and gradient g (B, T, n)."""
         return *self.blocks(), self.gradient()
