@@ -198,9 +198,9 @@ def _dense_normal(batch: Batch, z: Tensor, o: Tensor, centers: Tensor, grad: Ten
         return None, None
     if rows.numel() == b * t:
         return collision_normal(grad, centers, z, o, batch.joint_mask, sw * on.to(hc.dtype), sw * hc)
+    h = hc.flatten(0, 1).index_select(0, rows)
     jtj, jth = collision_normal(*(x.flatten(0, 1).index_select(0, rows) for x in (grad, centers, z, o)),
-                                batch.joint_mask, sw * on.flatten(0, 1).index_select(0, rows).to(hc.dtype),
-                                sw * hc.flatten(0, 1).index_select(0, rows))
+                                batch.joint_mask, sw * (h > 0).to(h.dtype), sw * h)
     d = z.shape[-2]
     return (jtj.new_zeros(b * t, d, d).index_copy(0, rows, jtj).reshape(b, t, d, d),
             jth.new_zeros(b * t, d).index_copy(0, rows, jth).reshape(b, t, d))

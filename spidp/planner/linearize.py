@@ -55,11 +55,11 @@ def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_resid
         ne.add_limit_factor("limits", h, 1.0 / cfg.sigma_limit**2)
     else:   # within every limit (a quarter of the bench's linearizations): the factor adds zeros, none are made
         ne.add_inactive("limits")
-    coll = theta.new_zeros(b)
-    clearance = theta.new_full((b,), math.inf)
     spacing = theta.new_zeros(b)
     frames = support = None
-    if batch.sdf_groups:
+    if not batch.sdf_groups:
+        coll, clearance = theta.new_zeros(b), theta.new_full((b,), math.inf)
+    else:
         interp = found = lower = near = None
         choose = interp_on is None or bool(interp_on.any())
         if prior is not None:
