@@ -194,7 +194,7 @@ def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, phase: int,
     for j in range(cfg.j_max):
         ne, coll, clear, _, prior = linearize(robot, sub, theta, cfg, prior=prior, interp_on=off)
         x = _newton(ne, theta, cfg)
-        theta = theta - stop.rate()[:, None, None] * x       # the step is -x
+        theta = theta - stop.scaled(x)       # the step is -x
         with no_grad_here():
             stop.update(j, ne.total_cost(), coll, clear, torch.linalg.vector_norm(x, math.inf, dim=(1, 2)))
         if (j + 1) % stop.check_every:

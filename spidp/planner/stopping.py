@@ -55,6 +55,10 @@ class HostStopping:
     def rate(self) -> Tensor:
         return torch.from_numpy(np.array(self.r))   # float64 on the CPU (``stopping``); torch.tensor of a list: 3x
 
+    def scaled(self, x: Tensor) -> Tensor:
+        """x (B, ...) times each problem's step rate; one problem's as a number (two calls fewer)."""
+        return self.r[0] * x if len(self.r) == 1 else self.rate().reshape((-1,) + (1,) * (x.dim() - 1)) * x
+
     def update(self, j: int, cost: Tensor, coll: Tensor, clear: Tensor, full: Tensor) -> None:
         cfg = self.cfg
         rows = torch.stack((cost, coll, clear, full)).tolist()
@@ -119,6 +123,10 @@ class TensorStopping:
 
     def rate(self) -> Tensor:
         return torch.where(self.active, self.r, torch.zeros_like(self.r))
+
+    def scaled(self, x: Tensor) -> Tensor:
+        """x (B, ...) times each problem's step rate (0 once it stopped)."""
+        return self.rate().reshape((-1,) + (1,) * (x.dim() - 1)) * x
 
     def update(self, j: int, cost: Tensor, coll: Tensor, clear: Tensor, full: Tensor) -> None:
         cfg, active = self.cfg, self.active
