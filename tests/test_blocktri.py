@@ -59,6 +59,33 @@ def gp_like_system(seed: int = 0):
     return d, l, torch.randn(B, T, N, 2, generator=g, dtype=torch.float64)
 
 
+def test_band_factor_by_widths_is_the_full_width_factor():
+    """``factor_band`` with per-problem ``widths`` (problems whose band ends early factored in
+    their own ``pbtrf`` at their width, their factor padded with zero diagonals) solves as the
+    full-width factor does and leaves the narrow problems' extra diagonals zero; the damping
+    retry still applies."""
+    d, l, rhs = gp_like_system(4)
+    o = torch.tensor(interleaved(N))
+    d[1], l[1] = random_system(5)[0][1], random_system(5)[1][1]     # problem 1 couples all of both waypoints
+    band = lower_band(d[..., o, :][..., o], l[..., o, :][..., o])
+    assert band[1, :, N + 2:].any() and not band[[0, 2], :, N + 2:].any()
+    make = lambda: band.contiguous().numpy().copy()  # noqa: E731
+    full = factor_band(make, (B, T, N), d.dtype, 0.0, order=interleaved(N))
+    grouped = factor_band(make, (B, T, N), d.dtype, 0.0, order=interleaved(N), widths=[N + 2, 2 * N, N + 2])
+    assert grouped.band.shape == full.band.shape
+    per = grouped.band.T.reshape(B, T * N, 2 * N)          # problem, column, diagonal
+    assert not per[[0, 2], :, N + 2:].any() and per[1, :, N + 2:].any()
+    x, ref = solve(grouped, rhs), solve(full, rhs)
+    assert torch.allclose(x, ref, rtol=1e-12, atol=1e-12)
+    dense = torch.linalg.solve(dense_from_blocks(d, l), rhs.reshape(B, T * N, 2)).reshape(B, T, N, 2)
+    assert torch.allclose(x, dense, atol=1e-10, rtol=1e-10)
+    bad = band.clone()
+    bad[2, :, 0] = -1.0                                   # not PD: the retry path damps problem 2
+    damped = factor_band(lambda: bad.contiguous().numpy().copy(), (B, T, N), d.dtype, 0.0, order=interleaved(N),
+                         widths=[N + 2, 2 * N, N + 2])
+    assert damped.damping[2] > 0 and damped.damping[0] == 0 == damped.damping[1]
+
+
 @pytest.mark.parametrize("width", ["all", "used"])
 def test_band_factor_in_interleaved_order(width):
     """``factor_band`` on the band of the blocks with each waypoint's variables interleaved

@@ -276,7 +276,7 @@ def test_lower_band_from_the_terms_is_the_blocks_band_to_the_bit(terms):
             ne.add_diag_factor("limits", h, jd, 7.0)
         if "pair" in terms:
             k = 5
-            interval = torch.randint(0, bb * (t - 1), (k,), generator=gen)
+            interval = torch.randint(0, (bb - 1) * (t - 1), (k,), generator=gen)   # none in the last problem
             ne.add_interval_normal("interp", torch.randn(k * 2, generator=gen), torch.ones(k * 2),
                                    (interval // (t - 1)).repeat_interleave(2), torch.randn(k, DOF, DOF, generator=gen),
                                    torch.randn(k, DOF, generator=gen), interval, torch.randn(k, 4, generator=gen))
@@ -287,3 +287,8 @@ def test_lower_band_from_the_terms_is_the_blocks_band_to_the_bit(terms):
         assert torch.equal(band, full[..., :w]) and not full[..., w:].any()
         assert torch.equal(ne.gradient(), g)
         assert torch.equal(p.bands, before)
+        if "pair" in terms:   # each problem's diagonals: all 2n where it has pair terms
+            has = [bool((interval // (t - 1) == k).any()) for k in range(bb)]
+            assert ne.band_widths() == (None if all(has) else [2 * n if h else n + 2 for h in has])
+        else:
+            assert ne.band_widths() is None

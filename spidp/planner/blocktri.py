@@ -117,25 +117,52 @@ def _lapack(name: str, dtype: torch.dtype):
 _LAPACK: dict = {}
 
 
-def _band_factor(band: Callable[[], np.ndarray], b: int, dtype: torch.dtype, lam: list[float], mode: str,
-                 max_retries: int, growth: float, min_damping: float) -> tuple[np.ndarray, Tensor]:
-    """LAPACK's banded Cholesky of every problem, raising a problem's damping until it is PD.
-
-    ``band()`` makes the problems' lower bands (B, N, kd + 1) (``lower_band``, or fewer of its
-    diagonals where the rest are zero; a new array each call: LAPACK overwrites it). Side by side
-    they are the band of one block-diagonal matrix (each problem's entries past its end are
-    zero), so one ``pbtrf`` call factors them all. Where a problem needs more damping (or gives
-    a non-finite factor), the problems are factored one by one."""
-    pbtrf = _lapack("pbtrf", dtype)
-    first = band()
-    size = first.shape[1]
+def _damped_pbtrf(first: np.ndarray, lam: list[float], mode: str, pbtrf) -> np.ndarray | None:
+    """One ``pbtrf`` of the problems' bands ``first`` (B', N, kd + 1) side by side, damped by
+    ``lam`` (B'); None where it fails or gives a non-finite factor."""
+    b, size = first.shape[:2]
     ab = first.reshape(b * size, -1).T   # (kd + 1, B N), Fortran order
     if any(lam):
         # one damping for all (the planner's case): the same sums as with one entry per problem
         per = lam[0] if lam.count(lam[0]) == b else np.repeat(np.asarray(lam, dtype=ab.dtype), size)
         ab[0] += per if mode == "identity" else per * ab[0]
     c, info = pbtrf(ab, lower=1, overwrite_ab=1)
-    if info == 0 and np.isfinite(c.sum()):
+    return c if info == 0 and np.isfinite(c.sum()) else None
+
+
+def _grouped_pbtrf(first: np.ndarray, widths: list[int], lam: list[float], mode: str, pbtrf) -> np.ndarray | None:
+    """``_damped_pbtrf`` of the problems in groups of one band width each (``widths``: diagonals
+    that can be nonzero per problem), the narrow factors padded with zero diagonals to one
+    (kd + 1, B N) factor: LAPACK's work grows with kd^2, and a problem's factor has its band's
+    width. None where a group fails."""
+    b, size, full = first.shape
+    out = np.zeros((b, size, full), dtype=first.dtype)   # its transpose is the (kd + 1, B N) factor
+    for w in sorted(set(widths)):
+        rows = [k for k in range(b) if widths[k] == w]
+        c = _damped_pbtrf(np.ascontiguousarray(first[rows, :, :w]), [lam[k] for k in rows], mode, pbtrf)
+        if c is None:
+            return None
+        out[rows, :, :w] = c.T.reshape(len(rows), size, w)
+    return out.reshape(b * size, full).T
+
+
+def _band_factor(band: Callable[[], np.ndarray], b: int, dtype: torch.dtype, lam: list[float], mode: str,
+                 max_retries: int, growth: float, min_damping: float,
+                 widths: list[int] | None = None) -> tuple[np.ndarray, Tensor]:
+    """LAPACK's banded Cholesky of every problem, raising a problem's damping until it is PD.
+
+    ``band()`` makes the problems' lower bands (B, N, kd + 1) (``lower_band``, or fewer of its
+    diagonals where the rest are zero; a new array each call: LAPACK overwrites it). Side by side
+    they are the band of one block-diagonal matrix (each problem's entries past its end are
+    zero), so one ``pbtrf`` call factors them all; with ``widths`` (the diagonals that can be
+    nonzero, per problem) one call per width (``_grouped_pbtrf``: the implicit gradient of a batch
+    of 16 with interpolated states in 3 of them, 4.5 -> ~2 ms). Where a problem needs more damping
+    (or gives a non-finite factor), the problems are factored one by one."""
+    pbtrf = _lapack("pbtrf", dtype)
+    first = band()
+    grouped = widths is not None and len(set(widths)) > 1
+    c = _grouped_pbtrf(first, widths, lam, mode, pbtrf) if grouped else _damped_pbtrf(first, lam, mode, pbtrf)
+    if c is not None:
         return c, torch.from_numpy(np.array(lam, dtype=_LAPACK_DTYPES[dtype]))   # (torch.tensor of a list: 3x)
     full = band()                              # (B, N, kd + 1)
     finite = bool(np.isfinite(full).all())     # then a factor without error is finite too
@@ -188,19 +215,21 @@ def interleaved(n: int) -> np.ndarray:
 
 def factor_band(band: Callable[[], np.ndarray], shape: tuple[int, int, int], dtype: torch.dtype,
                 damping: Tensor | float = 0.0, mode: str = "identity", max_retries: int = 10, growth: float = 10.0,
-                min_damping: float = 1e-8, order: np.ndarray | None = None) -> BlockTriFactor:
+                min_damping: float = 1e-8, order: np.ndarray | None = None,
+                widths: list[int] | None = None) -> BlockTriFactor:
     """``factor``'s band method for a system given by its lower band: ``band()`` makes it (B, T n,
     kd + 1) as ``lower_band`` lays it out (kd + 1 = 2n) or its first kd + 1 diagonals where the
     others are zero (LAPACK's work grows with kd^2), a new array each call (LAPACK overwrites it;
     a problem that needs more damping has it made again), with each waypoint's variables in
-    ``order`` (``interleaved``; None: as they are). ``shape`` is (B, T, n). Without autograd:
+    ``order`` (``interleaved``; None: as they are), ``widths`` the diagonals each problem's band
+    can have nonzero where they differ (None: all). ``shape`` is (B, T, n). Without autograd:
     the planner's iterations nobody differentiates build the band straight from their terms
     (``NormalEquations.lower_band``) instead of forming the blocks first."""
     if mode not in ("identity", "diag"):
         raise ValueError(f"unknown damping mode {mode!r} (expected 'identity' or 'diag')")
     b = shape[0]
     lams = damping.expand(b).tolist() if isinstance(damping, Tensor) else [float(damping)] * b
-    fac, lam = _band_factor(band, b, dtype, lams, mode, max_retries, growth, min_damping)
+    fac, lam = _band_factor(band, b, dtype, lams, mode, max_retries, growth, min_damping, widths)
     return BlockTriFactor(shape, lam, band=fac, order=order)
 
 

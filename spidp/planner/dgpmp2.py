@@ -225,7 +225,7 @@ def _factor(ne, like: Tensor, cfg: PlannerConfig) -> BlockTriFactor:
     batch of 16)."""
     if band_default(like):
         return factor_band(ne.lower_band, (ne.b, ne.t, like.shape[-1]), like.dtype, cfg.damping, cfg.damping_mode,
-                           order=ne.band_order)
+                           order=ne.band_order, widths=ne.band_widths())
     dd, ll = ne.blocks()
     return factor(dd.detach(), ll.detach(), cfg.damping, cfg.damping_mode)
 

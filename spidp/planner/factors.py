@@ -604,6 +604,18 @@ class NormalEquations:
         """The order of each waypoint's variables in ``lower_band`` (``blocktri.interleaved``)."""
         return interleaved(2 * self.dof)
 
+    def band_widths(self) -> list[int] | None:
+        """The diagonals of each problem's ``lower_band`` that can be nonzero, where they differ
+        (factors on interpolated states in some problems only: those have all 2n, the others the
+        priors' and q blocks'); None where they are the same."""
+        if not isinstance(self.pair, Tensor) or self.priors is None or self.gp is not None:
+            return None
+        paired = constant(self.pair).flatten(1).any(1).tolist()
+        if all(paired):
+            return None
+        narrow = max(self.priors.width, 2 * self.dof - 1)
+        return [4 * self.dof if k else narrow for k in paired]
+
     def lower_band(self) -> np.ndarray:
         """D and L of ``assemble`` with each waypoint's variables in ``band_order``, as
         ``blocktri.lower_band`` lays them out, (B, T n, w), a new array, made without the blocks:
