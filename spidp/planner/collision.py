@@ -65,9 +65,10 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
     gradients, looked-up pairs] (B, T, ...) and for the interpolated states [axes, origins]
     (P, dof, 3) and the pairs' [centre, distance, SDF gradient] (N, ...), None for a part not
     asked for. With ``near`` the looked-up pairs are (flat indices into B T S, ascending; their
-    centres), else None; with ``near`` and not ``centers`` only those spheres are placed and the
-    centres of all are None (a linearization no interpolated states are chosen from). Without
-    ``gradient`` the SDF gradients are None (an evaluation).
+    centres), else None; with ``near`` and not ``centers`` only those spheres are placed, the
+    centres and SDF gradients of all are None (a linearization no interpolated states are chosen
+    from) and the looked-up pairs carry their gradients as a third part. Without ``gradient``
+    the SDF gradients are None (an evaluation).
     """
     b, t = theta.shape[:2]
     dev = theta.device
@@ -125,9 +126,12 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
         shape = (b, t, idx.shape[0])
         if picked is not None:
             # index_put: autograd keeps only the indices (index_copy keeps the source too)
-            dist_s = dist_s.new_full((b * t * shape[2],), 1e3).index_copy(0, picked[0], dist_s)
-            grad_s = grad_s.new_zeros(b * t * shape[2], 3).index_copy(0, picked[0], grad_s) if gradient else None
-        sup += [dist_s.reshape(shape), grad_s.reshape(shape + (3,)) if gradient else None, picked]
+            dist_s = dist_s.new_full((b * t * shape[2],), 1e3).index_put((picked[0],), dist_s)
+            if dense is None:   # only the looked-up pairs' gradients are read (_active_normal): kept as they are
+                picked, grad_s = (*picked, grad_s), None
+            elif gradient:
+                grad_s = grad_s.new_zeros(b * t * shape[2], 3).index_put((picked[0],), grad_s)
+        sup += [dist_s.reshape(shape), grad_s.reshape(shape + (3,)) if grad_s is not None else None, picked]
     if pair is not None:
         n = centre.shape[0]
         pair += [dist[-n:], grad[-n:] if gradient else None]
@@ -206,26 +210,29 @@ def _dense_normal(batch: Batch, z: Tensor, o: Tensor, centers: Tensor, grad: Ten
             jth.new_zeros(b * t, d).index_copy(0, rows, jth).reshape(b, t, d))
 
 
-def _active_normal(batch: Batch, z: Tensor, o: Tensor, centers: Tensor | None, picked: tuple[Tensor, Tensor] | None,
+def _active_normal(batch: Batch, z: Tensor, o: Tensor, centers: Tensor | None, picked: tuple | None,
                    grad: Tensor, hc: Tensor, sw: float) -> tuple[Tensor | None, Tensor | None]:
     """``collision_normal``'s (B, T, dof, dof) and (B, T, dof) from the pairs with an active
-    hinge; None, None where none is active. Centres from ``centers`` (B, T, S, 3) or, without
-    them, from ``picked`` (the looked-up pairs' flat indices, ascending, and their centres)."""
+    hinge; None, None where none is active. Centres and SDF gradients from ``centers`` and
+    ``grad`` (B, T, S, 3) or, without them, from ``picked`` (the looked-up pairs' flat indices,
+    ascending, their centres and gradients)."""
     b, t, s = hc.shape
     act = constant(hc).flatten().nonzero().flatten()
     if act.numel() == 0:
         return None, None
     if centers is not None:
-        c = centers.reshape(-1, 3).index_select(0, act)
+        c, g = (x.reshape(-1, 3).index_select(0, act) for x in (centers, grad))
     else:                               # an active hinge was looked up: act is within picked
-        c = picked[1].index_select(0, torch.searchsorted(picked[0], act))
+        pos = torch.searchsorted(picked[0], act)
+        c, g = picked[1].index_select(0, pos), picked[2].index_select(0, pos)
     d = z.shape[-2]
     h = hc.flatten().index_select(0, act)
-    owners, jtj, jth = _pair_normal(grad.reshape(-1, 3).index_select(0, act), c, torch.full_like(h, sw), h,
+    owners, jtj, jth = _pair_normal(g, c, torch.full_like(h, sw), h,
                                     batch.joint_mask.index_select(0, act % s), act // s, z.reshape(-1, d, 3),
                                     o.reshape(-1, d, 3))
-    full = jtj.new_zeros(b * t, d, d).index_copy(0, owners, jtj).reshape(b, t, d, d)
-    return full, jth.new_zeros(b * t, d).index_copy(0, owners, jth).reshape(b, t, d)
+    # index_put: autograd keeps only the indices (index_copy keeps the source too)
+    full = jtj.new_zeros(b * t, d, d).index_put((owners,), jtj).reshape(b, t, d, d)
+    return full, jth.new_zeros(b * t, d).index_put((owners,), jth).reshape(b, t, d)
 
 
 def _axis_distances(c: Tensor, z: Tensor, o: Tensor) -> Tensor:
