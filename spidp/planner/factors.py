@@ -476,7 +476,7 @@ class NormalEquations:
             qh, h, we, ends = qh.detach(), h.detach(), we.detach(), ends.detach()
         cost = 0.5 * (we * ends).sum(-1)
         self.costs["gp"] = 0.5 * per_problem(qh * h)
-        self.costs["start"], self.costs["goal"] = cost[:, 0], cost[:, 1]
+        self.costs["start"], self.costs["goal"] = cost.unbind(1)
 
     def add_q_factor(self, name: str, h: Tensor, jac: Tensor, w: Tensor, at: int | None = None) -> None:
         """A factor on ``q`` of each waypoint (at=None) or of waypoint 0 / -1 only.
