@@ -9,7 +9,7 @@ import trimesh
 
 from spidp.lang.diagnostics import ConfigError
 from spidp.planner.attachments import Attachment
-from spidp.planner.robot import UR_DH, IKRetry, Robot, _FusedChain, ur_urdf_path
+from spidp.planner.robot import UR_DH, IKRetry, Robot, _FusedChain, place, placement, ur_urdf_path
 from spidp.planner.spheres import fit_spheres
 
 D = torch.float64
@@ -353,6 +353,25 @@ def test_axes_without_autograd_are_the_traced_numbers():
     assert all(x.is_contiguous() for x in (z, o, z_t, o_t, centres))
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_place_with_a_placement_matrix_is_robot_place(dtype):
+    """``place`` (the planner's: one product with the sphere model's ``placement`` matrix) gives
+    ``Robot._place``'s centres up to rounding, an attachment's spheres on the TCP frame included,
+    contiguous, any leading shape, and autograd's gradient in the frames."""
+    robot = Robot.ur5().to(dtype=dtype)
+    q = (3.0 * torch.randn(3, 4, 6, generator=torch.Generator().manual_seed(9), dtype=D)).to(dtype)
+    held = Attachment.from_spheres("box", [[0.0, 0.0, 0.05], [0.02, 0.0, 0.1]], [0.03, 0.02])
+    idx, local, _ = robot._all_spheres(held, q)
+    frames = robot.fk(q).requires_grad_(True)
+    mine, ref = place(frames, placement(idx, local, robot.dof + 1)), robot._place(frames, idx, local)
+    assert mine.shape == (3, 4, robot.n_spheres + 2, 3) and mine.is_contiguous()
+    tol = 4 * torch.finfo(dtype).eps
+    assert torch.allclose(mine, ref, rtol=0, atol=tol) and not torch.equal(mine, torch.zeros_like(mine))
+    w = torch.randn(mine.shape, generator=torch.Generator().manual_seed(1), dtype=D).to(dtype)
+    (g,), (g_ref,) = torch.autograd.grad((mine * w).sum(), frames), torch.autograd.grad((ref * w).sum(), frames)
+    assert torch.allclose(g, g_ref, rtol=0, atol=tol * 100)
+
+
 @pytest.mark.parametrize("grad", [False, True])
 def test_fk_axes_are_fk_and_its_axes(grad):
     """``Robot.fk_axes`` (the numpy path copies the axes and origins out of its own rows) gives
@@ -394,10 +413,8 @@ def _autograd_frames(robot: Robot, q: torch.Tensor) -> torch.Tensor:
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_fk_backward_that_saves_only_q_equals_autograd(dtype):
     """Under autograd, FK, sphere centres and joint axes save little for the backward
-    (``_ChainFrames``: q only; ``_ConstMatmul`` and ``place``: the frames and a constant factor);
-    their numbers are the plain products' (bit for bit but the centres, which sum the same four
-    products in one matrix product with zeros) and their gradients autograd's, with a TCP
-    offset, any leading shape."""
+    (``_ChainFrames``: q only; ``_ConstMatmul``: the constant factor); their numbers are the plain
+    products' bit for bit and their gradients autograd's, with a TCP offset, any leading shape."""
     robot = Robot.ur5(tcp_offset=torch.tensor([[0.0, -1, 0, 0.02], [1, 0, 0, 0], [0, 0, 1, 0.15], [0, 0, 0, 1]],
                                               dtype=torch.float64)).to(dtype=dtype)
     gen = torch.Generator().manual_seed(7)
@@ -410,7 +427,7 @@ def test_fk_backward_that_saves_only_q_equals_autograd(dtype):
     centers, plain_c = robot._place(frames, idx, local), (plain.index_select(-3, idx)[..., :3, :] @ hom).squeeze(-1)
     axes = robot._kinematics(q)[2]
     z, plain_z = robot._axes_origins(frames)[0], (plain[..., :-1, :3, :3] @ axes[..., None]).squeeze(-1)
-    assert torch.allclose(centers, plain_c, rtol=0, atol=4 * torch.finfo(dtype).eps) and torch.equal(z, plain_z)
+    assert torch.equal(centers, plain_c) and torch.equal(z, plain_z)
     w = [torch.randn(x.shape, generator=gen, dtype=torch.float64).to(dtype) for x in (frames, centers, z)]
     (g,) = torch.autograd.grad((frames * w[0]).sum() + (centers * w[1]).sum() + (z * w[2]).sum(), mine)
     (g_ref,) = torch.autograd.grad((plain * w[0]).sum() + (plain_c * w[1]).sum() + (plain_z * w[2]).sum(), ref)

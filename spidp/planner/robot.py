@@ -407,7 +407,7 @@ _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])  # of every homogeneous transform
 
 
 def homogeneous(local: Tensor) -> Tensor:
-    """Points (S, 3) as homogeneous columns (S, 4, 1)."""
+    """Points (S, 3) as homogeneous columns (S, 4, 1): ``Robot._place``'s operand."""
     return torch.cat((local, local.new_ones(local.shape[0], 1)), 1)[:, :, None]
 
 
@@ -423,8 +423,9 @@ def placement(idx: Tensor, local: Tensor, n_frames: int) -> Tensor:
 def place(frames: Tensor, m: Tensor) -> Tensor:
     """Sphere centres (..., S, 3) on ``frames`` (..., F, 4, 4) with their ``placement`` matrix m:
     every centre of every configuration in one product, the frames' top rows (..., 3, F 4) @ m
-    (against a gather of each sphere's frame and a 3x4 @ 4x1 product per sphere: 0.5x the time
-    for one plan's 32 waypoints, 0.4x for 16 plans'). Contiguous: strided centres slow the
+    (against ``Robot._place``'s gather of each sphere's frame and a 3x4 @ 4x1 product per sphere:
+    0.5x the time for one plan's 32 waypoints, 0.4x for 16 plans'; the same numbers up to
+    rounding, the four products summed with zeros). Contiguous: strided centres slow the
     products with them."""
     a = frames[..., :3, :].transpose(-3, -2).reshape(-1, m.shape[0])
     return (a @ m).reshape(*frames.shape[:-3], 3, m.shape[1]).transpose(-1, -2).contiguous()
@@ -623,9 +624,9 @@ class Robot:
         ``_chain_frames`` (in the same order: the same frames to the last bit here) in a transposed
         layout, every matrix entry a row of the N configurations, so each product along the chain
         is one einsum over contiguous rows (numpy's stacked 4x4 matmul makes a BLAS call per
-        matrix, ~140 ns each): rows 0-2 of every frame, (dof+1, 3, 4, N). Against
-        those matmuls: 0.6x the time at 256 configurations, 0.9x at 64, 1.2x at 16 (an einsum's
-        call costs more than a tiny matmul's)."""
+        matrix, ~140 ns each): rows 0-2 of every frame, (dof+1, 3, 4, N). Against those
+        matmuls: 0.6x the time at 256 configurations, 0.9x at 64, 1.2x at 16 (an einsum's call
+        costs more than a tiny matmul's)."""
         self._kinematics(q)
         basis_t, end_t = self._kin_cache[(q.dtype, q.device, "numpy")]
         dof = self.dof
@@ -717,8 +718,12 @@ class Robot:
 
     def _place(self, frames: Tensor, idx: Tensor, local: Tensor) -> Tensor:
         """Centres (..., S, 3) of spheres ``local`` (S, 3) on frames ``idx`` (S,; >= 0: base-fixed
-        spheres are not in the model) of ``frames`` (..., F, 4, 4) (``place``)."""
-        return place(frames, placement(idx, local, frames.shape[-3]))
+        spheres are not in the model) of ``frames`` (..., F, 4, 4): one gather of the frames,
+        one product with the homogeneous centres (an elementwise sum over the 4 columns measured
+        4x slower). The planner keeps a ``placement`` matrix per sphere model and calls ``place``
+        (faster from ~64 configurations on; made on each call here, it doubled the time of a
+        few)."""
+        return _const_matmul(frames[..., :3, :].index_select(-3, idx), homogeneous(local)).squeeze(-1)
 
     def spheres(self, q: Tensor, attachment: Attachment | None = None) -> tuple[Tensor, Tensor]:
         """Sphere centres (..., S, 3) in the base frame and radii (S,); S = robot + attachment."""
