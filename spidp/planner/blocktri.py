@@ -156,7 +156,7 @@ def _band_factor(band: Callable[[], np.ndarray], b: int, dtype: torch.dtype, lam
     they are the band of one block-diagonal matrix (each problem's entries past its end are
     zero), so one ``pbtrf`` call factors them all; with ``widths`` (the diagonals that can be
     nonzero, per problem) one call per width (``_grouped_pbtrf``: the implicit gradient of a batch
-    of 16 with interpolated states in 3 of them, 4.5 -> ~2 ms). Where a problem needs more damping
+    of 16 with interpolated states in 3 of them, ~3.6 -> 2.6 ms). Where a problem needs more damping
     (or gives a non-finite factor), the problems are factored one by one."""
     pbtrf = _lapack("pbtrf", dtype)
     first = band()

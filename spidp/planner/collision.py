@@ -266,7 +266,7 @@ def lowered(batch: Batch, theta: Tensor, ref: Support) -> Tensor:
     """The waypoint clearances (B, T, S) of ``ref`` lowered by how far the step from ``ref.q`` to
     ``theta`` can have moved each sphere (``_choose_states``)."""
     step = (theta[..., :theta.shape[-1] // 2] - ref.q).abs()
-    return ref.gap - LIPSCHITZ * (step @ batch.lever.mT)   # ref.gap itself where theta is ref.q (0 subtracted)
+    return ref.gap - LIPSCHITZ * (step @ batch.lever.mT)   # at theta = ref.q it subtracts zeros: the same numbers
 
 
 @without_grad

@@ -25,10 +25,10 @@ from .blocktri import BlockTriFactor, _BlockTriSolve, band_default, damp, factor
 from .collision import Support, interp_check
 from .lie import so3_log
 from .linearize import linearize
+from .modes import no_grad_here, without_grad
 from .nested import map_tensors
 from .problem import PlannerConfig, PlanResult
 from .stopping import stopping
-from .modes import no_grad_here, without_grad
 from .threads import cpu_threads
 
 __all__ = ["plan"]
