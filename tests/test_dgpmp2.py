@@ -13,6 +13,7 @@ from spidp.planner.collision import _dense_normal, geometry
 from spidp.planner.dgpmp2 import plan
 from spidp.planner.factors import collision_normal
 from spidp.planner.linearize import linearize
+from spidp.planner.modes import no_grad_here, without_grad
 from spidp.planner.problem import PlannerConfig, PlanProblem
 from spidp.planner.robot import Robot
 from spidp.planner.scene import Obstacle, Scene, make_pose
@@ -493,7 +494,6 @@ def test_helpers_without_grad_record_nothing():
     no graph); in inference mode (the planner's iterations) it runs as it is; the undecorated
     function stays reachable (``__wrapped__``). ``modes.no_grad_here`` does the same for a block,
     and leaves grad mode as it found it."""
-    from spidp.planner.modes import without_grad
     seen = []
 
     @without_grad
@@ -506,7 +506,6 @@ def test_helpers_without_grad_record_nothing():
     with torch.inference_mode():
         assert torch.equal(double(torch.ones(3)), torch.full((3,), 2.0)) and seen == [False, False]
     assert double.__wrapped__(x).requires_grad
-    from spidp.planner.modes import no_grad_here
     with no_grad_here():
         assert not (2 * x).requires_grad
     with torch.no_grad(), no_grad_here():
