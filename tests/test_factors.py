@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from spidp.planner.factors import (NormalEquations, collision_error, gp_matrices, gp_prior_error,
-                                   limit_error, ordered, pose_error, priors, so3_right_jacobian_inv)
+                                   limit_error, limit_violation, ordered, pose_error, priors, so3_right_jacobian_inv)
 from spidp.planner.blocktri import dense_from_blocks, lower_band
 from spidp.planner.lie import so3_exp, so3_log
 
@@ -110,9 +110,9 @@ def test_limit_error_jacobian_only_for_violations():
 
 
 def test_limit_factor_is_the_diagonal_factor_of_the_limit_error():
-    """``add_limit_factor`` (the linearization's limits: h = x - clamp(x), Jacobian diagonal
-    h != 0) adds the numbers ``add_diag_factor`` adds with ``limit_error``'s h and Jacobian,
-    bit for bit, and the same gradient in x."""
+    """``add_limit_factor`` (the linearization's limits: ``limit_violation``, whose Jacobian
+    diagonal is h != 0) adds the numbers ``add_diag_factor`` adds with ``limit_error``'s h and
+    Jacobian, bit for bit, and the same gradient in x."""
     gen = torch.Generator().manual_seed(5)
     b, t, n = 2, 5, 2 * DOF
     lo, hi = -torch.rand(n, generator=gen), torch.rand(n, generator=gen)
@@ -120,7 +120,7 @@ def test_limit_factor_is_the_diagonal_factor_of_the_limit_error():
     x[0, 1, :2] = hi[:2]                                  # on a limit: no violation there
     mine, ref = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
     a, r = NormalEquations(b, t, DOF, x), NormalEquations(b, t, DOF, x)
-    h = mine - torch.clamp(mine, lo, hi)
+    h = limit_violation(mine, lo, hi)
     a.add_limit_factor("limits", h, 7.0)
     hr, jd = limit_error(ref, lo, hi)
     r.add_diag_factor("limits", hr, jd, 7.0)

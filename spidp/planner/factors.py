@@ -23,8 +23,8 @@ from .lie import hat, so3_log
 
 __all__ = [
     "gp_matrices", "gp_prior_error", "gp_interpolation", "gp_speed_bound", "so3_right_jacobian_inv", "pose_error",
-    "collision_error", "limit_error", "sphere_jacobian", "collision_normal", "NormalEquations", "Priors", "priors",
-    "per_problem", "constant",
+    "collision_error", "limit_violation", "limit_error", "sphere_jacobian", "collision_normal", "NormalEquations",
+    "Priors", "priors", "per_problem", "constant",
 ]
 
 
@@ -141,9 +141,16 @@ def collision_error(dist: Tensor, grad: Tensor, radii: Tensor, center_jac: Tenso
     return h, jac
 
 
+def limit_violation(x: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
+    """Signed limit violation ``x - clamp(x, lower, upper)`` (0 within the limits). By
+    ``torch.clamp``, whose derivative on a limit is 1 (x - clamp(x) then has ``limit_error``'s
+    Jacobian 0 there; a minimum and a maximum would split it, 0.5)."""
+    return x - torch.clamp(x, lower, upper)
+
+
 def limit_error(x: Tensor, lower: Tensor, upper: Tensor) -> tuple[Tensor, Tensor]:
-    """Signed limit violation ``x - clamp(x, lower, upper)`` and the 0/1 diagonal of its Jacobian."""
-    h = x - torch.maximum(torch.minimum(x, upper), lower)
+    """``limit_violation`` and the 0/1 diagonal of its Jacobian."""
+    h = limit_violation(x, lower, upper)
     return h, (h != 0).to(x.dtype)
 
 
@@ -544,9 +551,9 @@ class NormalEquations:
         self._cost(name, h, w)
 
     def add_limit_factor(self, name: str, h: Tensor, w: float) -> None:
-        """``add_diag_factor`` of a limit violation h (B, T, n) (``limit_error``), whose Jacobian
-        diagonal is h != 0: with jd 0 or 1, w jd jd is w jd and w jd h is w h, the same numbers in
-        fewer calls."""
+        """``add_diag_factor`` of a limit violation h (B, T, n) (``limit_violation``), whose
+        Jacobian diagonal is h != 0 (``limit_error``): with jd 0 or 1, w jd jd is w jd and w jd h
+        is w h, the same numbers in fewer calls."""
         if self.normal:
             self.diag = _plus(self.diag, w * (h != 0).to(h.dtype))
             self.gdiag = _plus(self.gdiag, w * h)

@@ -10,7 +10,7 @@ from torch import Tensor
 from .batch import Batch
 from .collision import DENSE_ROWS, Support, active_only, geometry, interp_collision, lowered, states_for, \
     support_collision
-from .factors import NormalEquations, constant, pose_error
+from .factors import NormalEquations, constant, limit_violation, pose_error
 from .problem import PlannerConfig
 
 __all__ = ["Linearization", "linearize"]
@@ -50,7 +50,7 @@ def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_resid
         w = (batch.has_pose / cfg.sigma_goal_pose**2)[:, None, None].expand(b, 1, 6)
         ne.add_q_factor("goal_pose", e[:, None], je[:, None], w, at=-1)
     lo, hi = batch.limits
-    h = theta - torch.clamp(theta, lo, hi)   # limit_error's (lo < hi: the same numbers)
+    h = limit_violation(theta, lo, hi)
     if bool(h.any()):
         ne.add_limit_factor("limits", h, 1.0 / cfg.sigma_limit**2)
     else:   # within every limit (a quarter of the bench's linearizations): the factor adds zeros, none are made
