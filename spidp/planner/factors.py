@@ -620,8 +620,12 @@ class NormalEquations:
         paired = constant(self.pair).flatten(1).any(1).tolist()
         if all(paired):
             return None
-        narrow = max(self.priors.width, 2 * self.dof - 1)
-        return [4 * self.dof if k else narrow for k in paired]
+        return [4 * self.dof if k else self._narrow_width() for k in paired]
+
+    def _narrow_width(self) -> int:
+        """The diagonals ``lower_band`` can fill without pair terms: the priors' and the q
+        blocks' (a q block reaches diagonal 2 (d - 1))."""
+        return max(self.priors.width, 2 * self.dof - 1)
 
     def lower_band(self) -> np.ndarray:
         """D and L of ``assemble`` with each waypoint's variables in ``band_order``, as
@@ -640,7 +644,7 @@ class NormalEquations:
             dd, l = self.blocks()
             return lower_band(*ordered(dd.detach(), l.detach())).numpy()
         paired = isinstance(self.pair, Tensor)
-        w = 2 * n if paired else max(self.priors.width, 2 * d - 1)   # a q block reaches diagonal 2 (d - 1)
+        w = 2 * n if paired else self._narrow_width()
         three = constant(self.priors.bands).numpy()[..., :w]
         ab = np.empty((b, t, n, w), dtype=three.dtype)
         ab[:, 0], ab[:, 1:-1], ab[:, -1] = three[:, 0], three[:, 1:2], three[:, 2]
