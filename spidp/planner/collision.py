@@ -93,17 +93,14 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
             if dense is not None:
                 flat = dense.reshape(-1, 3).index_select(0, at)
             else:   # the picked pairs only
-                sphere = at % s
-                flat = _on_own_frames(_frames_of(every[:n_sup], at // s, idx.index_select(0, sphere)),
-                                      batch.hom.index_select(0, sphere))
+                flat = _pair_centres(batch, every[:n_sup], at // s, at % s)
             picked = (at, flat)
             owner = lambda: at // (t * s)                                    # noqa: E731
         points.append(flat)
         owners.append(owner)
     if interp is not None:
         # each pair's sphere placed by its own frame (a pair's sphere always moves: frame >= 0)
-        centre = _on_own_frames(_frames_of(every[n_sup:], interp.state, idx.index_select(0, interp.sphere)),
-                                batch.hom.index_select(0, interp.sphere))
+        centre = _pair_centres(batch, every[n_sup:], interp.state, interp.sphere)
         pair = [z_all[n_sup:], o_all[n_sup:], centre]
         points.append(centre)
         owners.append(lambda: interp.prob[interp.state])
@@ -138,17 +135,15 @@ def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Inter
     return frames, sup, pair
 
 
-def _frames_of(frames: Tensor, state: Tensor, frame: Tensor) -> Tensor:
-    """``frames[state, frame]`` (K, 4, 4) of ``frames`` (N, F, 4, 4), as one ``index_select`` of
-    the flattened frames (at a batch of 16's ~5000 pairs 0.6x the time of the two-index gather)."""
-    return frames.reshape(-1, 4, 4).index_select(0, state * frames.shape[1] + frame)
-
-
-def _on_own_frames(frames: Tensor, hom: Tensor) -> Tensor:
-    """Centres (N, 3) of the homogeneous points ``hom`` (N, 4, 1), each on its own frame of
-    ``frames`` (N, 4, 4), pair by pair: ``robot.place``'s centres up to rounding (it sums the same
-    four products in one matrix product)."""
-    return (frames[:, :3, :] @ hom).squeeze(-1)
+def _pair_centres(batch: Batch, frames: Tensor, state: Tensor, sphere: Tensor) -> Tensor:
+    """Centres (K, 3) of the spheres ``sphere`` (K,) at the configurations ``state`` (K,) of
+    ``frames`` (N, F, 4, 4): each pair's frame by one ``index_select`` of the flattened frames
+    (at a batch of 16's ~5000 pairs 0.6x the time of a two-index gather), then ``Robot._place``'s
+    product pair by pair (``robot.place``'s centres up to rounding: it sums the same four
+    products in one matrix product)."""
+    frame = batch.sphere_layout[0].index_select(0, sphere)
+    own = frames.reshape(-1, 4, 4).index_select(0, state * frames.shape[1] + frame)
+    return (own[:, :3, :] @ batch.hom.index_select(0, sphere)).squeeze(-1)
 
 
 def support_collision(batch: Batch, q: Tensor, sup: list, ne: NormalEquations, cfg: PlannerConfig,
