@@ -7,7 +7,7 @@ import torch
 
 from spidp.planner.batch import lever_bounds, prepare, subset
 from spidp.planner.checker import check_trajectory, fixed_spheres
-from spidp.planner.collision import DENSE_ROWS, Support, lowered, states_for
+from spidp.planner.collision import DENSE_ROWS, Support, interp_check, lowered, regroup, states_for
 from spidp.planner.dgpmp2 import plan
 from spidp.planner.factors import gp_interpolation, gp_matrices, gp_speed_bound
 from spidp.planner.linearize import linearize
@@ -169,18 +169,24 @@ def test_skipped_lookups_change_nothing(robot, held, thin_wall):
     assert 0 < looked_up < 0.2, looked_up
 
 
-def test_a_large_batch_chooses_the_states_each_problem_gets_alone(robot, held, thin_wall):
-    """Above DENSE_ROWS (interval, sphere) pairs, a centre's travel over an interval is made only
-    where its bound (every lever at its largest) leaves the sphere able to act: the states, their
-    pairs and the spacing are bitwise those each problem gets alone, where every travel is made."""
-    _, sdf = thin_wall
-    cfg = PlannerConfig()
+def _four_problems(robot, held, sdf, cfg):
+    """Four problems past the thin wall with the held bar, a trajectory near their initial one and
+    a linearization at the initial one (its ``support`` the prior of a choice at the trajectory)."""
     goal = _tool_down(robot, 1.15)
     problems = [PlanProblem(_tool_down(robot, -1.15 + 0.1 * k), goal_q=goal, sdf=sdf, attachment=held)
                 for k in range(4)]
     batch = prepare(robot, problems, list(range(4)), cfg)
     before = linearize(robot, batch, batch.init, cfg)
     theta = batch.init + 0.02 * torch.randn(batch.init.shape, generator=torch.Generator().manual_seed(4))
+    return batch, theta, before
+
+
+def test_a_large_batch_chooses_the_states_each_problem_gets_alone(robot, held, thin_wall):
+    """Above DENSE_ROWS (interval, sphere) pairs, a centre's travel over an interval is made only
+    where its bound (every lever at its largest) leaves the sphere able to act: the states, their
+    pairs and the spacing are bitwise those each problem gets alone, where every travel is made."""
+    cfg = PlannerConfig()
+    batch, theta, before = _four_problems(robot, held, thin_wall[1], cfg)
     lower = lowered(batch, theta, before.support)
     b, t, s = lower.shape
     assert b * (t - 1) * s > DENSE_ROWS and (b - 1) * (t - 1) * s <= 4 * DENSE_ROWS
@@ -204,7 +210,10 @@ def test_a_large_batch_chooses_the_states_each_problem_gets_alone(robot, held, t
 def test_evaluated_waypoints_as_prior_change_nothing(robot, held, thin_wall):
     """Phase 1 and the implicit gradient linearize where a phase-end evaluation left a plan, with
     that evaluation's waypoints as prior (a zero step): the normal equations, hinge sum, clearance
-    and spacing are those of a linearization that looks every sphere up itself."""
+    and spacing are those of a linearization that looks every sphere up itself. They take the
+    interpolated states the evaluation chose (``interp_check``) too, all of them or only the pairs
+    whose hinge acts: the normal equations and the hinge sum are again the same (autograd is on,
+    so the choice made again keeps only the active pairs), and so is the clearance with all."""
     _, sdf = thin_wall
     cfg = PlannerConfig()
     batch = prepare(robot, [PlanProblem(_tool_down(robot, -1.15), goal_q=_tool_down(robot, 1.15), sdf=sdf,
@@ -220,6 +229,38 @@ def test_evaluated_waypoints_as_prior_change_nothing(robot, held, thin_wall):
         assert torch.equal(a, b)
     assert own.ne.costs["collision_interp"] > 0
     assert (evaluated.gap < cfg.epsilon).float().mean().item() < 0.2     # most spheres are not looked up
+    check = interp_check(robot, batch, theta, evaluated, cfg)
+    assert 0 < check.active.state.numel() < check.interp.state.numel()
+    taken = [linearize(robot, batch, theta, cfg, prior=evaluated, chosen=c) for c in (check.interp, check.active)]
+    for lin in taken:
+        for a, b in zip(lin.ne.assemble(), own.ne.assemble()):
+            assert torch.equal(a, b)
+        assert torch.equal(lin.coll, own.coll)
+    assert torch.equal(taken[0].clearance, own.clearance)
+
+
+def test_regroup_lays_the_states_out_as_one_choice(robot, held, thin_wall):
+    """Each problem's states chosen alone and regrouped, in any order of the parts, are the
+    states chosen for all four together, field by field; a part's problems can be renumbered
+    and some left out (a phase's choice handed to the next phase, or to the implicit gradient)."""
+    cfg = PlannerConfig()
+    batch, theta, before = _four_problems(robot, held, thin_wall[1], cfg)
+    lower = lowered(batch, theta, before.support)
+    t = batch.t
+
+    def chosen(rows):
+        return states_for(subset(batch, rows), theta[rows], lower[rows],
+                          Support(*(x[rows] for x in before.support)), cfg)[0]
+
+    together = chosen([0, 1, 2, 3])
+    assert together.prob.unique().numel() == 4
+    parts = [(chosen([k]), torch.tensor([k])) for k in (2, 0, 3, 1)]
+    for a, b in zip(regroup(parts, t), together):
+        assert torch.equal(a, b)
+    odd = regroup([(together, torch.tensor([-1, 0, -1, 1]))], t)
+    for a, b in zip(odd, chosen([1, 3])):
+        assert torch.equal(a, b)
+    assert regroup([(together, torch.full((4,), -1))], t) is None and regroup([(None, torch.arange(4))], t) is None
 
 
 def _straddles(robot, held, q):

@@ -16,7 +16,7 @@ from .problem import PlannerConfig
 from .robot import place
 
 __all__ = ["Support", "Interp", "geometry", "support_collision", "lowered", "states_for", "active_only",
-           "interp_collision", "interp_check", "LIPSCHITZ", "DENSE_ROWS"]
+           "interp_collision", "interp_check", "Checked", "regroup", "LIPSCHITZ", "DENSE_ROWS"]
 
 
 class Support(NamedTuple):
@@ -53,6 +53,38 @@ class Interp(NamedTuple):
         rows, state = torch.unique(self.state[keep], return_inverse=True)
         return Interp(self.interval[rows], self.prob[rows], self.coef[rows], self.share[rows], state,
                        self.sphere[keep])
+
+
+def regroup(parts: list[tuple[Interp | None, Tensor]], t: int) -> Interp | None:
+    """The states and pairs of ``parts`` in one ``Interp``, laid out as one choice for all their
+    problems lays them out (by interval; a state's pairs by sphere). Part ``(interp, new)`` gives
+    its problem p the number ``new[p]`` (increasing over the problems it keeps; -1 leaves p's
+    states out). A phase's choice then serves the next phase and the implicit gradient (``dgpmp2``)."""
+    kept = []
+    for interp, new in parts:
+        if interp is None:
+            continue
+        prob = new[interp.prob]
+        on = prob >= 0
+        pairs = on[interp.state].nonzero().flatten()
+        if pairs.numel() == 0:
+            continue
+        at = on.cumsum(0) - 1                                     # a kept state's place in its part
+        prob = prob[on]
+        kept.append(Interp(prob * (t - 1) + interp.interval[on] % (t - 1), prob, interp.coef[on], interp.share[on],
+                           at[interp.state[pairs]], interp.sphere[pairs]))
+    if len(kept) < 2:
+        return kept[0] if kept else None
+    states = [torch.cat([getattr(k, f) for k in kept]) for f in ("interval", "prob", "coef", "share")]
+    offset, pair_state = 0, []
+    for k in kept:   # the pairs' states numbered in the concatenation
+        pair_state.append(k.state + offset)
+        offset += k.interval.shape[0]
+    order = torch.sort(states[0], stable=True)[1]
+    place = torch.empty_like(order).index_put_((order,), torch.arange(order.shape[0], device=order.device))
+    state = place[torch.cat(pair_state)]
+    by_state = torch.sort(state, stable=True)[1]             # a state's pairs come from one part, by sphere
+    return Interp(*(x[order] for x in states), state[by_state], torch.cat([k.sphere for k in kept])[by_state])
 
 
 def geometry(robot, batch: Batch, q: Tensor | None, theta: Tensor, interp: Interp | None, cfg: PlannerConfig,
@@ -451,18 +483,31 @@ def _pair_normal(g: Tensor, c: Tensor, sw: Tensor, h: Tensor, mask: Tensor, owne
     return owners, jtj, jth
 
 
+class Checked(NamedTuple):
+    """``interp_check``'s result: the interpolated factors' cost (B,), the smallest clearance over
+    their pairs (B,; +inf where none), the spacing (B,), and the states chosen with all their pairs
+    (``interp``) and with just the pairs whose hinge acts (``active``), None where there are none."""
+
+    cost: Tensor
+    clearance: Tensor
+    spacing: Tensor
+    interp: Interp | None
+    active: Interp | None
+
+
 @without_grad
 def interp_check(robot, batch: Batch, theta: Tensor, ref: Support, cfg: PlannerConfig,
-                  which: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                  which: Tensor | None = None) -> Checked:
     """The interpolated collision factors at ``theta`` for the problems ``which`` (None: all),
-    evaluated only: their cost (B,), the smallest clearance over their (state, sphere) pairs (B,;
-    +inf where none) and the spacing (B,), the states chosen from ``ref`` as ``linearize`` does."""
+    evaluated only, the states chosen from ``ref`` as ``linearize`` does (``Checked``)."""
     b = theta.shape[0]
     interp, spacing = states_for(batch, theta, lowered(batch, theta, ref), ref, cfg, which)
     if interp is None:
-        return theta.new_zeros(b), theta.new_full((b,), math.inf), spacing
+        return Checked(theta.new_zeros(b), theta.new_full((b,), math.inf), spacing, None, None)
     pair = geometry(robot, batch, None, theta, interp, cfg, gradient=False)[2]
     h = (cfg.epsilon + batch.sphere_layout[2][interp.sphere] - pair[3]).clamp_min(0.0)
     w = interp.share[interp.state] / cfg.sigma_obs**2
     cost = theta.new_zeros(b).index_put((interp.prob[interp.state],), 0.5 * w * h * h, accumulate=True)
-    return cost, interp_collision(batch, interp, pair, None, cfg)[1], spacing
+    on = (h > 0).nonzero().flatten()   # as ``active_only`` keeps them: distance below epsilon + radius
+    return Checked(cost, interp_collision(batch, interp, pair, None, cfg)[1], spacing, interp,
+                   interp.only(on) if on.numel() else None)

@@ -22,7 +22,7 @@ from torch import Tensor
 from spidp.lang.diagnostics import ConfigError
 from .batch import Batch, prepare, robot_like, subset, validate
 from .blocktri import BlockTriFactor, _BlockTriSolve, band_default, damp, factor, factor_band, solve
-from .collision import Support, interp_check
+from .collision import Interp, Support, interp_check, regroup
 from .lie import so3_log
 from .linearize import linearize
 from .modes import no_grad_here, without_grad
@@ -78,25 +78,30 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
     interp_on = torch.full((b,), cfg.interpolate, dtype=torch.bool, device=dev)   # in each one's last phase
     two_phase = cfg.interpolate and not cfg.interp_from_start and bool(batch.sdf_groups)
     everyone = torch.ones(b, dtype=torch.bool, device=dev)
-    runs = [(~batch.warm, 0), (batch.warm, 2)] if two_phase else [(everyone, 2 if cfg.interpolate else 0)]
+    # (problems, phase, the interpolated states chosen for them where it starts: phase 1's)
+    runs = [(~batch.warm, 0, None), (batch.warm, 2, None)] if two_phase else \
+        [(everyone, 2 if cfg.interpolate else 0, None)]
     # each problem's waypoints where its last phase ended (``_evaluate``, exact): phase 1 and the
     # implicit gradient linearize there again, and with it as their prior they look up only the
-    # spheres it does not prove out of the hinge's band (the same rows and clearances)
+    # spheres it does not prove out of the hinge's band (the same rows and clearances); they take
+    # the interpolated states that evaluation chose too (the implicit gradient its active pairs)
     ends: Support | None = None
+    active: Interp | None = None
+    attach = cfg.grad_mode == "implicit" and bool(batch.inputs) and torch.is_grad_enabled()
     # Iterations nobody differentiates run in inference mode: torch then skips its autograd
     # bookkeeping on every call (~13 % of a CPU forward plan, which is mostly per-call overhead). Their
     # tensors leave through ``_normal``; the caches they may fill are made outside it (``prepare``).
     unrolled = cfg.grad_mode == "unrolled" and torch.is_grad_enabled()
     with torch.enable_grad() if unrolled else torch.inference_mode():
         while runs:
-            which, phase = runs.pop(0)
+            which, phase, chosen = runs.pop(0)
             rows = which.nonzero().flatten()
             if rows.numel() == 0:
                 continue
             whole = rows.numel() == b   # (a single plan's phases): the phase's results as they are
             sub = batch if whole else subset(batch, rows.tolist())
             start = (ends if whole else Support(*(x[rows] for x in ends))) if phase == 1 and ends is not None else None
-            th, it, why, step, cost = _iterate(robot, sub, theta if whole else theta[rows], cfg, phase, start)
+            th, it, why, step, cost = _iterate(robot, sub, theta if whole else theta[rows], cfg, phase, start, chosen)
             theta = th if whole else theta.index_put((rows,), th)
             iters = iters + it if whole else iters.index_add(0, rows, it)
             reason, last_step = _put(reason, rows, why, whole), _put(last_step, rows, step, whole)
@@ -107,6 +112,9 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
                 costs[name] = _put(costs.get(name, c.new_zeros(b)), rows, c, whole)
             clearance, spacing = _put(clearance, rows, end.clearance, whole), _put(spacing, rows, end.spacing, whole)
             ends = end.support if whole else _merge(ends, rows, end.support, b)
+            if attach:
+                active = end.active if whole else regroup(
+                    [(active, torch.arange(b, device=dev).index_fill(0, rows, -1)), (end.active, rows)], batch.t)
             if not two_phase or phase == 2 or not sub.sdf_groups:
                 continue
             if phase == 0:
@@ -118,12 +126,13 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
                     theta = batch.init.clone()   # (its gradient would be zeros; unrolled, it held their iterations)
                 else:
                     theta = theta.index_copy(0, restart, batch.init[restart])
-            runs.append((torch.zeros_like(which).index_fill(0, rows[go], True), phase + 1))
+            follow = regroup([(end.interp, torch.where(go, go.cumsum(0) - 1, -1))], batch.t) if phase == 0 else None
+            runs.append((torch.zeros_like(which).index_fill(0, rows[go], True), phase + 1, follow))
     if not unrolled:
-        theta, iters, reason, last_step, clearance, spacing, interp_on, costs, ends = _normal(
-            (theta, iters, reason, last_step, clearance, spacing, interp_on, costs, ends))
-    if cfg.grad_mode == "implicit" and batch.inputs and torch.is_grad_enabled():
-        theta = _attach_implicit(robot, batch, theta.detach(), cfg, interp_on, ends)
+        theta, iters, reason, last_step, clearance, spacing, interp_on, costs, ends, active = _normal(
+            (theta, iters, reason, last_step, clearance, spacing, interp_on, costs, ends, active))
+    if attach:
+        theta = _attach_implicit(robot, batch, theta.detach(), cfg, interp_on, ends, active)
     return _results(robot, batch, theta, cfg, iters, reason, last_step, costs, clearance, spacing)
 
 
@@ -136,14 +145,17 @@ def _normal(x):
 class _End(NamedTuple):
     """Where a phase ends: every factor's cost (B,), the interpolated states' as
     ``collision_interp``; the smallest clearance over the waypoints (all spheres looked up) and
-    the interpolated pairs, over the pairs alone (+inf: none), the spacing (B,) and the
-    waypoints' ``Support`` (None without an SDF)."""
+    the interpolated pairs, over the pairs alone (+inf: none), the spacing (B,), the
+    waypoints' ``Support`` (None without an SDF) and the interpolated states chosen from it, with
+    all their pairs and with the active ones (``collision.Checked``)."""
 
     costs: dict[str, Tensor]
     clearance: Tensor
     between: Tensor
     spacing: Tensor
     support: Support | None
+    interp: Interp | None = None
+    active: Interp | None = None
 
 
 def _put(acc: Tensor, rows: Tensor, x: Tensor, whole: bool) -> Tensor:
@@ -168,18 +180,23 @@ def _evaluate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig) -> _End:
     none = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
     ne, _, clearance, spacing, support = linearize(robot, batch, theta, cfg, interp_on=none, normal=False)
     costs, between = dict(ne.costs), torch.full_like(clearance, math.inf)
-    if support is not None:
-        costs["collision_interp"], between, spacing = interp_check(robot, batch, theta, support, cfg)
-    return _End(costs, torch.minimum(clearance, between), between, spacing, support)
+    if support is None:
+        return _End(costs, clearance, between, spacing, None)
+    check = interp_check(robot, batch, theta, support, cfg)
+    costs["collision_interp"] = check.cost
+    return _End(costs, torch.minimum(clearance, check.clearance), check.clearance, check.spacing, support,
+                check.interp, check.active)
 
 
 def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, phase: int,
-             prior: Support | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+             prior: Support | None = None,
+             chosen: Interp | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """One phase (``_solve``) of Gauss-Newton iterations from ``theta`` for every problem of
     ``batch``: the interpolated collision states off in phase 0, on otherwise; in phase 1 (going
     on from a stopped plan) the cost after the first step stands for the ``free_window`` past
     (``stopping``). Returns theta, the iterations, stop reasons, last full steps and the last
-    linearization's total costs. ``prior``: the waypoints' ``Support`` at ``theta``, where known."""
+    linearization's total costs. ``prior``: the waypoints' ``Support`` at ``theta``, where known;
+    ``chosen``: the interpolated states chosen from it, where known (``linearize``)."""
     b = theta.shape[0]
     dev = theta.device
     stop = stopping(cfg, theta, phase)
@@ -192,7 +209,8 @@ def _iterate(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, phase: int,
     # ``prior``, then the previous linearization's waypoints: interpolated states in the same FK pass
     off = None if phase > 0 else torch.zeros(b, dtype=torch.bool, device=dev)
     for j in range(cfg.j_max):
-        ne, coll, clear, _, prior = linearize(robot, sub, theta, cfg, prior=prior, interp_on=off)
+        ne, coll, clear, _, prior = linearize(robot, sub, theta, cfg, prior=prior, interp_on=off,
+                                              chosen=chosen if j == 0 else None)
         x = _newton(ne, theta, cfg)
         theta = theta - stop.scaled(x)       # the step is -x
         with no_grad_here():
@@ -251,7 +269,7 @@ def _scatter(out: list, live: Tensor, vals: tuple) -> list:
 
 
 def _attach_implicit(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, interp_on: Tensor,
-                     at: Support | None) -> Tensor:
+                     at: Support | None, active: Interp | None) -> Tensor:
     """theta* with the implicit-function gradient ``d theta*/dx = -A^-1 dg/dx`` attached.
 
     ``g(theta*, x) = K^-1(theta* - mu) + H^T W h`` is the optimality residual; its Jacobian in theta
@@ -259,9 +277,13 @@ def _attach_implicit(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, int
     pass is one solve with the same block factorization. The value returned is exactly theta*.
     The residual is that of the objective each problem was last optimized on: with the
     interpolated factors where they were on (``interp_on``), without where it stopped before.
-    ``at``: the waypoints' ``Support`` at theta* (``_evaluate``), the linearization's prior.
+    ``at``: the waypoints' ``Support`` at theta* (``_evaluate``), the linearization's prior;
+    ``active``: the interpolated states and active pairs ``_evaluate`` found there (the
+    residual's, where ``interp_on``).
     """
-    ne = linearize(robot, batch, theta, cfg, prior=at, interp_on=interp_on).ne
+    b = theta.shape[0]
+    chosen = regroup([(active, torch.arange(b, device=theta.device).masked_fill(~interp_on, -1))], batch.t)
+    ne = linearize(robot, batch, theta, cfg, prior=at, interp_on=interp_on, chosen=chosen).ne
     s = -solve(_factor(ne, theta, cfg), ne.gradient())     # differentiable in the residual only
     return theta + (s - s.detach())
 

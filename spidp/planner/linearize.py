@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from .batch import Batch
-from .collision import DENSE_ROWS, Support, active_only, geometry, interp_collision, lowered, states_for, \
+from .collision import DENSE_ROWS, Interp, Support, active_only, geometry, interp_collision, lowered, states_for, \
     support_collision
 from .factors import NormalEquations, constant, limit_violation, pose_error
 from .problem import PlannerConfig
@@ -26,7 +26,7 @@ class Linearization(NamedTuple):
 
 def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_residuals: bool = False,
               prior: Support | None = None, prune: bool = True, interp_on: Tensor | None = None,
-              normal: bool = True) -> Linearization:
+              normal: bool = True, chosen: Interp | None = None) -> Linearization:
     """All factors at ``theta``; interpolated collision states only for the problems ``interp_on``
     (B,) (None: all, and the spacing is computed; otherwise it is 0 where a problem has none).
 
@@ -38,6 +38,9 @@ def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_resid
     ``prune`` the same lowered clearances also skip the SDF lookup of waypoint spheres whose hinge
     they prove inactive (their rows are zero either way; their clearance is then the bound).
     Without ``normal`` only the costs, clearances and support are made (an evaluation).
+    ``chosen`` (with ``prior``): the states already chosen for ``theta`` from it for the problems
+    ``interp_on``, where the last phase's evaluation chose them (``dgpmp2``); they are then not
+    chosen again (spacing 0). None: chosen here.
     """
     b, t, n = theta.shape
     d = n // 2
@@ -65,7 +68,10 @@ def linearize(robot, batch: Batch, theta: Tensor, cfg: PlannerConfig, keep_resid
         if prior is not None:
             lower = lowered(batch, constant(theta), prior)
             if choose:
-                interp, spacing = states_for(batch, constant(theta), lower, prior, cfg, interp_on)
+                if chosen is None:
+                    interp, spacing = states_for(batch, constant(theta), lower, prior, cfg, interp_on)
+                else:
+                    interp = chosen
                 interp, found = active_only(robot, batch, theta, interp, cfg)
             near = lower < cfg.epsilon if prune else None
         # in a phase without interpolated states the support's centres are never used: a large
