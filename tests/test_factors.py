@@ -3,7 +3,8 @@ import pytest
 import torch
 
 from spidp.planner.factors import (NormalEquations, collision_error, gp_matrices, gp_prior_error,
-                                   limit_error, limit_violation, ordered, pose_error, priors, so3_right_jacobian_inv)
+                                   limit_error, limit_violation, ordered, pose_error, priors, so3_right_jacobian_inv,
+                                   summed_at)
 from spidp.planner.blocktri import dense_from_blocks, lower_band
 from spidp.planner.lie import so3_exp, so3_log
 
@@ -249,6 +250,23 @@ def test_interval_normal_equals_dense_rows_on_both_neighbours():
     assert torch.allclose(g.flatten(1), g_ref, atol=1e-10)
     assert torch.allclose(ne.total_cost(), torch.stack([(0.5 * w * h * h)[interval // (t - 1) == k].sum()
                                                         for k in range(b)]))
+
+
+def test_summed_at_is_index_puts_accumulation_to_the_bit():
+    """Repeated indices in any order: the in-place sums (no autograd) are index_put's, bit for bit,
+    and zeros that autograd records get index_put's gradient (each source row's, by its index)."""
+    gen = torch.Generator().manual_seed(11)
+    index = torch.tensor([3, 0, 3, 3, 7, 0, 1, 3])
+    rows = torch.randn(8, 5, 4, generator=gen) * torch.logspace(-8, 8, 8)[:, None, None]
+    expect = torch.zeros(9, 5, 4).index_put((index,), rows, accumulate=True)
+    assert torch.equal(summed_at(torch.zeros(9, 5, 4), index, rows), expect)
+    with torch.inference_mode():
+        assert torch.equal(summed_at(torch.zeros(9, 5, 4), index, rows), expect)
+    leaf = rows.clone().requires_grad_(True)
+    out = summed_at(torch.zeros(9, 5, 4), index, leaf)
+    weight = torch.randn(9, 5, 4, generator=gen)
+    (out * weight).sum().backward()
+    assert torch.equal(out.detach(), expect) and torch.equal(leaf.grad, weight[index])
 
 
 @pytest.mark.parametrize("terms", [(), ("q",), ("q", "limits"), ("q", "limits", "pair"), ("pair",)])

@@ -10,7 +10,8 @@ import torch
 from torch import Tensor
 
 from .batch import Batch, sdf_query, subset
-from .factors import NormalEquations, collision_normal, constant, gp_interpolation, gp_speed_bound, per_problem
+from .factors import NormalEquations, collision_normal, constant, gp_interpolation, gp_speed_bound, per_problem, \
+    summed_at
 from .modes import without_grad
 from .problem import PlannerConfig
 from .robot import place
@@ -507,7 +508,7 @@ def interp_check(robot, batch: Batch, theta: Tensor, ref: Support, cfg: PlannerC
     pair = geometry(robot, batch, None, theta, interp, cfg, gradient=False)[2]
     h = (cfg.epsilon + batch.sphere_layout[2][interp.sphere] - pair[3]).clamp_min(0.0)
     w = interp.share[interp.state] / cfg.sigma_obs**2
-    cost = theta.new_zeros(b).index_put((interp.prob[interp.state],), 0.5 * w * h * h, accumulate=True)
+    cost = summed_at(theta.new_zeros(b), interp.prob[interp.state], 0.5 * w * h * h)
     on = (h > 0).nonzero().flatten()   # as ``active_only`` keeps them: distance below epsilon + radius
     return Checked(cost, interp_collision(batch, interp, pair, None, cfg)[1], spacing, interp,
                    interp.only(on) if on.numel() else None)

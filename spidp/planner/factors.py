@@ -24,7 +24,7 @@ from .lie import hat, so3_log
 __all__ = [
     "gp_matrices", "gp_prior_error", "gp_interpolation", "gp_speed_bound", "so3_right_jacobian_inv", "pose_error",
     "collision_error", "limit_violation", "limit_error", "sphere_jacobian", "collision_normal", "NormalEquations",
-    "Priors", "priors", "per_problem", "constant",
+    "Priors", "priors", "per_problem", "summed_at", "constant",
 ]
 
 
@@ -306,6 +306,17 @@ def _plus(acc: Tensor | float, x: Tensor) -> Tensor:
     return x if isinstance(acc, float) and acc == 0.0 else acc + x
 
 
+def summed_at(zeros: Tensor, index: Tensor, rows: Tensor) -> Tensor:
+    """``zeros`` (M, ...) with ``rows`` (N, ...) added at ``index`` (N,) along its first dim. Where
+    autograd records ``rows``, ``index_put`` (its backward keeps only the indices; ``index_add``
+    keeps the source too); elsewhere on the CPU ``index_add_`` in place: the same sums in the same
+    order in 0.4x the time (20 interval blocks of 24 x 24 into a batch of 16's 496: 62 against
+    159 us). On CUDA ``index_put`` stays, as its sums are in a fixed order."""
+    if zeros.device.type != "cpu" or (rows.requires_grad and torch.is_grad_enabled()):
+        return zeros.index_put((index,), rows, accumulate=True)
+    return zeros.index_add_(0, index, rows)
+
+
 def per_problem(x: Tensor, reduce: str = "sum") -> Tensor:
     """The sum (or ``"amin"``) of each problem's entries of a contiguous x (B, ...) -> (B,): one
     reduction over the trailing dims, the same numbers as flattening them first, one call less."""
@@ -522,19 +533,16 @@ class NormalEquations:
         b, t, d = self.b, self.t, self.dof
         p = interval.shape[0]
         blocks = (coef[:, :, None] * coef[:, None, :])[:, :, None, :, None] * jtwj[:, None, :, None, :]
-        # index_put: autograd keeps only the indices (index_add keeps the (P, 4d, 4d) source too)
-        pair = self.like.new_zeros(b * (t - 1), 4 * d, 4 * d).index_put((interval,), blocks.reshape(p, 4 * d, 4 * d),
-                                                                        accumulate=True)
-        gpair = self.like.new_zeros(b * (t - 1), 4 * d).index_put(
-            (interval,), (coef[:, :, None] * jtwh[:, None, :]).reshape(p, 4 * d), accumulate=True)
+        pair = summed_at(self.like.new_zeros(b * (t - 1), 4 * d, 4 * d), interval, blocks.reshape(p, 4 * d, 4 * d))
+        gpair = summed_at(self.like.new_zeros(b * (t - 1), 4 * d), interval,
+                          (coef[:, :, None] * jtwh[:, None, :]).reshape(p, 4 * d))
         self.pair = _plus(self.pair, pair.reshape(b, t - 1, 4 * d, 4 * d))
         self.gpair = _plus(self.gpair, gpair.reshape(b, t - 1, 4 * d))
         if self.keep_residuals:   # zero rows for the other problems leave J^T J and J^T r unchanged
             self.residuals.append((w.sqrt() * h)[None] * (problem[None, :] == torch.arange(b, device=h.device)[:, None]))
         if not self.cost_graph and torch.is_grad_enabled():
             h = h.detach()
-        cost = self.like.new_zeros(b).index_put((problem,), 0.5 * w * h * h, accumulate=True)
-        self._add_cost(name, cost)
+        self._add_cost(name, summed_at(self.like.new_zeros(b), problem, 0.5 * w * h * h))
 
     def add_inactive(self, name: str) -> None:
         """A factor whose error is zero at this iterate (B,): its cost is 0 and it adds nothing to the
