@@ -254,7 +254,7 @@ def test_interval_normal_equals_dense_rows_on_both_neighbours():
 
 def test_summed_at_is_index_puts_accumulation_to_the_bit():
     """Repeated indices in any order: the in-place sums (no autograd) are index_put's, bit for bit,
-    and zeros that autograd records get index_put's gradient (each source row's, by its index)."""
+    and rows that autograd records get index_put's gradient (each row's, by its index)."""
     gen = torch.Generator().manual_seed(11)
     index = torch.tensor([3, 0, 3, 3, 7, 0, 1, 3])
     rows = torch.randn(8, 5, 4, generator=gen) * torch.logspace(-8, 8, 8)[:, None, None]

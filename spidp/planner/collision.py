@@ -82,8 +82,8 @@ def regroup(parts: list[tuple[Interp | None, Tensor]], t: int) -> Interp | None:
         pair_state.append(k.state + offset)
         offset += k.interval.shape[0]
     order = torch.sort(states[0], stable=True)[1]
-    place = torch.empty_like(order).index_put_((order,), torch.arange(order.shape[0], device=order.device))
-    state = place[torch.cat(pair_state)]
+    rank = torch.empty_like(order).index_put_((order,), torch.arange(order.shape[0], device=order.device))
+    state = rank[torch.cat(pair_state)]
     by_state = torch.sort(state, stable=True)[1]             # a state's pairs come from one part, by sphere
     return Interp(*(x[order] for x in states), state[by_state], torch.cat([k.sphere for k in kept])[by_state])
 
