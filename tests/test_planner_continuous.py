@@ -242,7 +242,8 @@ def test_evaluated_waypoints_as_prior_change_nothing(robot, held, thin_wall):
 def test_regroup_lays_the_states_out_as_one_choice(robot, held, thin_wall):
     """Each problem's states chosen alone and regrouped, in any order of the parts, are the
     states chosen for all four together, field by field; a part's problems can be renumbered
-    and some left out (a phase's choice handed to the next phase, or to the implicit gradient)."""
+    and some left out (a phase's choice handed to the next phase, or to the implicit gradient),
+    as ``states_for`` does for some problems of a batch."""
     cfg = PlannerConfig()
     batch, theta, before = _four_problems(robot, held, thin_wall[1], cfg)
     lower = lowered(batch, theta, before.support)
@@ -260,6 +261,11 @@ def test_regroup_lays_the_states_out_as_one_choice(robot, held, thin_wall):
     odd = regroup([(together, torch.tensor([-1, 0, -1, 1]))], t)
     for a, b in zip(odd, chosen([1, 3])):
         assert torch.equal(a, b)
+    # states_for for some problems only: theirs, numbered as in the batch, spacing 0 for the others
+    some, spacing = states_for(batch, theta, lower, before.support, cfg, torch.tensor([False, True, False, True]))
+    for a, b in zip(some, regroup([(together, torch.tensor([-1, 1, -1, 3]))], t)):
+        assert torch.equal(a, b)
+    assert some.prob.unique().tolist() == [1, 3] and spacing[[0, 2]].tolist() == [0.0, 0.0] and bool(spacing[1] > 0)
     assert regroup([(together, torch.full((4,), -1))], t) is None and regroup([(None, torch.arange(4))], t) is None
 
 

@@ -312,11 +312,7 @@ def states_for(batch: Batch, theta: Tensor, gap: Tensor, ref: Support, cfg: Plan
     interp, spacing = _choose_states(batch, theta, gap, ref, cfg)
     if rows is None:
         return interp, spacing
-    spacing = spacing.new_zeros(b).index_copy(0, rows, spacing)
-    if interp is None:
-        return None, spacing
-    prob = rows[interp.prob]
-    return interp._replace(interval=prob * (t - 1) + interp.interval % (t - 1), prob=prob), spacing
+    return regroup([(interp, rows)], t), spacing.new_zeros(b).index_copy(0, rows, spacing)
 
 
 # The margin (m) by which ``_choose_states`` widens its interval test where it decides which

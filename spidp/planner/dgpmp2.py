@@ -78,7 +78,7 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
     interp_on = torch.full((b,), cfg.interpolate, dtype=torch.bool, device=dev)   # in each one's last phase
     two_phase = cfg.interpolate and not cfg.interp_from_start and bool(batch.sdf_groups)
     everyone = torch.ones(b, dtype=torch.bool, device=dev)
-    # (problems, phase, the interpolated states chosen for them where it starts: phase 1's)
+    # (problems, phase, phase 1's: the interpolated states chosen where it starts, to ``regroup``)
     runs = [(~batch.warm, 0, None), (batch.warm, 2, None)] if two_phase else \
         [(everyone, 2 if cfg.interpolate else 0, None)]
     # each problem's waypoints where its last phase ended (``_evaluate``, exact): phase 1 and the
@@ -94,10 +94,11 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
     unrolled = cfg.grad_mode == "unrolled" and torch.is_grad_enabled()
     with torch.enable_grad() if unrolled else torch.inference_mode():
         while runs:
-            which, phase, chosen = runs.pop(0)
+            which, phase, part = runs.pop(0)
             rows = which.nonzero().flatten()
             if rows.numel() == 0:
                 continue
+            chosen = regroup([part], batch.t) if part is not None else None
             whole = rows.numel() == b   # (a single plan's phases): the phase's results as they are
             sub = batch if whole else subset(batch, rows.tolist())
             start = (ends if whole else Support(*(x[rows] for x in ends))) if phase == 1 and ends is not None else None
@@ -126,8 +127,8 @@ def _solve(robot, batch: Batch, cfg: PlannerConfig) -> list[PlanResult]:
                     theta = batch.init.clone()   # (its gradient would be zeros; unrolled, it held their iterations)
                 else:
                     theta = theta.index_copy(0, restart, batch.init[restart])
-            follow = regroup([(end.interp, torch.where(go, go.cumsum(0) - 1, -1))], batch.t) if phase == 0 else None
-            runs.append((torch.zeros_like(which).index_fill(0, rows[go], True), phase + 1, follow))
+            part = (end.interp, torch.where(go, go.cumsum(0) - 1, -1)) if phase == 0 else None
+            runs.append((torch.zeros_like(which).index_fill(0, rows[go], True), phase + 1, part))
     if not unrolled:
         theta, iters, reason, last_step, clearance, spacing, interp_on, costs, ends, active = _normal(
             (theta, iters, reason, last_step, clearance, spacing, interp_on, costs, ends, active))
